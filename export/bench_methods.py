@@ -1,11 +1,23 @@
-"""Score the fusion methods on one split with the UAV3D protocol, every UAV in turn as the ego.
+"""Score every fusion method on one split with the UAV3D protocol, every UAV in turn as the ego.
 
-    python -m export.bench_methods --config export/configs/default.toml --run runs/default [--split val]
+    python -m export.bench_methods --weights export/weights/default [--split val] [--json T.json]
+                                   [--figure docs/fig3_bev.jpg] [--cache runs/cache]
 
-Prints one row per method: mAP, NDS, mATE, mASE, mAOE, AP per threshold, and the
-bytes a peer sends per frame, counted on real signed MAVLink frames.
-Methods so far: No fusion (the ego's stage-1 head), Late fusion (ego + peers' boxes,
-circle NMS), LIF full (stage-2 fusion with the peers' boxes and 2D centres).
+Prints the paper's Table I: mAP, NDS, mATE, mASE, mAOE, AP per threshold and the
+bytes one peer sends per frame, for
+
+==========================  ================================================================
+No fusion                   the ego's stage-1 head
+Late fusion                 ego boxes + peers' boxes, circle NMS (2 m) in the world frame
+Early fusion                all 25 cameras into the ego's BEV (the stage-1 network, which
+                            averages every camera that sees a cell), bytes = 5 JPEGs
+Intermediate (max)          peers' F warped into the ego grid, per-cell max with the ego's F,
+                            the stage-1 head on top; bytes = F as float16
+VPE only / LIF base / full  the stage-2 fusion variants (``lif train --variants``)
+==========================  ================================================================
+
+Late fusion, LIF base and LIF full count real signed MAVLink 2 frames of what the peer
+sends (boxes with score >= 0.2, plus projected 2D centres for VPE and LIF full).
 """
 
 from __future__ import annotations
@@ -16,13 +28,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from export.config import load_config
+from export.config import TrainConfig, load_config
 from export.models import LifEncoder, LifFusion
-from export.stage2 import build_cache, peer_messages
-from export.train import grid_of
+from export.stage2 import FUSION_VARIANTS, CacheEntry, build_cache, peer_messages
+from export.train import cached_examples, grid_of
+from lifcore.bev_grid import BevGrid
+from lifcore.bev_sampling import bev_sampling_grid
 from lifcore.box_coding import decode
 from lifcore.boxes import translate_boxes
+from lifcore.camera import Camera
 from lifcore.merge import circle_nms
 from lifcore.metrics.detection import evaluate, in_bev_range, mean_over_egos
 from lifcore.raster import received_rasters
@@ -30,6 +46,12 @@ from lifcore.raster import received_rasters
 LATE_FUSION_RADIUS_M = 2.0
 SHARE_MIN_SCORE = 0.2
 MAX_BOXES = 500
+JPEG_QUALITY = 90
+METHOD_ROWS = ("No fusion", "Late fusion", "Early fusion", "Intermediate (max)", "VPE only", "LIF base", "LIF full")
+VARIANT_ROWS = {"vpe": "VPE only", "bobev": "LIF base", "full": "LIF full"}
+COLUMNS = ("mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "AP@4.0", "bytes_per_agent_frame")
+
+Key = tuple[str, int, int]
 
 
 def signed_wire_bytes(msgs: list, key: bytes = b"\x01" * 32) -> int:
@@ -42,100 +64,211 @@ def signed_wire_bytes(msgs: list, key: bytes = b"\x01" * 32) -> int:
     return sum(len(m.pack(mav)) for m in msgs)
 
 
-def _peer_bytes(entry, with_centres: bool) -> int:
+def peer_frame_bytes(entry: CacheEntry, with_boxes: bool, with_centres: bool) -> int:
+    """Signed MAVLink bytes of one peer frame carrying its boxes and/or projected 2D centres."""
     from lifcore.mavlink.codec import encode_frame
 
     r = entry.results
     kb, kc = r.box_scores >= SHARE_MIN_SCORE, r.centre_scores >= SHARE_MIN_SCORE
+    if not with_boxes:
+        kb = np.zeros_like(kb)
+    if not with_centres:
+        kc = np.zeros_like(kc)
     origin = np.array([*entry.origin_xy, 0.0])
     boxes_bev = translate_boxes(r.boxes_world[kb], -origin)
     boxes_bev[:, :2] = np.clip(boxes_bev[:, :2], -163.8, 163.8)
-    pts = np.clip(r.centres_xy_world[kc] - entry.origin_xy, -163.8, 163.8) if with_centres else np.zeros((0, 2))
-    conf = r.centre_scores[kc] if with_centres else np.zeros(0)
-    return signed_wire_bytes(encode_frame(boxes_bev, r.box_scores[kb], pts, conf, entry.origin_xy, 0, 0))
+    pts = np.clip(r.centres_xy_world[kc] - entry.origin_xy, -163.8, 163.8)
+    return signed_wire_bytes(encode_frame(boxes_bev, r.box_scores[kb], pts, r.centre_scores[kc], entry.origin_xy,
+                                          0, 0))
+
+
+def warp_to_ego(feat: torch.Tensor, peer_origin_xy: np.ndarray, ego_origin_xy: np.ndarray,
+                grid: BevGrid) -> torch.Tensor:
+    """A peer's BEV features (C, H, W) resampled onto the ego's grid (zeros outside the peer's).
+
+    Both BEV frames have the world's axes, so the warp is the translation between origins.
+    """
+    d = (np.asarray(ego_origin_xy, dtype=np.float64) - np.asarray(peer_origin_xy, dtype=np.float64))[:2]
+    H, W = grid.shape
+    # ego cell centre -> peer grid, in grid_sample's normalised coordinates (align_corners=False)
+    xs = (np.arange(W) + 0.5 + d[0] / grid.cell_m) / W * 2.0 - 1.0
+    ys = (np.arange(H) + 0.5 + d[1] / grid.cell_m) / H * 2.0 - 1.0
+    g = np.stack(np.meshgrid(xs, ys, indexing="xy"), axis=-1).astype(np.float32)  # (H, W, 2)
+    return torch.nn.functional.grid_sample(feat[None], torch.from_numpy(g)[None], mode="bilinear",
+                                           padding_mode="zeros", align_corners=False)[0]
 
 
 @torch.no_grad()
-def run(config: Path, run_dir: Path, split: str, cache_file: Path | None = None) -> dict:
-    cfg = load_config(config)
-    enc = LifEncoder(cfg.model)
-    enc.load_state_dict(torch.load(run_dir / "stage1.pt", weights_only=False)["model"])
-    fusion = None
-    if (run_dir / "stage2.pt").exists():
-        st = torch.load(run_dir / "stage2.pt", weights_only=False)
-        fusion = LifFusion(cfg.model, st["use_vpe"], st["use_bobev"]).eval()
-        fusion.load_state_dict(st["model"])
-    if cache_file is not None and cache_file.exists():  # stage-1 outputs depend on stage 1 only
-        import pickle
+def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
+                 progress: bool = True) -> dict[Key, tuple[np.ndarray, np.ndarray]]:
+    """Every ego's boxes (world frame) from all cameras of its keyframe in one BEV."""
+    from sim_link.uav3d.layout import scene_name
 
-        cache = pickle.loads(cache_file.read_bytes())
-    else:
-        cache = build_cache(enc, cfg, split)
-        if cache_file is not None:
-            import pickle
-
-            cache_file.write_bytes(pickle.dumps(cache, protocol=pickle.HIGHEST_PROTOCOL))
     grid = grid_of(cfg.data)
+    w, h = cfg.model.image_width_px, cfg.model.image_height_px
+    frames: dict[tuple[int, int], list[dict]] = {}
+    for ex in examples:
+        frames.setdefault((int(ex["key"][0]), int(ex["key"][1])), []).append(ex)
+    out: dict[Key, tuple[np.ndarray, np.ndarray]] = {}
+    encoder.eval()
+    for (scene, frame), exs in tqdm(sorted(frames.items()), desc="early fusion", unit="frame", disable=not progress):
+        exs = sorted(exs, key=lambda e: int(e["key"][2]))
+        images = torch.from_numpy(np.concatenate([e["images"] for e in exs])).float() / 255.0
+        f4, _, _ = encoder.image_features(images)
+        cams = [Camera(K, T, w, h) for e in exs for K, T in zip(e["cam_K"], e["cam_world_from_cam"], strict=True)]
+        for e in exs:
+            g, valid = bev_sampling_grid(cams, grid, e["origin_xy"])
+            _, heat, reg = encoder.bev_from_features(f4[None], torch.from_numpy(g)[None], torch.from_numpy(valid)[None])
+            b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
+            out[(scene_name(scene), frame, int(e["key"][2]))] = (translate_boxes(b, [*e["origin_xy"], 0.0]), s)
+    return out
+
+
+def jpeg_bytes_per_frame(examples: list[dict], n: int = 50) -> float:
+    """Mean bytes of one UAV's camera images as JPEG at the network's input size (first ``n`` frames)."""
+    import cv2
+
+    sizes = []
+    for ex in examples[:n]:
+        sizes.append(sum(len(cv2.imencode(".jpg", np.ascontiguousarray(img.transpose(1, 2, 0)),
+                                          [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1]) for img in ex["images"]))
+    return float(np.mean(sizes))
+
+
+def _keep(b: np.ndarray, s: np.ndarray, origin_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The protocol's view of a prediction: inside the ego's range, at most 500, best first."""
+    m = in_bev_range(b, origin_xy) if len(b) else np.zeros(0, bool)
+    b, s = b[m], s[m]
+    top = np.argsort(-s, kind="stable")[:MAX_BOXES]
+    return b[top], s[top]
+
+
+@torch.no_grad()
+def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir: Path | None = None,
+        progress: bool = True) -> tuple[dict[str, dict[str, float]], dict]:
+    """(table {method: metrics}, predictions {method: {key: (boxes, scores)}} with the GT under "GT")."""
+    cfg = load_config(config or weights / "config.toml")
+    grid = grid_of(cfg.data)
+    enc = LifEncoder(cfg.model).eval()
+    enc.load_state_dict(torch.load(weights / "stage1.pt", map_location="cpu", weights_only=False)["model"])
+    fusions: dict[str, LifFusion] = {}
+    for v, (name, use_vpe, use_bobev) in FUSION_VARIANTS.items():
+        if (weights / f"{name}.pt").exists():
+            m = LifFusion(cfg.model, use_vpe, use_bobev).eval()
+            m.load_state_dict(torch.load(weights / f"{name}.pt", map_location="cpu", weights_only=False)["model"])
+            fusions[VARIANT_ROWS[v]] = m
+    examples = cached_examples(cfg, split, cache_dir, progress=progress)
+    cache = build_cache(enc, cfg, split, progress=progress, examples=examples)
+    early = early_fusion(enc, examples, cfg, progress)
+    jpeg = jpeg_bytes_per_frame(examples)
+    del examples
     n_uavs = 1 + max(k[2] for k in cache)
     rng = np.random.default_rng(0)
-    gts: dict[int, dict] = {}
-    preds: dict[str, dict[int, dict]] = {"No fusion": {}, "Late fusion": {}, "LIF full": {}}
-    bytes_late, bytes_lif = [], []
-    for key, e in sorted(cache.items()):
-        ego = key[2]
-        k = f"{key[0]}/{key[1]}@uav{ego}"
-        gt = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
-        gts.setdefault(ego, {})[k] = gt
-
-        def keep(b, s, e=e):
-            m = in_bev_range(b, e.origin_xy) if len(b) else np.zeros(0, bool)
-            b, s = b[m], s[m]
-            top = np.argsort(-s, kind="stable")[:MAX_BOXES]  # the protocol's 500 per sample, best first
-            return b[top], s[top]
-
+    gts: dict[Key, np.ndarray] = {}
+    preds: dict[str, dict[Key, tuple[np.ndarray, np.ndarray]]] = {m: {} for m in METHOD_ROWS}
+    nbytes: dict[str, list[int]] = {"Late fusion": [], "VPE only": [], "LIF full": []}
+    feats = {k: torch.from_numpy(e.bev_feat.astype(np.float32)) for k, e in cache.items()}
+    for key, e in tqdm(sorted(cache.items()), desc="methods", unit="ego-frame", disable=not progress):
+        gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
         r = e.results
-        preds["No fusion"].setdefault(ego, {})[k] = keep(r.boxes_world, r.box_scores)
-        pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng)
-        allb = np.concatenate([r.boxes_world, pb])
-        alls = np.concatenate([r.box_scores, ps])
+        preds["No fusion"][key] = _keep(r.boxes_world, r.box_scores, e.origin_xy)
+        pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
+        allb, alls = np.concatenate([r.boxes_world, pb]), np.concatenate([r.box_scores, ps])
         idx = circle_nms(allb, alls, LATE_FUSION_RADIUS_M)
-        preds["Late fusion"].setdefault(ego, {})[k] = keep(allb[idx], alls[idx])
-        if fusion is not None:
+        preds["Late fusion"][key] = _keep(allb[idx], alls[idx], e.origin_xy)
+        preds["Early fusion"][key] = _keep(*early[key], e.origin_xy)
+        fused = feats[key]
+        for j in range(n_uavs):
+            pk = (key[0], key[1], j)
+            if j != key[2] and pk in cache:
+                fused = torch.maximum(fused, warp_to_ego(feats[pk], cache[pk].origin_xy, e.origin_xy, grid))
+        heat, reg = enc.head(fused[None])
+        b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
+        preds["Intermediate (max)"][key] = _keep(translate_boxes(b, [*e.origin_xy, 0.0]), s, e.origin_xy)
+        if fusions:
             vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid)
-            heat, reg = fusion(torch.from_numpy(e.bev_feat.astype(np.float32))[None], torch.from_numpy(vpe)[None],
-                               torch.from_numpy(bobev)[None])
-            bb, bs = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
-            preds["LIF full"].setdefault(ego, {})[k] = keep(translate_boxes(bb, [*e.origin_xy, 0.0]), bs)
-        bytes_late.append(_peer_bytes(e, with_centres=False))
-        bytes_lif.append(_peer_bytes(e, with_centres=True))
-    table = {}
-    for name, by_ego in preds.items():
-        if not by_ego:
+            args = (feats[key][None], torch.from_numpy(vpe)[None], torch.from_numpy(bobev)[None])
+            for row, m in fusions.items():
+                heat, reg = m(*args)
+                b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
+                preds[row][key] = _keep(translate_boxes(b, [*e.origin_xy, 0.0]), s, e.origin_xy)
+        nbytes["Late fusion"].append(peer_frame_bytes(e, True, False))
+        nbytes["VPE only"].append(peer_frame_bytes(e, False, True))
+        nbytes["LIF full"].append(peer_frame_bytes(e, True, True))
+    C, (H, W) = cfg.model.bev_channels, grid.shape
+    bytes_per = {"No fusion": 0.0, "Late fusion": float(np.mean(nbytes["Late fusion"])), "Early fusion": jpeg,
+                 "Intermediate (max)": float(C * H * W * 2), "VPE only": float(np.mean(nbytes["VPE only"])),
+                 "LIF base": float(np.mean(nbytes["Late fusion"])), "LIF full": float(np.mean(nbytes["LIF full"]))}
+    table: dict[str, dict[str, float]] = {}
+    for method, by_key in preds.items():
+        if not by_key:
             continue
-        table[name] = mean_over_egos([evaluate(gts[ego], by_ego[ego]) for ego in sorted(by_ego)])
-    table["No fusion"]["bytes_per_agent_frame"] = 0.0
-    table["Late fusion"]["bytes_per_agent_frame"] = float(np.mean(bytes_late))
-    if "LIF full" in table:
-        table["LIF full"]["bytes_per_agent_frame"] = float(np.mean(bytes_lif))
-    return table
+        per_ego = []
+        for ego in range(n_uavs):
+            keys = [k for k in by_key if k[2] == ego]
+            per_ego.append(evaluate({f"{k[0]}/{k[1]}": gts[k] for k in keys},
+                                    {f"{k[0]}/{k[1]}": by_key[k] for k in keys}))
+        table[method] = {**mean_over_egos(per_ego), "bytes_per_agent_frame": bytes_per[method]}
+    preds["GT"] = {k: (g, np.ones(len(g))) for k, g in gts.items()}
+    preds["origin"] = {k: e.origin_xy for k, e in cache.items()}
+    return table, preds
+
+
+def method_slug(method: str) -> str:
+    """File name of a method's submission: "LIF full" -> "lif_full"."""
+    return "".join(c if c.isalnum() else "_" for c in method.lower()).strip("_").replace("__", "_")
+
+
+def write_predictions(preds: dict, out_dir: Path, seed: int) -> list[Path]:
+    """One submission file per method; keys are the streamed samples' tokens (the same as a
+    ``lif data synth --split ...`` of the same seed writes), ``@uav<k>`` for the ego."""
+    from lifcore.metrics.submission import ego_key, write_submission
+    from sim_link.uav3d.layout import scene_number_of, token
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for method in METHOD_ROWS:
+        if not preds.get(method):
+            continue
+        res = {ego_key(token(seed, "sample", scene_number_of(k[0]), k[1]), k[2]): v for k, v in preds[method].items()}
+        paths.append(out_dir / f"{method_slug(method)}.json")
+        write_submission(paths[-1], res, {"method": method})
+    return paths
+
+
+def format_table(table: dict[str, dict[str, float]]) -> str:
+    """The table as fixed-width text (mAP and friends to 3 decimals, bytes as integers)."""
+    lines = [f"{'method':<20}" + "".join(f"{c.replace('bytes_per_agent_frame', 'bytes/frame'):>12}"
+                                         for c in COLUMNS)]
+    for name, d in table.items():
+        lines.append(f"{name:<20}" + "".join(f"{d[c]:>12.0f}" if c == "bytes_per_agent_frame" else f"{d[c]:>12.3f}"
+                                             for c in COLUMNS))
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", type=Path, required=True)
-    ap.add_argument("--run", type=Path, required=True)
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--json", type=Path)
-    ap.add_argument("--cache", type=Path, help="keep the stage-1 outputs here and reuse them next time")
+    ap.add_argument("--weights", type=Path, required=True, help="folder with stage1.pt, stage2*.pt, config.toml")
+    ap.add_argument("--config", type=Path, help="training config (default: WEIGHTS/config.toml)")
+    ap.add_argument("--split", default="val", choices=("val", "test", "train"))
+    ap.add_argument("--json", type=Path, help="write the table here")
+    ap.add_argument("--figure", type=Path, help="write BEV pictures (GT green, predictions red) per method here")
+    ap.add_argument("--cache", type=Path, help="keep the rendered examples of the split here and reuse them")
+    ap.add_argument("--pred-dir", type=Path, help="write each method's predictions here as nuScenes submission "
+                    "JSON (keys <sample_token>@uav<k>) for lif eval")
     a = ap.parse_args(argv)
-    table = run(a.config, a.run, a.split, a.cache)
-    cols = ["mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "AP@4.0", "bytes_per_agent_frame"]
-    print(f"{'method':<12}" + "".join(f"{c:>10}" for c in cols))
-    for name, d in table.items():
-        print(f"{name:<12}" + "".join(f"{d[c]:>10.3f}" if c != "bytes_per_agent_frame" else f"{d[c]:>10.0f}"
-                                      for c in cols))
+    table, preds = run(a.weights, a.split, a.config, a.cache)
+    print(format_table(table))
     if a.json:
         a.json.write_text(json.dumps(table, indent=2))
+    if a.pred_dir:
+        write_predictions(preds, a.pred_dir, load_config(a.config or a.weights / "config.toml").data.seed)
+    if a.figure:
+        from export.figures import method_grid
+
+        method_grid(preds, [m for m in METHOD_ROWS if preds.get(m)], a.figure, grid_of(load_config(
+            a.config or a.weights / "config.toml").data))
+        print(f"figure: {a.figure}")
     return 0
 
 

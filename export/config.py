@@ -22,9 +22,11 @@ class DataConfig:
     source: str = "stream"  # "stream" (render on the fly) or "disk" (a UAV3D-layout folder)
     dataset_dir: str = ""
     seed: int = 0
-    scenes: int = 16  # stream: scene numbers 0..N-1, each split keeping its own (train, val, test)
+    scenes: int = 16  # stream: the train split is the train scenes among numbers 0..N-1
+    eval_scenes: int = 10  # stream: val / test are the first N scenes of that split by UAV3D's pattern
     workers: int = 2  # processes rendering and preparing examples
-    n_frames: int = 20
+    n_frames: int = 20  # train: keyframes per scene (few frames of many scenes = more diverse towns and light)
+    eval_frames: int = 20  # val / test: keyframes per scene
     render_width_px: int = 400
     render_height_px: int = 225
     bev_cell_m: float = 1.6

@@ -27,22 +27,27 @@ def gather_cells(maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
     return torch.gather(flat, 2, idx.unsqueeze(1).expand(B, C, idx.shape[1])).transpose(1, 2)
 
 
+# CenterPoint's weighting: L1 summed over the regression channels, times 0.25, per object
+REG_WEIGHT = 0.25
+
+
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean L1 over the valid rows: pred/target (B, K, C), mask (B, K)."""
+    """L1 summed over channels, averaged over the valid rows: pred/target (B, K, C), mask (B, K)."""
     m = mask.unsqueeze(-1)
-    return (torch.abs(pred - target) * m).sum() / (m.sum() * pred.shape[-1]).clamp(min=1.0)
+    return (torch.abs(pred - target) * m).sum() / m.sum().clamp(min=1.0)
 
 
 def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The four terms of stage 1 (BEV heat, BEV reg, 2D heat, 2D reg) and their sum ``total``."""
     losses = {
         "bev_heat": focal_loss(out["heatmap"], batch["heatmap"]),
-        "bev_reg": masked_l1(gather_cells(out["reg"], batch["bev_cells"]), batch["bev_reg"], batch["bev_mask"]),
+        "bev_reg": REG_WEIGHT
+        * masked_l1(gather_cells(out["reg"], batch["bev_cells"]), batch["bev_reg"], batch["bev_mask"]),
     }
     if "det2d_heat" in out:
         h2, r2 = out["det2d_heat"].flatten(0, 1), out["det2d_reg"].flatten(0, 1)
         losses["det2d_heat"] = focal_loss(h2, batch["det2d_heat"].flatten(0, 1))
-        losses["det2d_reg"] = masked_l1(
+        losses["det2d_reg"] = REG_WEIGHT * masked_l1(
             gather_cells(r2, batch["det2d_cells"].flatten(0, 1)),
             batch["det2d_reg"].flatten(0, 1),
             batch["det2d_mask"].flatten(0, 1),

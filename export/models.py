@@ -61,18 +61,30 @@ def conv_bn(c_in: int, c_out: int, k: int = 3, s: int = 1) -> nn.Sequential:
 
 
 class ImageBackbone(nn.Module):
-    """Stride-8 image features: a 4x4 patchify stem, then wide 3x3 layers at low resolution
-    (thin layers at high resolution are memory-bound on CPUs: DESIGN §8)."""
+    """Image features at two strides: 8 for the 2D head, 4 for the view transform.
+
+    A 4x4 patchify stem, one layer at stride 4, wide 3x3 layers at stride 8 (thin layers
+    at high resolution are memory-bound on CPUs: DESIGN §8), and a cheap top-down merge
+    back to stride 4: at 400 px a car is ~8 px long, so a stride-8 cell holds a whole car
+    and its BEV position (1.6 m cells, ~2.3 m per stride-4 cell at 100 m) needs the finer map.
+    """
 
     def __init__(self, c: int) -> None:
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(3, 32, 4, 4, bias=False), nn.BatchNorm2d(32), nn.ReLU(inplace=True))
-        self.down = conv_bn(32, c, 3, 2)
+        c4 = max(8, c // 2)
+        self.stem = nn.Sequential(nn.Conv2d(3, c4, 4, 4, bias=False), nn.BatchNorm2d(c4), nn.ReLU(inplace=True))
+        self.s4 = conv_bn(c4, c4)
+        self.down = conv_bn(c4, c, 3, 2)
         self.body = nn.Sequential(conv_bn(c, c), conv_bn(c, c))
+        self.lat4 = nn.Sequential(nn.Conv2d(c4, c, 1, bias=False), nn.BatchNorm2d(c))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.down(self.stem(x))
-        return x + self.body(x)
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 3, Hi, Wi) -> stride-8 (B, C, Hi/8, Wi/8) and stride-4 (B, C, Hi/4, Wi/4) features."""
+        x4 = self.s4(self.stem(x))
+        x8 = self.down(x4)
+        x8 = x8 + self.body(x8)
+        f4 = torch.relu(self.lat4(x4) + F.interpolate(x8, scale_factor=2.0, mode="nearest"))
+        return x8, f4
 
 
 class Head2D(nn.Module):
@@ -134,7 +146,11 @@ def view_transform(feat: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor, 
 
 
 class LifEncoder(nn.Module):
-    """Stage 1: images + sampling geometry -> F, single-agent head, 2D head (shapes above)."""
+    """Stage 1: images + sampling geometry -> F, single-agent head, 2D head (shapes above).
+
+    Split in two so Early fusion can put any number of cameras into one BEV:
+    :meth:`image_features` per image, :meth:`bev_from_features` per BEV grid.
+    """
 
     def __init__(self, cfg: ModelConfig | None = None) -> None:
         super().__init__()
@@ -145,29 +161,61 @@ class LifEncoder(nn.Module):
         self.bev = BevBlock(cfg.bev_channels, cfg.bev_channels, cfg.bev_mid_channels)
         self.head = CenterHead(cfg.bev_channels, cfg.head_channels)
 
+    def image_features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(M, 3, Hi, Wi) -> stride-4 features for the BEV, 2D heatmap and 2D reg (stride 8)."""
+        f8, f4 = self.backbone(images)
+        h2d, r2d = self.head2d(f8)
+        return f4, h2d, r2d
+
+    def bev_from_features(self, feat: torch.Tensor, sample_grid: torch.Tensor,
+                          sample_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """feat (B, N, C, h, w) of N cameras -> F, heatmap, reg (the mean over the cameras seeing a cell)."""
+        B, N = feat.shape[0], feat.shape[1]
+        D, H, W = sample_valid.shape[2], sample_valid.shape[3], sample_valid.shape[4]
+        s = view_transform(feat.flatten(0, 1), sample_grid.reshape(B * N, D * H, W, 2),
+                           sample_valid.reshape(B * N, D, H, W), D)
+        s = s.reshape(B, N, -1, D, H, W)
+        count = sample_valid.sum(dim=1).clamp(min=1.0).unsqueeze(1)  # (B, 1, D, H, W)
+        bev = (s.sum(dim=1) / count).reshape(B, -1, H, W)
+        bev_feat = self.bev(self.lift(bev))
+        heat, reg = self.head(bev_feat)
+        return bev_feat, heat, reg
+
     def forward(
         self, images: torch.Tensor, sample_grid: torch.Tensor, sample_valid: torch.Tensor
     ) -> tuple[torch.Tensor, ...]:
         B, N = images.shape[0], images.shape[1]
-        D, H, W = sample_valid.shape[2], sample_valid.shape[3], sample_valid.shape[4]
-        x = images.reshape(B * N, 3, images.shape[3], images.shape[4])
-        feat = self.backbone(x)
-        h2d, r2d = self.head2d(feat)
-        s = view_transform(feat, sample_grid.reshape(B * N, D * H, W, 2), sample_valid.reshape(B * N, D, H, W), D)
-        s = s.reshape(B, N, -1, D, H, W)
-        count = sample_valid.sum(dim=1).clamp(min=1.0).unsqueeze(1)  # (B, 1, D, H, W)
-        bev = (s.sum(dim=1) / count).reshape(B, -1, H, W)  # mean over the cameras that see the cell
-        bev_feat = self.bev(self.lift(bev))
-        heat, reg = self.head(bev_feat)
+        f4, h2d, r2d = self.image_features(images.reshape(B * N, 3, images.shape[3], images.shape[4]))
+        bev_feat, heat, reg = self.bev_from_features(f4.reshape(B, N, *f4.shape[1:]), sample_grid, sample_valid)
         fh, fw = h2d.shape[-2], h2d.shape[-1]
         return bev_feat, heat, reg, h2d.reshape(B, N, 1, fh, fw), r2d.reshape(B, N, 4, fh, fw)
+
+
+class FusionBlock(nn.Module):
+    """Residual update of F from concat(F', BoBEV): a down-up stage whose output layers start
+    at zero, so an untrained fusion network is exactly the single-agent head it starts from."""
+
+    def __init__(self, c_in: int, c_out: int, mid: int) -> None:
+        super().__init__()
+        self.down = nn.Sequential(conv_bn(c_in, mid, 3, 2), conv_bn(mid, mid))
+        self.up = nn.Conv2d(mid, c_out, 1)
+        self.skip = nn.Conv2d(c_in, c_out, 1)
+        for m in (self.up, self.skip):
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.skip(x) + F.interpolate(self.up(self.down(x)), scale_factor=2.0, mode="nearest")
 
 
 class LifFusion(nn.Module):
     """Stage 2: F + VPE map + BoBEV -> fused CenterHead (shapes above).
 
-    ``use_vpe`` / ``use_bobev`` give the ablation rows (VPE only, LIF base = BoBEV only,
-    LIF full = both); a disabled input is ignored so one export serves every variant.
+    F' = F + vpe_map ⊙ Q; H = F' + block(concat(F', BoBEV)); heads on H. The head starts
+    as a copy of stage 1's (:meth:`init_from_encoder`), and the block at zero, so
+    training only has to learn what the peers add. ``use_vpe`` / ``use_bobev`` give the
+    ablation rows (VPE only, LIF base = BoBEV only, LIF full = both); a disabled input
+    is ignored so one export serves every variant.
     """
 
     def __init__(self, cfg: ModelConfig | None = None, use_vpe: bool = True, use_bobev: bool = True) -> None:
@@ -176,12 +224,16 @@ class LifFusion(nn.Module):
         self.use_vpe, self.use_bobev = use_vpe, use_bobev
         self.q = nn.Parameter(torch.zeros(1, cfg.bev_channels, 1, 1))  # VPE's learned vector Q
         nn.init.normal_(self.q, std=0.1)
-        self.bev = BevBlock(cfg.bev_channels + cfg.bobev_channels, cfg.bev_channels, cfg.bev_mid_channels)
+        self.block = FusionBlock(cfg.bev_channels + cfg.bobev_channels, cfg.bev_channels, cfg.bev_mid_channels)
         self.head = CenterHead(cfg.bev_channels, cfg.head_channels)
+
+    def init_from_encoder(self, encoder: LifEncoder) -> None:
+        """Start the fused head from the single-agent head of a trained encoder."""
+        self.head.load_state_dict(encoder.head.state_dict())
 
     def forward(
         self, bev_feat: torch.Tensor, vpe_map: torch.Tensor, bobev: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
-        return self.head(self.bev(torch.cat([f, b], dim=1)))
+        return self.head(f + self.block(torch.cat([f, b], dim=1)))

@@ -130,6 +130,14 @@ def fusion_inputs(cache: dict, key: tuple, n_uavs: int, cfg: TrainConfig, aug: F
     return {"bev_feat": e.bev_feat.astype(np.float32), "vpe_map": vpe, "bobev": bobev, **e.targets}
 
 
+# (checkpoint name, use_vpe, use_bobev) of the fusion variants ``lif train`` trains
+FUSION_VARIANTS: dict[str, tuple[str, bool, bool]] = {
+    "full": ("stage2", True, True),
+    "vpe": ("stage2_vpe", True, False),
+    "bobev": ("stage2_bobev", False, True),
+}
+
+
 def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, use_vpe: bool = True, use_bobev: bool = True,
                  name: str = "stage2", cache: dict | None = None, progress: bool = True,
                  examples: list[dict] | None = None) -> Path:
@@ -141,14 +149,15 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, use_vpe: bo
     rng = np.random.default_rng(cfg.seed)
     pyrng = random.Random(cfg.seed)
     ckpt = out_dir / f"{name}.pt"
+    enc = LifEncoder(cfg.model).to(device)
+    enc.load_state_dict(torch.load(stage1_ckpt, map_location=device, weights_only=False)["model"])
     model = LifFusion(cfg.model, use_vpe=use_vpe, use_bobev=use_bobev).to(device)
+    model.init_from_encoder(enc)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.stage2.lr, weight_decay=cfg.stage2.weight_decay)
     start = int(resume(ckpt, model, opt, device).get("step", 0))
     if start >= cfg.stage2.steps:
         return ckpt
     if cache is None:
-        enc = LifEncoder(cfg.model).to(device)
-        enc.load_state_dict(torch.load(stage1_ckpt, map_location=device, weights_only=False)["model"])
         cache = build_cache(enc, cfg, "train", progress, examples=examples)
     keys = sorted(cache)
     n_uavs = 1 + max(k[2] for k in keys)

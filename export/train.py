@@ -42,7 +42,8 @@ def iter_samples(cfg: DataConfig, split: str, scenes: list[int] | None = None) -
     if cfg.source == "stream":
         from sim_link.synth import stream_samples
 
-        yield from stream_samples(cfg.seed, scenes if scenes is not None else cfg.scenes, cfg.n_frames,
+        n_frames = cfg.n_frames if split == "train" else cfg.eval_frames
+        yield from stream_samples(cfg.seed, scenes if scenes is not None else cfg.scenes, n_frames,
                                   (cfg.render_width_px, cfg.render_height_px), split=split)
     else:
         from sim_link.uav3d.reader import Uav3dDataset
@@ -55,11 +56,18 @@ def iter_samples(cfg: DataConfig, split: str, scenes: list[int] | None = None) -
 
 
 def split_scenes(cfg: DataConfig, split: str) -> list[int]:
-    """Scene numbers of a split (stream: among 0..scenes-1; disk: those in the folder)."""
+    """Scene numbers of a split (disk: those in the folder).
+
+    Stream: train keeps the train scenes among 0..scenes-1; val and test take the first
+    ``eval_scenes`` numbers of their split (1, 3, 5, 21, ... for val), so the evaluation
+    set does not shrink with a small training preset.
+    """
     from sim_link.uav3d import layout
 
     if cfg.source == "stream":
-        return [s for s in range(cfg.scenes) if layout.split_of_scene(s) == split]
+        if split == "train":
+            return [s for s in range(cfg.scenes) if layout.split_of_scene(s) == split]
+        return layout.first_scenes_of_split(split, cfg.eval_scenes)
     from sim_link.uav3d.reader import Uav3dDataset
 
     return [layout.scene_number_of(n) for n in Uav3dDataset(cfg.dataset_dir, split).scene_names]
@@ -108,6 +116,35 @@ def build_examples(cfg: TrainConfig, split: str, rank: int = 0, world: int = 1,
     out = [e for k, e in enumerate(out) if k % world == rank]
     if not out:
         raise ValueError(f"no {split} examples: check data.scenes / data.dataset_dir")
+    return out
+
+
+def cached_examples(cfg: TrainConfig, split: str, cache_dir: Path | None,
+                    progress: bool = True) -> list[dict[str, np.ndarray]]:
+    """:func:`build_examples`, kept in ``cache_dir`` under a key of everything they depend on.
+
+    Examples depend only on the data config and the network's input size, so stage 1,
+    stage 2 and the benchmark of one preset can share them (1.3 MB per UAV frame).
+    """
+    if cache_dir is None:
+        return build_examples(cfg, split, progress=progress)
+    import hashlib
+    import json
+    import pickle
+
+    d = config_to_dict(cfg.data)
+    for k in ("workers", "scenes", "eval_scenes") + (("eval_frames",) if split == "train" else ("n_frames",)):
+        d.pop(k)  # the scene list below says which scenes; workers do not change the files
+    key = json.dumps([d, cfg.model.image_width_px, cfg.model.image_height_px, split_scenes(cfg.data, split)],
+                     sort_keys=True)
+    path = Path(cache_dir) / f"examples_{split}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pkl"
+    if path.exists():
+        return pickle.loads(path.read_bytes())
+    out = build_examples(cfg, split, progress=progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL))
+    os.replace(tmp, path)
     return out
 
 

@@ -1,8 +1,10 @@
 """``lif train``: train the LIF models from a config file (needs the [train] extra).
 
     lif train --config export/configs/default.toml --out runs/default [--stage 1|2|all]
+              [--variants full,vpe,bobev] [--cache DIR]
 
-Checkpoints go to ``OUT/stage1.pt`` and ``OUT/stage2.pt``; rerunning resumes.
+Checkpoints go to ``OUT/stage1.pt`` and, per fusion variant, ``OUT/stage2.pt`` (LIF full),
+``OUT/stage2_vpe.pt`` (VPE only), ``OUT/stage2_bobev.pt`` (LIF base); rerunning resumes.
 """
 
 from __future__ import annotations
@@ -19,6 +21,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="TOML config (default: the shipped preset)")
     parser.add_argument("--out", type=Path, required=True, help="run folder for checkpoints")
     parser.add_argument("--stage", choices=("1", "2", "all"), default="all")
+    parser.add_argument("--variants", default="full,vpe,bobev",
+                        help="fusion variants of stage 2: full (LIF full), vpe (VPE only), bobev (LIF base)")
+    parser.add_argument("--cache", type=Path, help="keep the rendered training examples here (~1.3 GB)")
     parser.set_defaults(func=_cmd_train)
 
 
@@ -30,27 +35,43 @@ def _finished(ckpt: Path, steps: int) -> bool:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     try:
-        import torch  # noqa: F401
+        import torch
     except ImportError:
         raise CliError("lif train needs PyTorch: pip install -e '.[train]'") from None
     from export.config import load_config
+    from export.models import LifEncoder
     from export.stage2 import train_stage2
-    from export.train import build_examples, train_stage1
+    from export.train import train_stage1
 
     try:
         cfg = load_config(args.config)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from exc
+    from export.stage2 import FUSION_VARIANTS, build_cache
+    from export.train import cached_examples
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = sorted(set(variants) - set(FUSION_VARIANTS))
+    if bad:
+        raise CliError(f"unknown fusion variant(s) {', '.join(bad)}; choose from {', '.join(FUSION_VARIANTS)}")
     args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "config.toml").write_text(args.config.read_text(encoding="utf-8"), encoding="utf-8")
     ckpt1 = args.out / "stage1.pt"
     if args.stage == "2" and not ckpt1.exists():
         raise CliError(f"stage 2 needs the stage-1 checkpoint {ckpt1}: run --stage 1 first")
-    need = (args.stage in ("1", "all") and not _finished(ckpt1, cfg.stage1.steps)) or (
-        args.stage in ("2", "all") and not _finished(args.out / "stage2.pt", cfg.stage2.steps))
-    examples = build_examples(cfg, "train") if need else None  # rendered once, used by both stages
+    todo2 = [v for v in variants if args.stage in ("2", "all")
+             and not _finished(args.out / f"{FUSION_VARIANTS[v][0]}.pt", cfg.stage2.steps)]
+    need = (args.stage in ("1", "all") and not _finished(ckpt1, cfg.stage1.steps)) or bool(todo2)
+    examples = cached_examples(cfg, "train", args.cache) if need else None  # rendered once, both stages
     if args.stage in ("1", "all"):
         ckpt1 = train_stage1(cfg, args.out, examples=examples)
         print(f"stage 1: {ckpt1}")
-    if args.stage in ("2", "all"):
-        print(f"stage 2: {train_stage2(cfg, args.out, ckpt1, examples=examples)}")
+    if todo2:
+        enc = LifEncoder(cfg.model)
+        enc.load_state_dict(torch.load(ckpt1, map_location="cpu", weights_only=False)["model"])
+        cache = build_cache(enc, cfg, "train", examples=examples)  # shared by every variant
+        del examples
+        for v in todo2:
+            name, use_vpe, use_bobev = FUSION_VARIANTS[v]
+            print(f"stage 2 ({v}): {train_stage2(cfg, args.out, ckpt1, use_vpe, use_bobev, name, cache=cache)}")
     return 0

@@ -35,6 +35,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("synth", help="render a synthetic dataset in the UAV3D layout")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--scenes", type=int, default=2, help="number of scenes (0000, 0001, ...; default 2)")
+    p.add_argument("--split", choices=("all", "train", "val", "test"), default="all",
+                   help="write only the first --scenes scenes of this split by UAV3D's pattern (val: 0001, "
+                   "0003, 0005, 0021, ...), e.g. the validation set of the results table")
     p.add_argument("--frames", type=int, default=20, help="frames per scene (default 20, as UAV3D)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     p.add_argument("--size", type=_size, default=(800, 450), metavar="WxH", help="image size (default 800x450)")
@@ -83,7 +86,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         source = default_scene_source()
     except ModuleNotFoundError as exc:
         raise CliError(f"the synthetic world is not in this build ({exc})") from exc
-    s = generate_dataset(args.out, args.scenes, args.frames, args.seed, args.size, scene_source=source,
+    from sim_link.uav3d.layout import first_scenes_of_split
+
+    scenes = args.scenes if args.split == "all" else first_scenes_of_split(args.split, args.scenes)
+    s = generate_dataset(args.out, scenes, args.frames, args.seed, args.size, scene_source=source,
                          workers=args.workers)
     print(
         f"wrote {s['samples']} samples ({s['images']} images) of {s['scenes']} scenes to {args.out} in "

@@ -129,3 +129,25 @@ def test_info_without_visibility_table_like_real_uav3d(dataset, tmp_path, capsys
     fwd = sample.uavs[2].cameras[0].camera.world_from_cam[:2, 2]
     heading = sample.uavs[2].world_from_body[:2, 0]
     assert np.dot(fwd / np.linalg.norm(fwd), heading) > 0.999
+
+
+def test_synth_split_writes_the_first_scenes_of_that_split_with_the_stream_tokens(tmp_path, monkeypatch):
+    """``--split val`` writes scenes 0001, 0003 (not 0000, 0001), with the sample tokens the
+    benchmark's ``--pred-dir`` uses, so ``lif eval`` scores the benchmark's predictions."""
+    from export.bench_methods import write_predictions
+    from sim_link.uav3d import layout
+    from sim_link.uav3d.reader import Uav3dDataset
+
+    monkeypatch.setattr(sim_link.synth, "default_scene_source", lambda: fake_scene_source)
+    root = tmp_path / "val"
+    assert main(["data", "synth", "--out", str(root), "--split", "val", "--scenes", "2", "--frames", "1",
+                 "--seed", "3", "--size", "64x36"]) == 0
+    ds = Uav3dDataset(root, "val")
+    assert ds.scene_names == ["scene_0001", "scene_0003"] and layout.first_scenes_of_split("val", 4) == [1, 3, 5, 21]
+    s = ds[1]
+    assert s.token == layout.token(3, "sample", 3, 0)
+    preds = {"LIF full": {("scene_0003", 0, 1): (s.boxes_world[:2], np.array([0.9, 0.8]))}}
+    (path,) = write_predictions(preds, tmp_path / "pred", seed=3)
+    assert path.name == "lif_full.json"
+    sub = json.loads(path.read_text())
+    assert list(sub["results"]) == [f"{s.token}@uav1"]

@@ -70,7 +70,11 @@ def test_lif_train_tiny_config_runs_both_stages_and_resumes(tmp_path):
     assert main(["train", "--config", cfg_path, "--out", str(tmp_path)]) == 0
     s1 = torch.load(tmp_path / "stage1.pt", weights_only=False)
     s2 = torch.load(tmp_path / "stage2.pt", weights_only=False)
-    assert s1["step"] == 3 and s2["step"] == 3
+    assert s1["step"] == 3 and s2["step"] == 3 and (s2["use_vpe"], s2["use_bobev"]) == (True, True)
+    for name, flags in (("stage2_vpe", (True, False)), ("stage2_bobev", (False, True))):  # the ablations
+        st = torch.load(tmp_path / f"{name}.pt", weights_only=False)
+        assert st["step"] == 3 and (st["use_vpe"], st["use_bobev"]) == flags
+    assert (tmp_path / "config.toml").read_text() == open(cfg_path).read()
     # a finished run resumes to "nothing to do" and keeps its weights
     assert main(["train", "--config", cfg_path, "--out", str(tmp_path)]) == 0
     again = torch.load(tmp_path / "stage1.pt", weights_only=False)
@@ -87,3 +91,15 @@ def test_config_rejects_unknown_keys_and_wrong_types(tmp_path):
     p.write_text("[stage1]\nsteps = 'many'\n")
     with pytest.raises(ValueError, match=r"stage1\.steps must be int"):
         load_config(p)
+
+
+def test_default_preset_trains_on_50_towns_and_validates_on_10_full_scenes():
+    """The README's table is on 10 val scenes x 20 frames; training sees 50 other towns."""
+    from export.config import load_config
+    from export.train import split_scenes
+
+    cfg = load_config("export/configs/default.toml").data
+    train, val = split_scenes(cfg, "train"), split_scenes(cfg, "val")
+    assert len(train) == 50 and cfg.n_frames == 4
+    assert val == [1, 3, 5, 21, 23, 25, 41, 43, 45, 61] and cfg.eval_frames == 20
+    assert not set(train) & set(val)

@@ -54,6 +54,19 @@ def split_of_scene(scene_number: int) -> str:
     return "train"
 
 
+def first_scenes_of_split(split: str, n: int) -> list[int]:
+    """The first ``n`` scene numbers of a split by the pattern (val: 1, 3, 5, 21, 23, ...)."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+    out: list[int] = []
+    s = 0
+    while len(out) < n:
+        if split_of_scene(s) == split:
+            out.append(s)
+        s += 1
+    return out
+
+
 def version_of_split(split: str) -> str:
     """The table folder holding a split: test -> v1.0-test, train/val -> v1.0-trainval."""
     if split not in SPLITS:

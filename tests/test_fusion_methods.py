@@ -1,0 +1,91 @@
+"""The fusion networks and the baselines' building blocks behave as the table assumes."""
+
+import numpy as np
+import pytest
+
+from lifcore.bev_grid import BevGrid
+
+torch = pytest.importorskip("torch", reason="needs the [train] extra")
+
+SMALL = dict(image_width_px=200, image_height_px=112, img_channels=16, bev_channels=16, bev_mid_channels=16,
+             head_channels=16)
+
+
+def _encoder_inputs(seed=0):
+    from export.data import uav_example
+    from tests.test_train_smoke import hand_made_sample
+
+    grid = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
+    ex = uav_example(hand_made_sample(seed), 0, grid, (200, 112))
+    return grid, {k: torch.from_numpy(v)[None] for k, v in ex.items()}
+
+
+def test_untrained_fusion_is_exactly_the_single_agent_head():
+    """Stage 2 starts from stage 1: with the head copied and the block at zero, F -> same outputs,
+    whatever the peers sent (the block's output layers start at zero)."""
+    from export.models import LifEncoder, LifFusion, ModelConfig
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**SMALL)
+    enc = LifEncoder(cfg).eval()
+    fusion = LifFusion(cfg, use_vpe=False, use_bobev=True).eval()
+    fusion.init_from_encoder(enc)
+    f = torch.rand(2, 16, 64, 64)
+    bobev = torch.rand(2, 5, 64, 64)
+    h_enc, r_enc = enc.head(f)
+    h_fus, r_fus = fusion(f, torch.zeros(2, 1, 64, 64), bobev)
+    assert torch.allclose(h_enc, h_fus) and torch.allclose(r_enc, r_fus)
+
+
+def test_split_encoder_equals_forward_and_takes_any_number_of_cameras():
+    from export.models import LifEncoder, ModelConfig
+
+    torch.manual_seed(0)
+    enc = LifEncoder(ModelConfig(**SMALL)).eval()
+    _, b = _encoder_inputs()
+    with torch.no_grad():
+        f, heat, _reg, _, _ = enc(b["images"], b["sample_grid"], b["sample_valid"])
+        f4, _, _ = enc.image_features(b["images"][0])
+        f2, heat2, _ = enc.bev_from_features(f4[None], b["sample_grid"], b["sample_valid"])
+        assert torch.allclose(f, f2, atol=1e-6) and torch.allclose(heat, heat2, atol=1e-6)
+        # the same 5 cameras twice (Early fusion's stacking) average to the same BEV
+        f4x2 = torch.cat([f4, f4])[None]
+        f3, _, _ = enc.bev_from_features(f4x2, b["sample_grid"].repeat(1, 2, 1, 1, 1),
+                                         b["sample_valid"].repeat(1, 2, 1, 1, 1))
+        assert torch.allclose(f, f3, atol=1e-5)
+
+
+def test_warp_to_ego_moves_features_by_the_origin_offset():
+    from export.bench_methods import warp_to_ego
+
+    grid = BevGrid(-16.0, 16.0, -16.0, 16.0, 1.6)  # 20 x 20
+    feat = torch.zeros(1, 20, 20)
+    feat[0, 7, 4] = 1.0  # peer cell (row 7, col 4)
+    peer_origin = np.array([100.0, 50.0])
+    # the ego sits 3 cells east and 2 cells south of the peer: the peer's cell is at ego col 1, row 9
+    ego_origin = peer_origin + np.array([3 * 1.6, -2 * 1.6])
+    out = warp_to_ego(feat, peer_origin, ego_origin, grid)
+    assert out.shape == (1, 20, 20)
+    r, c = np.unravel_index(int(out[0].argmax()), (20, 20))
+    assert (r, c) == (9, 1) and float(out[0, 9, 1]) == pytest.approx(1.0)
+    # cells the peer's grid does not cover are zero
+    far = warp_to_ego(torch.ones(1, 20, 20), peer_origin, peer_origin + [10 * 1.6, 0.0], grid)
+    assert float(far[0, :, 10:].sum()) == 0.0 and float(far[0, :, :10].min()) == pytest.approx(1.0)
+
+
+def test_fig3_grid_writes_a_picture(tmp_path):
+    import cv2
+
+    from export.figures import method_grid
+
+    grid = BevGrid()
+    box = np.array([[10.0, 5.0, 0.8, 4.5, 1.9, 1.5, 0.3]])
+    keys = [("scene_0001", f, 0) for f in range(5)]
+    preds = {"GT": {k: (box, np.ones(1)) for k in keys}, "origin": {k: np.zeros(2) for k in keys},
+             "No fusion": {k: (box + [1, 0, 0, 0, 0, 0, 0], np.array([0.9])) for k in keys}}
+    out = tmp_path / "fig.jpg"
+    method_grid(preds, ["No fusion"], out, grid)
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] == 24 + 3 * 360 and img.shape[1] == 360
+    # both colours are drawn: green GT and red predictions
+    assert (img[..., 1] > 150).any() and (img[..., 2] > 180).any()
