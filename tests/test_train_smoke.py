@@ -60,14 +60,25 @@ def test_example_shapes_and_training_steps_reduce_loss():
     assert np.isfinite(last) and last < 0.7 * first
 
 
-def test_lif_train_tiny_config_runs_both_stages_and_resumes(tmp_path):
+TINY = "export/configs/tiny.toml"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from lif.cli import main
+
+    out = tmp_path_factory.mktemp("tiny_run")
+    assert main(["train", "--config", TINY, "--out", str(out)]) == 0
+    return out
+
+
+def test_lif_train_tiny_config_runs_both_stages_and_resumes(tiny_run):
     from export.config import load_config
     from lif.cli import main
 
-    cfg_path = "export/configs/tiny.toml"
+    cfg_path, tmp_path = TINY, tiny_run
     load_config(cfg_path)  # the shipped configs parse
     load_config("export/configs/default.toml")
-    assert main(["train", "--config", cfg_path, "--out", str(tmp_path)]) == 0
     s1 = torch.load(tmp_path / "stage1.pt", weights_only=False)
     s2 = torch.load(tmp_path / "stage2.pt", weights_only=False)
     assert s1["step"] == 3 and s2["step"] == 3 and (s2["use_vpe"], s2["use_bobev"]) == (True, True)
@@ -103,3 +114,29 @@ def test_default_preset_trains_on_50_towns_and_validates_on_10_full_scenes():
     assert len(train) == 50 and cfg.n_frames == 4
     assert val == [1, 3, 5, 21, 23, 25, 41, 43, 45, 61] and cfg.eval_frames == 20
     assert not set(train) & set(val)
+
+
+def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, capsys):
+    """The benchmark end to end on a 1-frame val split: every row of the table, with the
+    bytes a peer sends, the submission files for lif eval, and the picture."""
+    from export.bench_methods import METHOD_ROWS, main
+    from export.ship import ship
+
+    weights = tmp_path / "weights"
+    ship(tiny_run, weights)
+    assert "opt" not in torch.load(weights / "stage1.pt", weights_only=False)
+    fig, table_json, pred = tmp_path / "fig3.jpg", tmp_path / "t.json", tmp_path / "pred"
+    assert main(["--weights", str(weights), "--json", str(table_json), "--figure", str(fig),
+                 "--pred-dir", str(pred)]) == 0
+    import json
+
+    table = json.loads(table_json.read_text())
+    assert list(table) == list(METHOD_ROWS)
+    for row in table.values():
+        assert all(np.isfinite(v) for v in row.values()) and 0.0 <= row["mAP"] <= 1.0
+    b = {k: v["bytes_per_agent_frame"] for k, v in table.items()}
+    assert b["No fusion"] == 0 and b["Intermediate (max)"] == 16 * 64 * 64 * 2  # tiny: C=16, 64x64 at 3.2 m
+    assert b["LIF full"] >= b["Late fusion"] == b["LIF base"] > 0 and b["Early fusion"] > 1000
+    assert fig.stat().st_size > 0 and len(list(pred.glob("*.json"))) == len(METHOD_ROWS)
+    out = capsys.readouterr().out
+    assert "LIF full" in out and "bytes/frame" in out
