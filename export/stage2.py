@@ -178,7 +178,8 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, use_vpe: bo
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
         if step % cfg.stage2.log_every == 0:
-            bar.set_postfix(loss=f"{losses['total'].item():.3f}")
+            rate = (step + 1 - start) * cfg.stage2.batch_size / (time.perf_counter() - t0)
+            bar.set_postfix(loss=f"{losses['total'].item():.3f}", ex_s=f"{rate:.1f}")
         if (step + 1) % cfg.stage2.checkpoint_every == 0 or step + 1 == cfg.stage2.steps:
             save_checkpoint(ckpt, {"stage": 2, "step": step + 1, "model": model.state_dict(),
                                    "opt": opt.state_dict(), "use_vpe": use_vpe, "use_bobev": use_bobev,
