@@ -17,7 +17,9 @@ VPE only / LIF base / full  the stage-2 fusion variants (``lif train --variants`
 ==========================  ================================================================
 
 Late fusion, LIF base and LIF full count real signed MAVLink 2 frames of what the peer
-sends (boxes with score >= 0.2, plus projected 2D centres for VPE and LIF full).
+sends (boxes with score >= 0.2, plus projected 2D centres for VPE and LIF full);
+``log2 paper`` is the LIF paper's volume, log2(12 K + 32 K̂) for K centres and K̂ boxes
+as float32 (H·W·C·4 bytes for Intermediate, the JPEG bytes for Early), averaged per frame.
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ MAX_BOXES = 500
 JPEG_QUALITY = 90
 METHOD_ROWS = ("No fusion", "Late fusion", "Early fusion", "Intermediate (max)", "VPE only", "LIF base", "LIF full")
 VARIANT_ROWS = {"vpe": "VPE only", "bobev": "LIF base", "full": "LIF full"}
-COLUMNS = ("mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "AP@4.0", "bytes_per_agent_frame")
+COLUMNS = ("mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "AP@4.0", "bytes_per_agent_frame",
+           "paper_log2_bytes")
 
 Key = tuple[str, int, int]
 
@@ -62,6 +65,12 @@ def signed_wire_bytes(msgs: list, key: bytes = b"\x01" * 32) -> int:
     mav.signing.secret_key, mav.signing.link_id, mav.signing.sign_outgoing = key, 0, True
     mav.signing.timestamp = 1
     return sum(len(m.pack(mav)) for m in msgs)
+
+
+def shared_counts(entry: CacheEntry) -> tuple[int, int]:
+    """(2D centres, 3D boxes) a peer shares in one frame (score >= SHARE_MIN_SCORE)."""
+    r = entry.results
+    return int((r.centre_scores >= SHARE_MIN_SCORE).sum()), int((r.box_scores >= SHARE_MIN_SCORE).sum())
 
 
 def peer_frame_bytes(entry: CacheEntry, with_boxes: bool, with_centres: bool) -> int:
@@ -167,6 +176,7 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
     gts: dict[Key, np.ndarray] = {}
     preds: dict[str, dict[Key, tuple[np.ndarray, np.ndarray]]] = {m: {} for m in METHOD_ROWS}
     nbytes: dict[str, list[int]] = {"Late fusion": [], "VPE only": [], "LIF full": []}
+    counts = []  # (K centres, K̂ boxes) per peer frame, for the paper's log2(12 K + 32 K̂)
     feats = {k: torch.from_numpy(e.bev_feat.astype(np.float32)) for k, e in cache.items()}
     for key, e in tqdm(sorted(cache.items()), desc="methods", unit="ego-frame", disable=not progress):
         gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
@@ -195,10 +205,17 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
         nbytes["Late fusion"].append(peer_frame_bytes(e, True, False))
         nbytes["VPE only"].append(peer_frame_bytes(e, False, True))
         nbytes["LIF full"].append(peer_frame_bytes(e, True, True))
+        counts.append(shared_counts(e))
     C, (H, W) = cfg.model.bev_channels, grid.shape
     bytes_per = {"No fusion": 0.0, "Late fusion": float(np.mean(nbytes["Late fusion"])), "Early fusion": jpeg,
                  "Intermediate (max)": float(C * H * W * 2), "VPE only": float(np.mean(nbytes["VPE only"])),
                  "LIF base": float(np.mean(nbytes["Late fusion"])), "LIF full": float(np.mean(nbytes["LIF full"]))}
+    k2d, k3d = (np.array(c, dtype=np.float64) for c in zip(*counts, strict=True))
+    paper = {"No fusion": 0.0, "Late fusion": float(np.mean(np.log2(32 * k3d + 1e-9).clip(0))),
+             "Early fusion": float(np.log2(jpeg)), "Intermediate (max)": float(np.log2(C * H * W * 4)),
+             "VPE only": float(np.mean(np.log2(12 * k2d + 1e-9).clip(0))),
+             "LIF base": float(np.mean(np.log2(32 * k3d + 1e-9).clip(0))),
+             "LIF full": float(np.mean(np.log2(12 * k2d + 32 * k3d + 1e-9).clip(0)))}
     table: dict[str, dict[str, float]] = {}
     for method, by_key in preds.items():
         if not by_key:
@@ -208,7 +225,8 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
             keys = [k for k in by_key if k[2] == ego]
             per_ego.append(evaluate({f"{k[0]}/{k[1]}": gts[k] for k in keys},
                                     {f"{k[0]}/{k[1]}": by_key[k] for k in keys}))
-        table[method] = {**mean_over_egos(per_ego), "bytes_per_agent_frame": bytes_per[method]}
+        table[method] = {**mean_over_egos(per_ego), "bytes_per_agent_frame": bytes_per[method],
+                         "paper_log2_bytes": paper[method]}
     preds["GT"] = {k: (g, np.ones(len(g))) for k, g in gts.items()}
     preds["origin"] = {k: e.origin_xy for k, e in cache.items()}
     return table, preds
@@ -238,10 +256,11 @@ def write_predictions(preds: dict, out_dir: Path, seed: int) -> list[Path]:
 
 def format_table(table: dict[str, dict[str, float]]) -> str:
     """The table as fixed-width text (mAP and friends to 3 decimals, bytes as integers)."""
-    lines = [f"{'method':<20}" + "".join(f"{c.replace('bytes_per_agent_frame', 'bytes/frame'):>12}"
-                                         for c in COLUMNS)]
+    heads = {"bytes_per_agent_frame": "bytes/frame", "paper_log2_bytes": "log2 paper"}
+    lines = [f"{'method':<20}" + "".join(f"{heads.get(c, c):>12}" for c in COLUMNS)]
     for name, d in table.items():
-        lines.append(f"{name:<20}" + "".join(f"{d[c]:>12.0f}" if c == "bytes_per_agent_frame" else f"{d[c]:>12.3f}"
+        lines.append(f"{name:<20}" + "".join(f"{d[c]:>12.0f}" if c == "bytes_per_agent_frame" else
+                                             f"{d[c]:>12.1f}" if c == "paper_log2_bytes" else f"{d[c]:>12.3f}"
                                              for c in COLUMNS))
     return "\n".join(lines)
 
