@@ -5,6 +5,7 @@
 
 Checkpoints go to ``OUT/stage1.pt`` and, per fusion variant, ``OUT/stage2.pt`` (LIF full),
 ``OUT/stage2_vpe.pt`` (VPE only), ``OUT/stage2_bobev.pt`` (LIF base); rerunning resumes.
+Wall time per phase goes to ``OUT/timing.json``.
 """
 
 from __future__ import annotations
@@ -62,16 +63,37 @@ def _cmd_train(args: argparse.Namespace) -> int:
     todo2 = [v for v in variants if args.stage in ("2", "all")
              and not _finished(args.out / f"{FUSION_VARIANTS[v][0]}.pt", cfg.stage2.steps)]
     need = (args.stage in ("1", "all") and not _finished(ckpt1, cfg.stage1.steps)) or bool(todo2)
+    import json
+    import time
+
+    timing_path = args.out / "timing.json"
+    timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
+
+    def lap(name: str, t0: float) -> None:  # wall seconds per phase, summed over resumed runs
+        timing[name] = timing.get(name, 0.0) + time.perf_counter() - t0
+        timing_path.write_text(json.dumps(timing, indent=2))
+
+    t = time.perf_counter()
     examples = cached_examples(cfg, "train", args.cache) if need else None  # rendered once, both stages
+    if need:
+        lap("examples_s", t)
     if args.stage in ("1", "all"):
+        t = time.perf_counter()
+        done_before = _finished(ckpt1, cfg.stage1.steps)
         ckpt1 = train_stage1(cfg, args.out, examples=examples)
+        if not done_before:
+            lap("stage1_s", t)
         print(f"stage 1: {ckpt1}")
     if todo2:
+        t = time.perf_counter()
         enc = LifEncoder(cfg.model)
         enc.load_state_dict(torch.load(ckpt1, map_location="cpu", weights_only=False)["model"])
         cache = build_cache(enc, cfg, "train", examples=examples)  # shared by every variant
         del examples
+        lap("stage2_cache_s", t)
         for v in todo2:
+            t = time.perf_counter()
             name, use_vpe, use_bobev = FUSION_VARIANTS[v]
             print(f"stage 2 ({v}): {train_stage2(cfg, args.out, ckpt1, use_vpe, use_bobev, name, cache=cache)}")
+            lap(f"stage2_{v}_s", t)
     return 0
