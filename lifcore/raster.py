@@ -5,8 +5,11 @@ rasters are identical by construction.
 
 **VPE map** (:func:`rasterize_vpe`): received projected 2D centres (BEV metres) with
 their 2D confidences -> an (H, W) weight map; the network multiplies it by its
-learned vector Q (C) and adds the result to F. A cell takes the **maximum**
-confidence of the centres that fall in it (a duplicate report must not count twice).
+learned vector Q (C) and adds the result to F. Each centre is splatted bilinearly onto
+the 4 cell centres around it (weights sum to 1, a centre on a cell centre puts all of
+its confidence there), so the map keeps the sub-cell position the head must regress;
+a cell takes the **maximum** of the splats that reach it (a duplicate report must not
+count twice).
 
 **BoBEV** (:func:`rasterize_boxes`): received 3D boxes -> (5, H, W) channels
 (w, h, l, θ, s), each normalised to about [0, 1] or [-1, 1]:
@@ -18,12 +21,16 @@ w        w / 5 m                     sizes of cars (~2 m) and trucks (<5 m)
 h        h / 5 m
 l        l / 10 m
 θ        yaw / π, in [-1, 1)          the paper's single angle channel
-s        score, in [0, 1]             0 means "no box here"
+s        score x coverage, [0, 1]    0 means "no box here"
 =======  ==========================  =====================================
 
-Each box fills every cell whose centre lies inside its footprint (the rotated
-rectangle), and always its centre cell, so a small box is never lost between cell
-centres. Where boxes overlap, the higher-scoring box owns the cell.
+A box covers the cells its footprint (the rotated rectangle) overlaps; ``s`` is its
+score times the covered fraction of the cell (8 x 8 sub-samples per cell), i.e. an
+anti-aliased footprint: at 1.6 m cells a car spans ~3 x 1 cells, and the partial
+cells at its ends carry where inside the cells it lies — the precision Late fusion
+keeps by sending the box itself. Its centre cell is always written (a small box is
+never lost between sub-samples). Where boxes overlap, the larger ``s`` owns the cell
+and its w, h, l, θ.
 """
 
 from __future__ import annotations
@@ -48,10 +55,21 @@ def rasterize_vpe(points_xy_bev_m: ArrayLike, confidences: ArrayLike, grid: BevG
     if len(pts) != len(conf):
         raise ValueError(f"{len(pts)} points but {len(conf)} confidences")
     out = np.zeros(grid.shape, dtype=np.float32)
-    rc, inside = grid.xy_to_cell(pts)
-    ok = inside & np.isfinite(conf)
-    np.maximum.at(out, (rc[ok, 0], rc[ok, 1]), np.clip(conf[ok], 0.0, 1.0).astype(np.float32))
+    ok = np.all(np.isfinite(pts), axis=1) & np.isfinite(conf)
+    pts, conf = pts[ok], np.clip(conf[ok], 0.0, 1.0)
+    rc = grid.xy_to_cell_float(pts) - 0.5  # in units where cell centres are integers
+    base = np.floor(rc).astype(np.int64)
+    frac = rc - base
+    for dr in (0, 1):
+        for dc in (0, 1):
+            w = (frac[:, 0] if dr else 1 - frac[:, 0]) * (frac[:, 1] if dc else 1 - frac[:, 1])
+            r, c = base[:, 0] + dr, base[:, 1] + dc
+            inside = (r >= 0) & (r < grid.height) & (c >= 0) & (c < grid.width) & (w > 0)
+            np.maximum.at(out, (r[inside], c[inside]), (conf[inside] * w[inside]).astype(np.float32))
     return out
+
+
+SUBSAMPLES = 8  # per cell side, for the covered fraction (0.2 m apart at 1.6 m cells)
 
 
 def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid) -> F32:
@@ -61,38 +79,44 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid) -> F
     if len(b) != len(s):
         raise ValueError(f"{len(b)} boxes but {len(s)} scores")
     out = np.zeros((len(BOBEV_CHANNELS), *grid.shape), dtype=np.float32)
-    owner = np.full(grid.shape, -1.0)  # score of the box that owns each cell
     if len(b) == 0:
         return out
+    n = SUBSAMPLES
+    sub = (np.arange(n) + 0.5) / n  # sub-sample offsets inside a cell, in cells
     corners = bev_corners(b)
-    order = np.argsort(s, kind="stable")  # low first: higher scores overwrite
-    for i in order:
-        box, sc = b[i], float(np.clip(s[i], 0.0, 1.0))
+    for i in range(len(b)):
+        box, sc = b[i], float(np.clip(s[i], 0.0, 1.0)) if np.isfinite(s[i]) else 0.0
+        if not np.all(np.isfinite(box)):
+            continue
         lo = grid.xy_to_cell_float(corners[i].min(axis=0))
         hi = grid.xy_to_cell_float(corners[i].max(axis=0))
         r0, c0 = max(0, int(np.floor(lo[0]))), max(0, int(np.floor(lo[1])))
         r1, c1 = min(grid.height, int(np.floor(hi[0])) + 1), min(grid.width, int(np.floor(hi[1])) + 1)
-        mask = np.zeros((max(0, r1 - r0), max(0, c1 - c0)), dtype=bool)
-        if mask.size:
-            rows, cols = np.mgrid[r0:r1, c0:c1]
-            xy = grid.cell_to_xy(np.stack([rows + 0.5, cols + 0.5], axis=-1)) - box[:2]
+        cov = np.zeros((max(0, r1 - r0), max(0, c1 - c0)))
+        if cov.size:
+            rows = (np.arange(r0, r1)[:, None] + sub[None, :]).reshape(-1)  # (R*n,)
+            cols = (np.arange(c0, c1)[:, None] + sub[None, :]).reshape(-1)  # (C*n,)
+            rr, cc = np.meshgrid(rows, cols, indexing="ij")
+            xy = grid.cell_to_xy(np.stack([rr, cc], axis=-1)) - box[:2]
             c, sn = np.cos(box[YAW]), np.sin(box[YAW])
             along = xy[..., 0] * c + xy[..., 1] * sn
             across = -xy[..., 0] * sn + xy[..., 1] * c
-            mask = (np.abs(along) <= box[L] / 2) & (np.abs(across) <= box[W] / 2)
+            inside = (np.abs(along) <= box[L] / 2) & (np.abs(across) <= box[W] / 2)
+            cov = inside.reshape(r1 - r0, n, c1 - c0, n).mean(axis=(1, 3))
         centre_rc, centre_in = grid.xy_to_cell(box[None, :2])
-        cells_r, cells_c = np.nonzero(mask)
-        cells_r, cells_c = cells_r + r0, cells_c + c0
-        if centre_in[0]:
-            cells_r = np.append(cells_r, centre_rc[0, 0])
-            cells_c = np.append(cells_c, centre_rc[0, 1])
-        if len(cells_r) == 0:
+        if centre_in[0] and cov.size:  # the centre cell lies inside the footprint's window
+            rc0 = (int(centre_rc[0, 0]) - r0, int(centre_rc[0, 1]) - c0)
+            cov[rc0] = max(cov[rc0], 1.0 / n**2)
+        loc_r, loc_c = np.nonzero(cov)
+        if len(loc_r) == 0:
             continue
-        take = owner[cells_r, cells_c] < sc
-        cells_r, cells_c = cells_r[take], cells_c[take]
-        values = np.array([box[W], box[H], box[L], wrap_angle(box[YAW]), sc]) / BOBEV_SCALE
-        out[:, cells_r, cells_c] = values[:, None].astype(np.float32)
-        owner[cells_r, cells_c] = sc
+        cells_r, cells_c = loc_r + r0, loc_c + c0
+        value = (sc * cov[loc_r, loc_c]).astype(np.float32)
+        take = value > out[4, cells_r, cells_c]
+        cells_r, cells_c, value = cells_r[take], cells_c[take], value[take]
+        attrs = np.array([box[W], box[H], box[L], wrap_angle(box[YAW])]) / BOBEV_SCALE[:4]
+        out[:4, cells_r, cells_c] = attrs[:, None].astype(np.float32)
+        out[4, cells_r, cells_c] = value
     return out
 
 

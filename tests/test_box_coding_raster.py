@@ -71,23 +71,50 @@ def test_bobev_axis_aligned_box_fills_its_footprint():
     assert np.allclose(r[:, 64, 65], [1.6 / 5, 1.5 / 5, 4.8 / 10, 0.0, 0.7])
 
 
-def test_bobev_small_box_keeps_centre_cell_and_higher_score_wins():
-    tiny = np.array([[0.1, 0.1, 0.5, 0.3, 0.3, 0.3, 0.0], [0.2, 0.2, 0.5, 4.0, 2.0, 1.5, 1.0]])
-    r = raster.rasterize_boxes(tiny, [0.9, 0.4], GRID)
-    assert r[4, 64, 64] == pytest.approx(0.9)
-    assert r[3, 64, 64] == pytest.approx(0.0)  # yaw of the tiny box, not the big one
+def test_bobev_small_box_keeps_centre_cell_and_larger_value_owns():
+    tiny = np.array([[0.1, 0.1, 0.5, 0.3, 0.3, 0.3, 0.0]])
+    r = raster.rasterize_boxes(tiny, [0.9], GRID)
+    assert np.argwhere(r[4] > 0).tolist() == [[64, 64]]  # never lost between sub-samples
+    assert r[4, 64, 64] == pytest.approx(0.9 / raster.SUBSAMPLES**2)
+    # a big box covering the whole cell with a lower score still has the larger value: it owns the cell
+    both = np.array([tiny[0], [0.2, 0.2, 0.5, 8.0, 8.0, 1.5, 1.0]])
+    r = raster.rasterize_boxes(both, [0.9, 0.4], GRID)
+    assert r[4, 64, 64] == pytest.approx(0.4) and r[3, 64, 64] == pytest.approx(1.0 / np.pi)
     assert raster.rasterize_boxes(np.zeros((0, 7)), [], GRID).sum() == 0
 
 
-def test_bobev_rotated_box_cell_count_matches_area():
+def test_bobev_rotated_box_coverage_sums_to_its_area():
     box = np.array([[10.0, -20.0, 0.8, 16.0, 8.0, 1.5, 0.7]])
     r = raster.rasterize_boxes(box, [1.0], GRID)
-    n = int((r[4] > 0).sum())
-    assert abs(n - 16 * 8 / 1.6**2) <= 8  # 50 cells of area, give or take the edge
+    assert r[4].sum() == pytest.approx(16 * 8 / 1.6**2, abs=1.5)  # 50 cells of area
 
 
-def test_vpe_takes_max_per_cell_and_ignores_outside():
-    pts = np.array([[0.1, 0.1], [0.5, 0.5], [500.0, 0.0], [np.nan, 0.0]])
+@settings(max_examples=10, deadline=None)
+@given(st.floats(-90, 90), st.floats(-90, 90), st.floats(-np.pi, np.pi - 1e-6), st.floats(3.5, 5.5),
+       st.floats(1.6, 2.2))
+def test_bobev_keeps_the_sub_cell_position_of_a_box(x, y, yaw, length, width):
+    """The anti-aliased footprint pins the box centre to ~0.1 m (the raster of the true
+    position matches best among shifts on a 0.1 m lattice), where a raster of whole cells
+    could not tell positions 0.8 m apart."""
+    box = np.array([x, y, 0.8, length, width, 1.5, yaw])
+    target = raster.rasterize_boxes(box[None], [1.0], GRID)[4]
+    shifts = np.arange(-0.5, 0.51, 0.1)
+    err = np.array([[np.abs(raster.rasterize_boxes((box + [dx, dy, 0, 0, 0, 0, 0])[None], [1.0], GRID)[4]
+                            - target).sum() for dx in shifts] for dy in shifts])
+    iy, ix = np.unravel_index(np.argmin(err), err.shape)
+    assert (abs(shifts[ix]), abs(shifts[iy])) <= (0.1 + 1e-9, 0.1 + 1e-9)
+    assert err[5, 5] == 0.0 and (err > 0).sum() >= err.size - 9  # nearly every 0.1 m shift changes it
+
+
+def test_vpe_splats_bilinearly_takes_max_per_cell_and_ignores_outside():
+    on_centre = np.array([[0.8, 0.8]])  # the centre of cell (64, 64)
+    m = raster.rasterize_vpe(on_centre, [0.7], GRID)
+    assert m[64, 64] == pytest.approx(0.7) and m.sum() == pytest.approx(0.7)
+    # a quarter cell east of a centre: 3/4 stays, 1/4 goes to the eastern neighbour; the centroid is the point
+    m = raster.rasterize_vpe([[0.8 + 0.4, 0.8]], [1.0], GRID)
+    assert m[64, 64] == pytest.approx(0.75) and m[64, 65] == pytest.approx(0.25)
+    # two reports of one car take the max, not the sum; outside and NaN are ignored
+    pts = np.array([[0.8, 0.8], [0.8, 0.8], [500.0, 0.0], [np.nan, 0.0]])
     m = raster.rasterize_vpe(pts, [0.3, 0.8, 1.0, 1.0], GRID)
     assert m[64, 64] == pytest.approx(0.8) and m.sum() == pytest.approx(0.8)
     with pytest.raises(ValueError, match="confidences"):
@@ -125,7 +152,8 @@ def test_2d_encode_then_decode_recovers_centres(dets):
 
 def test_received_rasters_shift_world_to_ego_frame():
     ego = np.array([100.0, -50.0])
-    boxes_world = np.array([[100.8, -49.2, 0.8, 1.0, 1.0, 1.5, 0.0]])
-    vpe, bob = raster.received_rasters(boxes_world, [0.9], [[100.5, -49.5]], [0.6], ego, GRID)
+    boxes_world = np.array([[100.8, -49.2, 0.8, 0.9, 0.9, 1.5, 0.0]])
+    vpe, bob = raster.received_rasters(boxes_world, [0.9], [[100.8, -49.2]], [0.6], ego, GRID)
     assert vpe.shape == (1, 128, 128) and bob.shape == (5, 128, 128)
-    assert vpe[0, 64, 64] == pytest.approx(0.6) and bob[4, 64, 64] == pytest.approx(0.9)
+    # the 0.9 m box covers 4 x 4 of the cell's 8 x 8 sub-samples
+    assert vpe[0, 64, 64] == pytest.approx(0.6) and bob[4, 64, 64] == pytest.approx(0.9 * 16 / 64)
