@@ -91,6 +91,7 @@ class RunWeights:
     cfg: TrainConfig
     encoder: LifEncoder
     fusions: dict[str, LifFusion]  # variant ("full", "vpe", "bobev") -> model, the ones the folder holds
+    sources: list[Path]  # config.toml and the checkpoints loaded
 
 
 def load_run(folder: str | Path) -> RunWeights:
@@ -123,6 +124,7 @@ def load_run(folder: str | Path) -> RunWeights:
     encoder = LifEncoder(cfg.model)
     encoder.load_state_dict(state(folder / "stage1.pt")["model"])
     fusions: dict[str, LifFusion] = {}
+    sources = [folder / "config.toml", folder / "stage1.pt"]
     for variant, (name, use_vpe, use_bobev) in FUSION_VARIANTS.items():
         path = folder / f"{name}.pt"
         if not path.is_file():
@@ -135,7 +137,8 @@ def load_run(folder: str | Path) -> RunWeights:
         m = LifFusion(cfg.model, use_vpe, use_bobev)
         m.load_state_dict(ck["model"])
         fusions[variant] = m.eval()
-    return RunWeights(folder, cfg, encoder.eval(), fusions)
+        sources.append(path)
+    return RunWeights(folder, cfg, encoder.eval(), fusions, sources)
 
 
 # --- metadata ------------------------------------------------------------------------------
@@ -700,6 +703,5 @@ def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET,
                 continue
             report.int8.append(p)
             files.append(q)
-    sources = [run.folder / "config.toml", *sorted(run.folder.glob("stage*.pt"))]
-    files.append(write_manifest(out, files, sources, opset))
+    files.append(write_manifest(out, files, run.sources, opset))
     return report

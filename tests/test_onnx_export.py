@@ -1,0 +1,220 @@
+"""lif export: ONNX models that match torch on real inputs, carry their metadata, quantize to INT8."""
+
+import dataclasses
+import hashlib
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="needs the [train] extra")
+onnx = pytest.importorskip("onnx")
+
+TINY = "export/configs/tiny.toml"
+VARIANTS = ("full", "vpe", "bobev")
+ATOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from lif.cli import main
+
+    out = tmp_path_factory.mktemp("tiny_run")
+    assert main(["train", "--config", TINY, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_run, tmp_path_factory):
+    """The CLI end to end: FP32 and INT8 of every model; its own parity check must pass."""
+    from lif.cli import main
+
+    out = tmp_path_factory.mktemp("onnx")
+    assert main(["export", "--weights", str(tiny_run), "--out", str(out), "--int8", "--calib-frames", "5"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def frame(tiny_run):
+    """Real inputs, built here independently of the export: streamed scene 0, frame 0, every UAV
+    as the ego; the fusion inputs from the torch encoder's F and the peers' decoded results."""
+    from export.onnx_export import frame_inputs, load_run
+    from sim_link.synth import stream_samples
+
+    run = load_run(tiny_run)
+    d = run.cfg.data
+    sample = next(iter(stream_samples(d.seed, [0], 1, (d.render_width_px, d.render_height_px))))
+    return run, frame_inputs(run.encoder, run.cfg, sample)
+
+
+FP32_FILES = ["encoder.onnx"] + [f"fusion_{v}.onnx" for v in VARIANTS]
+
+
+def test_models_pass_the_checker_with_the_edge_interface_and_a_manifest(exported):
+    from export.onnx_export import ENCODER_INPUTS, ENCODER_OUTPUTS, FUSION_INPUTS, FUSION_OUTPUTS, int8_file
+
+    names = FP32_FILES
+    for name in names + [int8_file(n) for n in names]:
+        m = onnx.load(str(exported / name))
+        onnx.checker.check_model(m, full_check=True)
+        assert next(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= 17
+        enc = name.startswith("encoder")
+        assert [i.name for i in m.graph.input] == list(ENCODER_INPUTS if enc else FUSION_INPUTS), name
+        assert [o.name for o in m.graph.output] == list(ENCODER_OUTPUTS if enc else FUSION_OUTPUTS), name
+        assert not any(n.op_type == "BatchNormalization" for n in m.graph.node)  # eval mode, folded
+    shapes = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim]
+              for i in onnx.load(str(exported / "encoder.onnx")).graph.input}
+    assert shapes == {"images": [1, 5, 3, 112, 200], "sample_grid": [1, 5, 128, 64, 2],
+                      "sample_valid": [1, 5, 2, 64, 64]}
+    manifest = json.loads((exported / "manifest.json").read_text())
+    listed = {f["file"]: f for f in manifest["files"]}
+    assert set(listed) == set(names + [int8_file(n) for n in names])
+    for name, f in listed.items():
+        data = (exported / name).read_bytes()
+        assert f["sha256"] == hashlib.sha256(data).hexdigest() and f["bytes"] == len(data)
+    assert [s["file"] for s in manifest["sources"]] == ["config.toml", "stage1.pt", "stage2.pt", "stage2_vpe.pt",
+                                                        "stage2_bobev.pt"]
+
+
+def test_metadata_round_trips_and_says_what_the_edge_needs(exported, tiny_run):
+    from edge.results import Thresholds
+    from export.config import config_to_dict, load_config
+    from export.onnx_export import model_metadata, read_metadata
+    from lifcore.bev_sampling import DEFAULT_HEIGHTS_M
+
+    cfg = load_config(tiny_run / "config.toml")
+    enc = read_metadata(exported / "encoder.onnx")
+    assert enc == model_metadata(cfg, "encoder")
+    assert enc["lif_version"] == "1" and enc["role"] == "encoder" and enc["precision"] == "fp32"
+    assert enc["bev_grid"] == {"x_min_m": -102.4, "x_max_m": 102.4, "y_min_m": -102.4, "y_max_m": 102.4,
+                               "cell_m": 3.2, "rows": 64, "cols": 64}
+    assert (enc["image_width_px"], enc["image_height_px"], enc["n_cameras"]) == (200, 112, 5)
+    assert tuple(enc["sample_heights_m"]) == DEFAULT_HEIGHTS_M and enc["classes"] == ["car"]
+    assert enc["thresholds"] == dataclasses.asdict(Thresholds())
+    assert enc["train_config"] == json.loads(json.dumps(config_to_dict(cfg)))
+    for v, flags in zip(VARIANTS, [(True, True), (True, False), (False, True)], strict=True):
+        meta = read_metadata(exported / f"fusion_{v}.onnx")
+        assert (meta["role"], meta["variant"], meta["use_vpe"], meta["use_bobev"]) == ("fusion", v, *flags)
+        q = read_metadata(exported / f"fusion_{v}_int8.onnx")
+        assert q["precision"] == "int8" and {**q, "precision": "fp32"} == meta
+
+
+def test_read_metadata_rejects_a_foreign_model(tmp_path):
+    from export.onnx_export import read_metadata
+
+    x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])
+    g = onnx.helper.make_graph([onnx.helper.make_node("Identity", ["x"], ["y"])], "g", [x],
+                               [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])])
+    onnx.save(onnx.helper.make_model(g), str(tmp_path / "other.onnx"))
+    with pytest.raises(ValueError, match="no lif_version"):
+        read_metadata(tmp_path / "other.onnx")
+
+
+def _assert_parity(p):
+    """Outputs within 1e-4; decoded boxes identical (paired within 1e-4) except a peak that a
+    near-flat, barely trained heatmap ties with its neighbour to ~1e-7 (see Parity)."""
+    assert p.cases > 0 and max(p.max_abs.values()) <= ATOL, p.summary()
+    assert p.n_boxes[0] > 0 and p.box_max_abs <= ATOL, p.summary()
+    assert p.n_unexplained == 0 and p.n_unpaired <= 2 * p.n_boundary, p.summary()
+    assert abs(p.n_boxes[0] - p.n_boxes[1]) <= p.n_boundary and p.ok(), p.summary()
+
+
+def test_encoder_matches_torch_on_a_real_frame(exported, frame):
+    from export.onnx_export import compare, session
+    from export.train import grid_of
+
+    run, inputs = frame
+    p = compare("encoder.onnx", run.encoder, session(exported / "encoder.onnx"), inputs.encoder,
+                grid_of(run.cfg.data))
+    print(p.summary())
+    _assert_parity(p)
+    assert set(p.max_abs) == {"bev_feat", "heatmap", "reg", "det2d_heat", "det2d_reg"}
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_fusion_matches_torch_on_real_messages(exported, frame, variant):
+    from export.onnx_export import compare, session
+    from export.train import grid_of
+
+    run, inputs = frame
+    assert any(f["vpe_map"].any() for f in inputs.fusion) and any(f["bobev"].any() for f in inputs.fusion)
+    sess = session(exported / f"fusion_{variant}.onnx")
+    p = compare(f"fusion_{variant}", run.fusions[variant], sess, inputs.fusion, grid_of(run.cfg.data))
+    print(p.summary())
+    _assert_parity(p)
+    # the input a variant ignores is still there, and still ignored
+    feeds = dict(inputs.fusion[1])
+    ref = sess.run(None, feeds)
+    ignored = {"full": None, "vpe": "bobev", "bobev": "vpe_map"}[variant]
+    if ignored:
+        feeds[ignored] = np.random.default_rng(0).random(feeds[ignored].shape, dtype=np.float32)
+        assert all(np.array_equal(a, b) for a, b in zip(ref, sess.run(None, feeds), strict=True))
+
+
+def test_decoded_box_comparison_excuses_ties_only():
+    from export.onnx_export import pair_rows, peak_flips
+
+    hm = np.full((8, 8), 0.01, np.float32)
+    hm[2, 2], hm[2, 3] = 0.5, 0.5 - 1e-7  # a near-tie: either may be the peak
+    hm[6, 6] = 0.8
+    tied = hm.copy()
+    tied[2, 3] = 0.5 + 1e-7
+    assert peak_flips(hm, tied, 0.1, ATOL) == (2, 0)
+    moved = hm.copy()
+    moved[6, 6], moved[5, 5] = 0.01, 0.8  # a real difference
+    assert peak_flips(hm, moved, 0.1, ATOL)[1] == 2
+    a = np.array([[0.0, 1.0, 3.1], [5.0, 5.0, 0.0]])
+    assert pair_rows(a, a[::-1] + 1e-6, ATOL) == (2, pytest.approx(1e-6, rel=1e-3))
+    assert pair_rows(a, a + [0, 0, 1e-3], ATOL)[0] == 0
+    yaw = np.array([[np.pi - 1e-6]])
+    assert pair_rows(yaw, -yaw, ATOL, angle_cols=(0,))[0] == 1  # ±π is one angle
+
+
+def test_int8_models_run_and_stay_close_to_fp32(exported, frame):
+    from export.onnx_export import compare, session
+    from export.train import grid_of
+
+    run, inputs = frame
+    grid = grid_of(run.cfg.data)
+    for name, cases in [("encoder", inputs.encoder)] + [(f"fusion_{v}", inputs.fusion) for v in VARIANTS]:
+        q = onnx.load(str(exported / f"{name}_int8.onnx"))
+        ops = {n.op_type for n in q.graph.node}
+        assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
+        assert any(t.data_type == onnx.TensorProto.INT8 for t in q.graph.initializer)  # int8 weights
+        p = compare(f"{name}_int8", session(exported / f"{name}.onnx"), session(exported / f"{name}_int8.onnx"),
+                    cases, grid)
+        print(f"{name}_int8: heatmap max |diff| vs fp32 {p.max_abs['heatmap']:.2e}, "
+              f"boxes fp32 {p.n_boxes[0]} / int8 {p.n_boxes[1]}")
+        assert p.cases == len(cases) and p.max_abs["heatmap"] < 0.05  # close-ish; the tiny head is near flat
+    assert (exported / "encoder_int8.onnx").stat().st_size < (exported / "encoder.onnx").stat().st_size
+
+
+def test_cli_says_what_is_missing(tmp_path, capsys):
+    from lif.cli import main
+
+    missing = tmp_path / "nope"
+    assert main(["export", "--weights", str(missing), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "lif export: error:" in err and "not found" in err and "lif train" in err
+    run = tmp_path / "half"
+    run.mkdir()
+    (run / "config.toml").write_text(open(TINY).read())
+    assert main(["export", "--weights", str(run), "--out", str(tmp_path / "o")]) == 2
+    assert "no stage1.pt" in capsys.readouterr().err
+    assert main(["export", "--weights", str(run), "--out", str(tmp_path / "o"), "--opset", "16"]) == 2
+    assert "opset 16" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_metadata_reads_without_torch(exported):
+    """The drone has no torch: the reader and ``lif export --help`` must not import it."""
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from export.onnx_export import read_metadata\n"
+            f"print(read_metadata({str(exported / 'fusion_vpe.onnx')!r})['variant'])\n"
+            "from lif.cli import main\n"
+            "raise SystemExit(main(['export', '--help']))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("vpe\n") and "--calib-frames" in r.stdout
