@@ -265,12 +265,24 @@ def format_table(table: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+def format_markdown(table: dict[str, dict[str, float]]) -> str:
+    """The table as the README's markdown (the same numbers as :func:`format_table`)."""
+    heads = {"bytes_per_agent_frame": "bytes / agent-frame", "paper_log2_bytes": "log2 (paper)"}
+    lines = ["| method | " + " | ".join(heads.get(c, c) for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
+    for name, d in table.items():
+        cells = [f"{d[c]:,.0f}" if c == "bytes_per_agent_frame" else f"{d[c]:.1f}" if c == "paper_log2_bytes"
+                 else f"{d[c]:.3f}" for c in COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", type=Path, required=True, help="folder with stage1.pt, stage2*.pt, config.toml")
     ap.add_argument("--config", type=Path, help="training config (default: WEIGHTS/config.toml)")
     ap.add_argument("--split", default="val", choices=("val", "test", "train"))
     ap.add_argument("--json", type=Path, help="write the table here")
+    ap.add_argument("--markdown", action="store_true", help="also print the table as markdown")
     ap.add_argument("--figure", type=Path, help="write BEV pictures (GT green, predictions red) per method here")
     ap.add_argument("--cache", type=Path, help="keep the rendered examples of the split here and reuse them")
     ap.add_argument("--pred-dir", type=Path, help="write each method's predictions here as nuScenes submission "
@@ -278,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     table, preds = run(a.weights, a.split, a.config, a.cache)
     print(format_table(table))
+    if a.markdown:
+        print(format_markdown(table))
     if a.json:
         a.json.write_text(json.dumps(table, indent=2))
     if a.pred_dir:

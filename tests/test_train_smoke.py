@@ -127,7 +127,7 @@ def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, ca
     assert "opt" not in torch.load(weights / "stage1.pt", weights_only=False)
     fig, table_json, pred = tmp_path / "fig3.jpg", tmp_path / "t.json", tmp_path / "pred"
     assert main(["--weights", str(weights), "--json", str(table_json), "--figure", str(fig),
-                 "--pred-dir", str(pred)]) == 0
+                 "--pred-dir", str(pred), "--markdown"]) == 0
     import json
 
     table = json.loads(table_json.read_text())
@@ -139,4 +139,4 @@ def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, ca
     assert b["LIF full"] >= b["Late fusion"] == b["LIF base"] > 0 and b["Early fusion"] > 1000
     assert fig.stat().st_size > 0 and len(list(pred.glob("*.json"))) == len(METHOD_ROWS)
     out = capsys.readouterr().out
-    assert "LIF full" in out and "bytes/frame" in out
+    assert "LIF full" in out and "bytes/frame" in out and "| LIF full | " in out
