@@ -254,14 +254,15 @@ def write_predictions(preds: dict, out_dir: Path, seed: int) -> list[Path]:
     return paths
 
 
-def format_table(table: dict[str, dict[str, float]]) -> str:
+def format_table(table: dict[str, dict[str, float]], columns: tuple[str, ...] = COLUMNS) -> str:
     """The table as fixed-width text (mAP and friends to 3 decimals, bytes as integers)."""
     heads = {"bytes_per_agent_frame": "bytes/frame", "paper_log2_bytes": "log2 paper"}
-    lines = [f"{'method':<20}" + "".join(f"{heads.get(c, c):>12}" for c in COLUMNS)]
+    w = max(20, 2 + max(len(n) for n in table))
+    lines = [f"{'method':<{w}}" + "".join(f"{heads.get(c, c):>12}" for c in columns)]
     for name, d in table.items():
-        lines.append(f"{name:<20}" + "".join(f"{d[c]:>12.0f}" if c == "bytes_per_agent_frame" else
+        lines.append(f"{name:<{w}}" + "".join(f"{d[c]:>12.0f}" if c == "bytes_per_agent_frame" else
                                              f"{d[c]:>12.1f}" if c == "paper_log2_bytes" else f"{d[c]:>12.3f}"
-                                             for c in COLUMNS))
+                                             for c in columns))
     return "\n".join(lines)
 
 

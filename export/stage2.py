@@ -54,10 +54,12 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
 
     if examples is None:
         examples = build_examples(cfg, split, progress=progress)
-    device = next(encoder.parameters()).device
+    is_torch = isinstance(encoder, torch.nn.Module)  # or any callable with its signature (an ONNX session)
+    device = next(encoder.parameters()).device if is_torch else torch.device("cpu")
     grid = grid_of(cfg.data)
     w, h = cfg.model.image_width_px, cfg.model.image_height_px
-    encoder.eval()
+    if is_torch:
+        encoder.eval()
     cache: dict[tuple[str, int, int], CacheEntry] = {}
     for i in tqdm(range(0, len(examples), batch_size), desc=f"stage-1 cache ({split})", unit="batch",
                   disable=not progress):

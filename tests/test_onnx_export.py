@@ -218,3 +218,15 @@ def test_metadata_reads_without_torch(exported):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("vpe\n") and "--calib-frames" in r.stdout
+
+
+def test_precision_bench_scores_torch_fp32_and_int8_on_the_same_split(tiny_run, exported):
+    """``export.bench_precision``: onnxruntime FP32 gives torch's numbers (same boxes), INT8 its own row."""
+    from export.bench_precision import run
+
+    table = run(tiny_run, exported)
+    assert set(table) == {f"{m}, {b}" for m in ("No fusion", "LIF full")
+                          for b in ("torch", "onnxruntime FP32", "onnxruntime INT8")}
+    for m in ("No fusion", "LIF full"):
+        assert table[f"{m}, onnxruntime FP32"]["mAP"] == pytest.approx(table[f"{m}, torch"]["mAP"], abs=0.01)
+    assert all(0.0 <= r["mAP"] <= 1.0 for r in table.values())

@@ -1,0 +1,99 @@
+"""No fusion and LIF full with the exported ONNX models (FP32, INT8) against torch, on one split.
+
+    lif export --weights export/weights/default --out out/onnx --int8
+    python -m export.bench_precision --weights export/weights/default --onnx out/onnx [--cache runs/cache]
+
+The edge runs the ONNX files; this prints what that costs in accuracy: the same
+protocol, split and code path as :mod:`export.bench_methods`, with the encoder and the
+LIF-full fusion head run by onnxruntime.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from export.bench_methods import COLUMNS, SHARE_MIN_SCORE, _keep, format_table
+from export.config import load_config
+from export.models import LifEncoder, LifFusion
+from export.stage2 import build_cache, peer_messages
+from export.train import cached_examples, grid_of
+from lifcore.box_coding import decode
+from lifcore.boxes import translate_boxes
+from lifcore.metrics.detection import evaluate, in_bev_range, mean_over_egos
+from lifcore.raster import received_rasters
+
+
+class OrtModel:
+    """An ONNX model (batch 1) called like the torch module it was exported from."""
+
+    def __init__(self, path: Path, threads: int = 2) -> None:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.inputs = [i.name for i in self.sess.get_inputs()]
+
+    def __call__(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        outs = []
+        for b in range(args[0].shape[0]):
+            feeds = {n: a[b : b + 1].numpy().astype(np.float32) for n, a in zip(self.inputs, args, strict=True)}
+            outs.append(self.sess.run(None, feeds))
+        return tuple(torch.from_numpy(np.concatenate([o[k] for o in outs])) for k in range(len(outs[0])))
+
+
+@torch.no_grad()
+def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | None = None) -> dict:
+    cfg = load_config(weights / "config.toml")
+    grid = grid_of(cfg.data)
+    enc = LifEncoder(cfg.model).eval()
+    enc.load_state_dict(torch.load(weights / "stage1.pt", map_location="cpu", weights_only=False)["model"])
+    st = torch.load(weights / "stage2.pt", map_location="cpu", weights_only=False)
+    fusion = LifFusion(cfg.model, st["use_vpe"], st["use_bobev"]).eval()
+    fusion.load_state_dict(st["model"])
+    backends = {"torch": (enc, fusion),
+                "onnxruntime FP32": (OrtModel(onnx_dir / "encoder.onnx"), OrtModel(onnx_dir / "fusion_full.onnx"))}
+    if (onnx_dir / "encoder_int8.onnx").exists():
+        backends["onnxruntime INT8"] = (OrtModel(onnx_dir / "encoder_int8.onnx"),
+                                        OrtModel(onnx_dir / "fusion_full_int8.onnx"))
+    examples = cached_examples(cfg, split, cache_dir)
+    table = {}
+    for name, (e_model, f_model) in backends.items():
+        cache = build_cache(e_model, cfg, split, examples=examples)
+        n_uavs = 1 + max(k[2] for k in cache)
+        rng = np.random.default_rng(0)
+        gts, no, lif = {}, {}, {}
+        for key, e in tqdm(sorted(cache.items()), desc=f"fusion ({name})", unit="ego-frame"):
+            gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
+            no[key] = _keep(e.results.boxes_world, e.results.box_scores, e.origin_xy)
+            pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
+            vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid)
+            heat, reg = f_model(torch.from_numpy(e.bev_feat.astype(np.float32))[None], torch.from_numpy(vpe)[None],
+                                torch.from_numpy(bobev)[None])
+            b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
+            lif[key] = _keep(translate_boxes(b, [*e.origin_xy, 0.0]), s, e.origin_xy)
+        for method, preds in (("No fusion", no), ("LIF full", lif)):
+            per_ego = [evaluate({f"{k[0]}/{k[1]}": gts[k] for k in preds if k[2] == u},
+                                {f"{k[0]}/{k[1]}": preds[k] for k in preds if k[2] == u}) for u in range(n_uavs)]
+            table[f"{method}, {name}"] = mean_over_egos(per_ego)
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", type=Path, required=True)
+    ap.add_argument("--onnx", type=Path, required=True, help="folder written by lif export")
+    ap.add_argument("--split", default="val", choices=("val", "test", "train"))
+    ap.add_argument("--cache", type=Path)
+    a = ap.parse_args(argv)
+    print(format_table(run(a.weights, a.onnx, a.split, a.cache), COLUMNS[:9]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
