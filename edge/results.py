@@ -43,6 +43,14 @@ class FrameResults:
     heatmap: NDArray[np.float32]  # (H, W) single-agent S, for the uncertainty map
 
 
+def decode_boxes_world(heatmap: NDArray[np.float32], reg: NDArray[np.float32], grid: BevGrid,
+                       origin_xy_world_m: F64, thr: Thresholds | None = None) -> tuple[F64, F64]:
+    """A BEV head's (H, W) heatmap and (8, H, W) reg -> boxes (N, 7) in the world frame and scores."""
+    t = thr or Thresholds()
+    boxes_bev, scores = decode(heatmap, reg, grid, t.box_score, t.max_boxes)
+    return translate_boxes(boxes_bev, [origin_xy_world_m[0], origin_xy_world_m[1], 0.0]), scores
+
+
 def single_agent_results(
     heatmap: NDArray[np.float32],
     reg: NDArray[np.float32],
@@ -56,9 +64,7 @@ def single_agent_results(
     """Decode one UAV frame. Shapes: heatmap (1, H, W), reg (8, H, W), det2d_heat (N, 1, h, w),
     det2d_reg (N, 4, h, w); ``cameras`` at the network's input size."""
     t = thr or Thresholds()
-    boxes_bev, scores = decode(heatmap[0], reg, grid, t.box_score, t.max_boxes)
-    origin = np.array([origin_xy_world_m[0], origin_xy_world_m[1], 0.0])
-    boxes_world = translate_boxes(boxes_bev, origin)
+    boxes_world, scores = decode_boxes_world(heatmap[0], reg, grid, origin_xy_world_m, t)
     pts, confs, cams = [], [], []
     for c, cam in enumerate(cameras):
         d = decode_2d(det2d_heat[c, 0], det2d_reg[c], FEATURE_STRIDE, t.centre_score, t.max_centres_per_camera)

@@ -32,13 +32,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from edge.results import decode_boxes_world
 from export.config import TrainConfig, load_config
 from export.models import LifEncoder, LifFusion
 from export.stage2 import FUSION_VARIANTS, CacheEntry, build_cache, peer_messages
 from export.train import cached_examples, grid_of
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid
-from lifcore.box_coding import decode
 from lifcore.boxes import translate_boxes
 from lifcore.camera import Camera
 from lifcore.merge import circle_nms
@@ -128,8 +128,8 @@ def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
         for e in exs:
             g, valid = bev_sampling_grid(cams, grid, e["origin_xy"])
             _, heat, reg = encoder.bev_from_features(f4[None], torch.from_numpy(g)[None], torch.from_numpy(valid)[None])
-            b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
-            out[(scene_name(scene), frame, int(e["key"][2]))] = (translate_boxes(b, [*e["origin_xy"], 0.0]), s)
+            out[(scene_name(scene), frame, int(e["key"][2]))] = decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(),
+                                                                                  grid, e["origin_xy"])
     return out
 
 
@@ -144,12 +144,22 @@ def jpeg_bytes_per_frame(examples: list[dict], n: int = 50) -> float:
     return float(np.mean(sizes))
 
 
-def _keep(b: np.ndarray, s: np.ndarray, origin_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def protocol_view(b: np.ndarray, s: np.ndarray, origin_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The protocol's view of a prediction: inside the ego's range, at most 500, best first."""
     m = in_bev_range(b, origin_xy) if len(b) else np.zeros(0, bool)
     b, s = b[m], s[m]
     top = np.argsort(-s, kind="stable")[:MAX_BOXES]
     return b[top], s[top]
+
+
+def score_by_ego(gts: dict[Key, np.ndarray], preds: dict[Key, tuple[np.ndarray, np.ndarray]],
+                 n_uavs: int) -> dict[str, float]:
+    """The UAV3D numbers with each UAV in turn as the ego, averaged over egos."""
+    per_ego = []
+    for ego in range(n_uavs):
+        keys = [k for k in preds if k[2] == ego]
+        per_ego.append(evaluate({f"{k[0]}/{k[1]}": gts[k] for k in keys}, {f"{k[0]}/{k[1]}": preds[k] for k in keys}))
+    return mean_over_egos(per_ego)
 
 
 @torch.no_grad()
@@ -181,27 +191,27 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
     for key, e in tqdm(sorted(cache.items()), desc="methods", unit="ego-frame", disable=not progress):
         gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
         r = e.results
-        preds["No fusion"][key] = _keep(r.boxes_world, r.box_scores, e.origin_xy)
+        preds["No fusion"][key] = protocol_view(r.boxes_world, r.box_scores, e.origin_xy)
         pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
         allb, alls = np.concatenate([r.boxes_world, pb]), np.concatenate([r.box_scores, ps])
         idx = circle_nms(allb, alls, LATE_FUSION_RADIUS_M)
-        preds["Late fusion"][key] = _keep(allb[idx], alls[idx], e.origin_xy)
-        preds["Early fusion"][key] = _keep(*early[key], e.origin_xy)
+        preds["Late fusion"][key] = protocol_view(allb[idx], alls[idx], e.origin_xy)
+        preds["Early fusion"][key] = protocol_view(*early[key], e.origin_xy)
         fused = feats[key]
         for j in range(n_uavs):
             pk = (key[0], key[1], j)
             if j != key[2] and pk in cache:
                 fused = torch.maximum(fused, warp_to_ego(feats[pk], cache[pk].origin_xy, e.origin_xy, grid))
         heat, reg = enc.head(fused[None])
-        b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
-        preds["Intermediate (max)"][key] = _keep(translate_boxes(b, [*e.origin_xy, 0.0]), s, e.origin_xy)
+        preds["Intermediate (max)"][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
+                                                                            e.origin_xy), e.origin_xy)
         if fusions:
             vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid)
             args = (feats[key][None], torch.from_numpy(vpe)[None], torch.from_numpy(bobev)[None])
             for row, m in fusions.items():
                 heat, reg = m(*args)
-                b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
-                preds[row][key] = _keep(translate_boxes(b, [*e.origin_xy, 0.0]), s, e.origin_xy)
+                preds[row][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
+                                                                    e.origin_xy), e.origin_xy)
         nbytes["Late fusion"].append(peer_frame_bytes(e, True, False))
         nbytes["VPE only"].append(peer_frame_bytes(e, False, True))
         nbytes["LIF full"].append(peer_frame_bytes(e, True, True))
@@ -220,12 +230,7 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
     for method, by_key in preds.items():
         if not by_key:
             continue
-        per_ego = []
-        for ego in range(n_uavs):
-            keys = [k for k in by_key if k[2] == ego]
-            per_ego.append(evaluate({f"{k[0]}/{k[1]}": gts[k] for k in keys},
-                                    {f"{k[0]}/{k[1]}": by_key[k] for k in keys}))
-        table[method] = {**mean_over_egos(per_ego), "bytes_per_agent_frame": bytes_per[method],
+        table[method] = {**score_by_ego(gts, by_key, n_uavs), "bytes_per_agent_frame": bytes_per[method],
                          "paper_log2_bytes": paper[method]}
     preds["GT"] = {k: (g, np.ones(len(g))) for k, g in gts.items()}
     preds["origin"] = {k: e.origin_xy for k, e in cache.items()}

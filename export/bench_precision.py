@@ -17,14 +17,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from export.bench_methods import COLUMNS, SHARE_MIN_SCORE, _keep, format_table
+from edge.results import decode_boxes_world
+from export.bench_methods import COLUMNS, SHARE_MIN_SCORE, format_table, protocol_view, score_by_ego
 from export.config import load_config
 from export.models import LifEncoder, LifFusion
 from export.stage2 import build_cache, peer_messages
 from export.train import cached_examples, grid_of
-from lifcore.box_coding import decode
-from lifcore.boxes import translate_boxes
-from lifcore.metrics.detection import evaluate, in_bev_range, mean_over_egos
+from lifcore.metrics.detection import in_bev_range
 from lifcore.raster import received_rasters
 
 
@@ -70,17 +69,15 @@ def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | Non
         gts, no, lif = {}, {}, {}
         for key, e in tqdm(sorted(cache.items()), desc=f"fusion ({name})", unit="ego-frame"):
             gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
-            no[key] = _keep(e.results.boxes_world, e.results.box_scores, e.origin_xy)
+            no[key] = protocol_view(e.results.boxes_world, e.results.box_scores, e.origin_xy)
             pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
             vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid)
             heat, reg = f_model(torch.from_numpy(e.bev_feat.astype(np.float32))[None], torch.from_numpy(vpe)[None],
                                 torch.from_numpy(bobev)[None])
-            b, s = decode(heat[0, 0].numpy(), reg[0].numpy(), grid)
-            lif[key] = _keep(translate_boxes(b, [*e.origin_xy, 0.0]), s, e.origin_xy)
+            lif[key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid, e.origin_xy),
+                                     e.origin_xy)
         for method, preds in (("No fusion", no), ("LIF full", lif)):
-            per_ego = [evaluate({f"{k[0]}/{k[1]}": gts[k] for k in preds if k[2] == u},
-                                {f"{k[0]}/{k[1]}": preds[k] for k in preds if k[2] == u}) for u in range(n_uavs)]
-            table[f"{method}, {name}"] = mean_over_egos(per_ego)
+            table[f"{method}, {name}"] = score_by_ego(gts, preds, n_uavs)
     return table
 
 

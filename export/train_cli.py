@@ -39,17 +39,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
         import torch
     except ImportError:
         raise CliError("lif train needs PyTorch: pip install -e '.[train]'") from None
+    import json
+    import time
+
     from export.config import load_config
     from export.models import LifEncoder
-    from export.stage2 import train_stage2
-    from export.train import train_stage1
+    from export.stage2 import FUSION_VARIANTS, build_cache, train_stage2
+    from export.train import cached_examples, train_stage1
 
     try:
         cfg = load_config(args.config)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from exc
-    from export.stage2 import FUSION_VARIANTS, build_cache
-    from export.train import cached_examples
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = sorted(set(variants) - set(FUSION_VARIANTS))
@@ -63,9 +64,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     todo2 = [v for v in variants if args.stage in ("2", "all")
              and not _finished(args.out / f"{FUSION_VARIANTS[v][0]}.pt", cfg.stage2.steps)]
     need = (args.stage in ("1", "all") and not _finished(ckpt1, cfg.stage1.steps)) or bool(todo2)
-    import json
-    import time
-
     timing_path = args.out / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
 
