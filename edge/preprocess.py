@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifcore.bev_grid import BevGrid
-from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, bev_sampling_grid
+from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE, bev_sampling_grid, slot_sampling
 from lifcore.camera import Camera
 
 F32 = NDArray[np.float32]
@@ -47,3 +47,12 @@ def frame_geometry(
     resized = [c.resized(width_px, height_px) for c in cameras]
     g, valid = bev_sampling_grid(resized, grid, origin_xy_world_m, heights_m)
     return g, valid, resized
+
+
+def slot_geometry(grid_norm: F32, valid: F32, image_height_px: int) -> tuple[F32, F32]:
+    """Per-camera grids of :func:`frame_geometry` -> the encoder's ``sample_grid`` (S·D·H, W, 2) and
+    ``sample_count`` (D, H, W) for input images ``image_height_px`` tall (see lifcore.bev_sampling.slot_sampling)."""
+    if image_height_px % VIEW_FEATURE_STRIDE:
+        raise ValueError(f"image height {image_height_px} px is not a multiple of {VIEW_FEATURE_STRIDE}")
+    return slot_sampling(grid_norm, valid, image_height_px // VIEW_FEATURE_STRIDE)
+

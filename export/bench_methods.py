@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from edge.preprocess import slot_geometry
 from edge.results import decode_boxes_world
 from export.config import TrainConfig, load_config
 from export.models import LifEncoder, LifFusion
@@ -41,13 +42,11 @@ from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid
 from lifcore.boxes import translate_boxes
 from lifcore.camera import Camera
-from lifcore.merge import circle_nms
-from lifcore.metrics.detection import evaluate, in_bev_range, mean_over_egos
+from lifcore.merge import late_fusion
+from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
 
-LATE_FUSION_RADIUS_M = 2.0
 SHARE_MIN_SCORE = 0.2
-MAX_BOXES = 500
 JPEG_QUALITY = 90
 METHOD_ROWS = ("No fusion", "Late fusion", "Early fusion", "Intermediate (max)", "VPE only", "LIF base", "LIF full")
 VARIANT_ROWS = {"vpe": "VPE only", "bobev": "LIF base", "full": "LIF full"}
@@ -126,8 +125,9 @@ def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
         f4, _, _ = encoder.image_features(images)
         cams = [Camera(K, T, w, h) for e in exs for K, T in zip(e["cam_K"], e["cam_world_from_cam"], strict=True)]
         for e in exs:
-            g, valid = bev_sampling_grid(cams, grid, e["origin_xy"])
-            _, heat, reg = encoder.bev_from_features(f4[None], torch.from_numpy(g)[None], torch.from_numpy(valid)[None])
+            slot_grid, count = slot_geometry(*bev_sampling_grid(cams, grid, e["origin_xy"]), h)
+            _, heat, reg = encoder.bev_from_features(f4[None], torch.from_numpy(slot_grid)[None],
+                                                     torch.from_numpy(count)[None])
             out[(scene_name(scene), frame, int(e["key"][2]))] = decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(),
                                                                                   grid, e["origin_xy"])
     return out
@@ -142,24 +142,6 @@ def jpeg_bytes_per_frame(examples: list[dict], n: int = 50) -> float:
         sizes.append(sum(len(cv2.imencode(".jpg", np.ascontiguousarray(img.transpose(1, 2, 0)),
                                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1]) for img in ex["images"]))
     return float(np.mean(sizes))
-
-
-def protocol_view(b: np.ndarray, s: np.ndarray, origin_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The protocol's view of a prediction: inside the ego's range, at most 500, best first."""
-    m = in_bev_range(b, origin_xy) if len(b) else np.zeros(0, bool)
-    b, s = b[m], s[m]
-    top = np.argsort(-s, kind="stable")[:MAX_BOXES]
-    return b[top], s[top]
-
-
-def score_by_ego(gts: dict[Key, np.ndarray], preds: dict[Key, tuple[np.ndarray, np.ndarray]],
-                 n_uavs: int) -> dict[str, float]:
-    """The UAV3D numbers with each UAV in turn as the ego, averaged over egos."""
-    per_ego = []
-    for ego in range(n_uavs):
-        keys = [k for k in preds if k[2] == ego]
-        per_ego.append(evaluate({f"{k[0]}/{k[1]}": gts[k] for k in keys}, {f"{k[0]}/{k[1]}": preds[k] for k in keys}))
-    return mean_over_egos(per_ego)
 
 
 @torch.no_grad()
@@ -193,9 +175,7 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
         r = e.results
         preds["No fusion"][key] = protocol_view(r.boxes_world, r.box_scores, e.origin_xy)
         pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
-        allb, alls = np.concatenate([r.boxes_world, pb]), np.concatenate([r.box_scores, ps])
-        idx = circle_nms(allb, alls, LATE_FUSION_RADIUS_M)
-        preds["Late fusion"][key] = protocol_view(allb[idx], alls[idx], e.origin_xy)
+        preds["Late fusion"][key] = protocol_view(*late_fusion(r.boxes_world, r.box_scores, pb, ps), e.origin_xy)
         preds["Early fusion"][key] = protocol_view(*early[key], e.origin_xy)
         fused = feats[key]
         for j in range(n_uavs):

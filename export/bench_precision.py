@@ -18,12 +18,12 @@ import torch
 from tqdm import tqdm
 
 from edge.results import decode_boxes_world
-from export.bench_methods import COLUMNS, SHARE_MIN_SCORE, format_table, protocol_view, score_by_ego
+from export.bench_methods import COLUMNS, SHARE_MIN_SCORE, format_table
 from export.config import load_config
 from export.models import LifEncoder, LifFusion
 from export.stage2 import build_cache, peer_messages
 from export.train import cached_examples, grid_of
-from lifcore.metrics.detection import in_bev_range
+from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
 
 

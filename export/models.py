@@ -6,8 +6,9 @@ messages after stage 1):
 ``LifEncoder`` — one UAV's 5 images -> BEV features F, single-agent head, 2D head::
 
     images        (B, N, 3, Hi, Wi)  float, BGR scaled to [0, 1]
-    sample_grid   (B, N, D*H, W, 2)  lifcore.bev_sampling.bev_sampling_grid
-    sample_valid  (B, N, D, H, W)
+    sample_grid   (B, S*D*H, W, 2)   lifcore.bev_sampling.slot_sampling: S slots per (height, cell)
+                                     into the camera atlas (S varies per batch: a dynamic ONNX axis)
+    sample_count  (B, D, H, W)       cameras seeing each (height, cell)
     -> bev_feat   (B, C, H, W)       F
        heatmap    (B, 1, H, W)       single-agent S, after the sigmoid
        reg        (B, 8, H, W)       lifcore.box_coding.REG_CHANNELS
@@ -27,7 +28,10 @@ Why grid_sample for the view transform: the UAV looks down from ~65 m at an almo
 flat town, so a BEV cell's content is well located by projecting the cell centre
 at a few heights into each camera (no depth distribution to learn, unlike LSS);
 the grid comes from calibration and pose in numpy, and GridSample is a standard
-ONNX op (opset 16+), so the exported model has no custom op.
+ONNX op (opset 16+), so the exported model has no custom op. The cameras' features
+are sampled as one atlas image at S slots per point (lifcore.bev_sampling.slot_sampling):
+a BEV point is seen by at most 3 of the 5 cameras, so this samples 3/5 of the points a
+per-camera sampling would, and needs no validity multiply (unused slots fall outside).
 """
 
 from __future__ import annotations
@@ -132,17 +136,24 @@ class BevBlock(nn.Module):
         return self.act(self.skip(x) + y)
 
 
-def view_transform(feat: torch.Tensor, grid: torch.Tensor, valid: torch.Tensor, n_heights: int) -> torch.Tensor:
-    """Camera features -> BEV by sampling at projected cell centres, averaged over cameras.
+def camera_atlas(feat: torch.Tensor) -> torch.Tensor:
+    """(B, N, C, h, w) camera features -> (B, C, N·(h+1), w): stacked rows, a zero row after each camera."""
+    B, N, C, h, w = feat.shape
+    padded = F.pad(feat, (0, 0, 0, 1))  # the zero row: taps past a camera's edge read 0, as zero padding does
+    return padded.permute(0, 2, 1, 3, 4).reshape(B, C, N * (h + 1), w)
 
-    feat (B·N, C, h, w), grid (B·N, D·H, W, 2), valid (B·N, D, H, W) -> (B, D·C, H, W)
-    with N taken from valid's batch split by the caller (see LifEncoder).
+
+def view_transform(feat: torch.Tensor, sample_grid: torch.Tensor, sample_count: torch.Tensor) -> torch.Tensor:
+    """Camera features -> BEV: the mean over the cameras seeing each (height, cell) of the bilinear samples.
+
+    feat (B, N, C, h, w), sample_grid (B, S·D·H, W, 2), sample_count (B, D, H, W) -> (B, C·D, H, W),
+    channel c·D + d for feature c at height d.
     """
-    BN, C = feat.shape[0], feat.shape[1]
-    H, W = valid.shape[-2], valid.shape[-1]
-    s = F.grid_sample(feat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    s = s.reshape(BN, C, n_heights, H, W) * valid.unsqueeze(1)
-    return s
+    B, C = feat.shape[0], feat.shape[2]
+    D, H, W = sample_count.shape[1], sample_count.shape[2], sample_count.shape[3]
+    s = F.grid_sample(camera_atlas(feat), sample_grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    s = s.reshape(B, C, -1, D, H, W).sum(dim=2)  # over the S slots
+    return (s / sample_count.clamp(min=1.0).unsqueeze(1)).reshape(B, C * D, H, W)
 
 
 class LifEncoder(nn.Module):
@@ -168,25 +179,18 @@ class LifEncoder(nn.Module):
         return f4, h2d, r2d
 
     def bev_from_features(self, feat: torch.Tensor, sample_grid: torch.Tensor,
-                          sample_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                          sample_count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """feat (B, N, C, h, w) of N cameras -> F, heatmap, reg (the mean over the cameras seeing a cell)."""
-        B, N = feat.shape[0], feat.shape[1]
-        D, H, W = sample_valid.shape[2], sample_valid.shape[3], sample_valid.shape[4]
-        s = view_transform(feat.flatten(0, 1), sample_grid.reshape(B * N, D * H, W, 2),
-                           sample_valid.reshape(B * N, D, H, W), D)
-        s = s.reshape(B, N, -1, D, H, W)
-        count = sample_valid.sum(dim=1).clamp(min=1.0).unsqueeze(1)  # (B, 1, D, H, W)
-        bev = (s.sum(dim=1) / count).reshape(B, -1, H, W)
-        bev_feat = self.bev(self.lift(bev))
+        bev_feat = self.bev(self.lift(view_transform(feat, sample_grid, sample_count)))
         heat, reg = self.head(bev_feat)
         return bev_feat, heat, reg
 
     def forward(
-        self, images: torch.Tensor, sample_grid: torch.Tensor, sample_valid: torch.Tensor
+        self, images: torch.Tensor, sample_grid: torch.Tensor, sample_count: torch.Tensor
     ) -> tuple[torch.Tensor, ...]:
         B, N = images.shape[0], images.shape[1]
         f4, h2d, r2d = self.image_features(images.reshape(B * N, 3, images.shape[3], images.shape[4]))
-        bev_feat, heat, reg = self.bev_from_features(f4.reshape(B, N, *f4.shape[1:]), sample_grid, sample_valid)
+        bev_feat, heat, reg = self.bev_from_features(f4.reshape(B, N, *f4.shape[1:]), sample_grid, sample_count)
         fh, fw = h2d.shape[-2], h2d.shape[-1]
         return bev_feat, heat, reg, h2d.reshape(B, N, 1, fh, fw), r2d.reshape(B, N, 4, fh, fw)
 

@@ -6,7 +6,7 @@
 The models are those of :mod:`export.models` at batch 1 (one UAV's 5 cameras), with
 fixed shapes and these names::
 
-    encoder.onnx   images (1, N, 3, Hi, Wi), sample_grid (1, N, D*H, W, 2), sample_valid (1, N, D, H, W)
+    encoder.onnx   images (1, N, 3, Hi, Wi), sample_grid (1, S*D*H, W, 2) (S dynamic), sample_count (1, D, H, W)
                    -> bev_feat (1, C, H, W), heatmap (1, 1, H, W), reg (1, 8, H, W),
                       det2d_heat (1, N, 1, Hi/8, Wi/8), det2d_reg (1, N, 4, Hi/8, Wi/8)
     fusion_*.onnx  bev_feat (1, C, H, W), vpe_map (1, 1, H, W), bobev (1, 5, H, W) -> heatmap, reg
@@ -32,7 +32,6 @@ so :func:`read_metadata` works on a drone without torch.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import warnings
 from collections.abc import Iterator, Sequence
@@ -43,38 +42,32 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import onnx
 
+from edge.model_files import (  # the format facts the edge reads; re-exported for the exporter's callers
+    ENCODER_FILE,
+    ENCODER_OUTPUTS,
+    FUSION_OUTPUTS,
+    LIF_FORMAT_VERSION,
+    MANIFEST_FILE,
+    fusion_file,
+    int8_file,
+    read_metadata,
+    sha256_of,
+)
+
 if TYPE_CHECKING:
     from export.config import TrainConfig
     from export.models import LifEncoder, LifFusion
     from lifcore.bev_grid import BevGrid
     from sim_link.uav3d.records import Sample
 
-LIF_FORMAT_VERSION = "1"
 DEFAULT_OPSET = 17  # GridSample needs 16; 17 is the oldest opset we test
 PARITY_ATOL = 1e-4  # onnxruntime vs torch, on every output and every decoded box
 CLASSES = ("car",)
 
-ENCODER_INPUTS = ("images", "sample_grid", "sample_valid")
-ENCODER_OUTPUTS = ("bev_feat", "heatmap", "reg", "det2d_heat", "det2d_reg")
-FUSION_INPUTS = ("bev_feat", "vpe_map", "bobev")
-FUSION_OUTPUTS = ("heatmap", "reg")
-
-ENCODER_FILE = "encoder.onnx"
-MANIFEST_FILE = "manifest.json"
 
 
 class ParityError(RuntimeError):
     """An exported model disagrees with torch beyond the tolerance."""
-
-
-def fusion_file(variant: str) -> str:
-    """File name of a fusion variant's model (``fusion_full.onnx``, ...)."""
-    return f"fusion_{variant}.onnx"
-
-
-def int8_file(name: str) -> str:
-    """``encoder.onnx`` -> ``encoder_int8.onnx``."""
-    return name.removesuffix(".onnx") + "_int8.onnx"
 
 
 Feeds = dict[str, np.ndarray]
@@ -150,7 +143,7 @@ def model_metadata(cfg: TrainConfig, role: str, variant: str | None = None, use_
     from edge.results import FEATURE_STRIDE, Thresholds
     from export.config import config_to_dict
     from export.train import grid_of
-    from lifcore.bev_sampling import DEFAULT_HEIGHTS_M
+    from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE
     from lifcore.box_coding import REG_CHANNELS
 
     g = grid_of(cfg.data)
@@ -167,6 +160,7 @@ def model_metadata(cfg: TrainConfig, role: str, variant: str | None = None, use_
         "image_height_px": cfg.model.image_height_px,
         "n_cameras": cfg.model.n_cameras,
         "feature_stride": FEATURE_STRIDE,
+        "view_feature_stride": VIEW_FEATURE_STRIDE,
         "sample_heights_m": list(DEFAULT_HEIGHTS_M),
         "classes": list(CLASSES),
         "reg_channels": list(REG_CHANNELS),
@@ -186,28 +180,6 @@ def set_metadata(model: onnx.ModelProto, meta: dict[str, Any]) -> None:
         model.metadata_props.add(key=key, value=text)
 
 
-def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The LIF metadata of an exported model, as written by :func:`set_metadata`.
-
-    Raises ValueError for a model without ``lif_version`` or with a format version this
-    code does not know.
-    """
-    model = onnx.load(str(path), load_external_data=False)
-    props = {p.key: p.value for p in model.metadata_props}
-    version = props.get("lif_version")
-    if version is None:
-        raise ValueError(f"{path} has no lif_version in its metadata: not a lif export model")
-    if version != LIF_FORMAT_VERSION:
-        raise ValueError(f"{path} is LIF model format {version!r}; this code reads {LIF_FORMAT_VERSION!r}")
-    out: dict[str, Any] = {}
-    for key, text in props.items():
-        try:
-            out[key] = text if key == "lif_version" else json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: metadata {key!r} is not JSON: {text[:80]!r}") from exc
-    return out
-
-
 # --- export --------------------------------------------------------------------------------
 
 
@@ -218,15 +190,16 @@ def example_feeds(cfg: TrainConfig) -> tuple[Feeds, Feeds]:
     m, (H, W) = cfg.model, grid_of(cfg.data).shape
     n, d = m.n_cameras, m.n_heights
     enc = {"images": np.zeros((1, n, 3, m.image_height_px, m.image_width_px), np.float32),
-           "sample_grid": np.zeros((1, n, d * H, W, 2), np.float32),
-           "sample_valid": np.ones((1, n, d, H, W), np.float32)}
+           "sample_grid": np.zeros((1, 3 * d * H, W, 2), np.float32),
+           "sample_count": np.ones((1, d, H, W), np.float32)}
     fus = {"bev_feat": np.zeros((1, m.bev_channels, H, W), np.float32),
            "vpe_map": np.zeros((1, 1, H, W), np.float32),
            "bobev": np.zeros((1, m.bobev_channels, H, W), np.float32)}
     return enc, fus
 
 
-def _torch_export(model: Any, feeds: Feeds, output_names: Sequence[str], path: Path, opset: int) -> onnx.ModelProto:
+def _torch_export(model: Any, feeds: Feeds, output_names: Sequence[str], path: Path, opset: int,
+                  dynamic_axes: dict[str, dict[int, str]] | None = None) -> onnx.ModelProto:
     import torch
 
     model.eval()  # BatchNorm with its running statistics (and folded into the convolutions)
@@ -237,7 +210,7 @@ def _torch_export(model: Any, feeds: Feeds, output_names: Sequence[str], path: P
         warnings.filterwarnings("ignore", category=DeprecationWarning)
         warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export.*")
         torch.onnx.export(model, args, str(path), input_names=list(feeds), output_names=list(output_names),
-                          opset_version=opset, do_constant_folding=True, dynamo=False)
+                          opset_version=opset, do_constant_folding=True, dynamo=False, dynamic_axes=dynamic_axes)
     return onnx.load(str(path))
 
 
@@ -302,7 +275,8 @@ def _save_checked(model: onnx.ModelProto, path: Path, meta: dict[str, Any]) -> P
 def export_encoder(encoder: LifEncoder, cfg: TrainConfig, path: Path, opset: int = DEFAULT_OPSET) -> Path:
     """Write the encoder (batch 1, the names above) with its metadata; the checker must pass."""
     feeds, _ = example_feeds(cfg)
-    model = _torch_export(encoder, feeds, ENCODER_OUTPUTS, path, opset)
+    # the slot count S (cameras seeing a point, at most) is the frame's: a dynamic axis
+    model = _torch_export(encoder, feeds, ENCODER_OUTPUTS, path, opset, {"sample_grid": {1: "slot_rows"}})
     return _save_checked(model, path, model_metadata(cfg, "encoder"))
 
 
@@ -354,6 +328,7 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
     """Encoder and fusion inputs of every UAV of ``sample``; F comes from the torch ``encoder``."""
     import torch
 
+    from edge.preprocess import slot_geometry
     from edge.results import single_agent_results
     from export.data import uav_example
     from export.stage2 import CacheEntry, peer_messages
@@ -367,7 +342,9 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
     encoder.eval()
     for u, view in enumerate(sample.uavs):
         ex = uav_example(sample, u, grid, wh)
-        feeds = {k: np.ascontiguousarray(ex[k][None], dtype=np.float32) for k in ENCODER_INPUTS}
+        slot_grid, count = slot_geometry(ex["sample_grid"], ex["sample_valid"], wh[1])
+        feeds = {"images": np.ascontiguousarray(ex["images"][None], dtype=np.float32),
+                 "sample_grid": slot_grid[None], "sample_count": count[None]}
         enc_feeds.append(feeds)
         with torch.no_grad():
             f, heat, reg, h2, r2 = (t[0].numpy() for t in encoder(*(torch.from_numpy(v) for v in feeds.values())))
@@ -545,14 +522,14 @@ def compare(name: str, reference: Any, tested: Any, cases: Sequence[Feeds], grid
 
 # --- INT8 ------------------------------------------------------------------------------------
 
-# Only the convolutions are quantized (weights int8 per output channel, activations int8):
-# they are nearly all the compute. The view transform's geometry (the sampling grid, the
-# validity masks, the mean over cameras) goes through Reshape / Mul / Div / Clip, which
-# onnxruntime's QDQ quantizer would otherwise quantize too, and 8 bits of a grid in [-1, 1]
-# move a sample by about a stride-4 pixel. The output convolutions (heatmap logits and
+# Every op the quantizer supports is quantized (weights int8 per output channel, activations
+# uint8: the pair onnxruntime's x86 VNNI and ARM dot-product kernels run fastest), so the
+# tensors stay 8-bit between the convolutions instead of bouncing through float. The view
+# transform's geometry stays float: the sampling grid and the camera counts go straight
+# into GridSample and Div, which have no quantized form (8 bits of a grid in [-1, 1] would
+# move a sample by about a stride-4 pixel). The output convolutions (heatmap logits and
 # regression) stay float as well: a quantized logit makes the heatmap a staircase whose flat
 # steps all decode as peaks.
-INT8_OP_TYPES = ("Conv",)
 _PASS_THROUGH = ("Sigmoid", "Reshape", "Identity", "Flatten")
 
 
@@ -597,9 +574,8 @@ def quantize_int8(fp32_path: Path, int8_path: Path, calibration: Sequence[Feeds]
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
         keep_float = output_convs(onnx.load(str(pre)))
         quantize_static(str(pre), str(int8_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=list(INT8_OP_TYPES),
-                        nodes_to_exclude=keep_float)
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_float)
     model = onnx.load(str(int8_path))
     return _save_checked(model, int8_path, {**meta, "precision": "int8"})
 
@@ -615,14 +591,6 @@ class ExportReport:
     parity: list[Parity]  # onnxruntime vs torch, per FP32 model
     int8: list[Parity]  # INT8 vs FP32 (onnxruntime), per quantized model
     int8_failed: dict[str, str]  # model file -> why it stayed FP32
-
-
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def write_manifest(out: Path, files: Sequence[Path], sources: Sequence[Path], opset: int) -> Path:

@@ -65,7 +65,7 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
                   disable=not progress):
         chunk = examples[i : i + batch_size]
         batch = collate(chunk, device)
-        f, heat, reg, h2, r2 = encoder(batch["images"], batch["sample_grid"], batch["sample_valid"])
+        f, heat, reg, h2, r2 = encoder(batch["images"], batch["sample_grid"], batch["sample_count"])
         for j, ex in enumerate(chunk):
             cams = [Camera(K, T, w, h) for K, T in zip(ex["cam_K"], ex["cam_world_from_cam"], strict=True)]
             res = single_agent_results(heat[j].cpu().numpy(), reg[j].cpu().numpy(), h2[j].cpu().numpy(),

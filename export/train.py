@@ -20,14 +20,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from edge.preprocess import slot_geometry
 from export.config import DataConfig, StageConfig, TrainConfig, config_to_dict
 from export.data import uav_example
 from export.losses import detection_losses
 from export.models import LifEncoder
 from lifcore.bev_grid import BevGrid
+from lifcore.bev_sampling import stack_slot_grids
 from sim_link.uav3d.records import Sample
 
-BATCH_KEYS_FLOAT = ("images", "sample_grid", "sample_valid", "heatmap", "bev_reg", "bev_mask", "det2d_heat",
+BATCH_KEYS_FLOAT = ("images", "heatmap", "bev_reg", "bev_mask", "det2d_heat",
                     "det2d_reg", "det2d_mask")
 BATCH_KEYS_INT = ("bev_cells", "det2d_cells")
 
@@ -149,8 +151,16 @@ def cached_examples(cfg: TrainConfig, split: str, cache_dir: Path | None,
 
 
 def collate(examples: list[dict[str, np.ndarray]], device: torch.device) -> dict[str, torch.Tensor]:
-    """Stack examples into a batch on ``device`` (uint8 images back to [0, 1])."""
+    """Stack examples into a batch on ``device`` (uint8 images back to [0, 1]).
+
+    Examples keep the per-camera sampling grids (``sample_grid`` (N, D·H, W, 2), ``sample_valid``);
+    the batch holds the network's slot form (``sample_grid`` (B, S·D·H, W, 2), ``sample_count``),
+    made by the same function the edge calls (:func:`edge.preprocess.slot_geometry`).
+    """
     batch: dict[str, torch.Tensor] = {}
+    slots = [slot_geometry(e["sample_grid"], e["sample_valid"], e["images"].shape[-2]) for e in examples]
+    batch["sample_grid"] = torch.from_numpy(stack_slot_grids([g for g, _ in slots])).to(device)
+    batch["sample_count"] = torch.from_numpy(np.stack([c for _, c in slots])).to(device)
     for key in BATCH_KEYS_FLOAT + BATCH_KEYS_INT:
         arr = np.stack([e[key] for e in examples])
         t = torch.from_numpy(arr)
@@ -233,7 +243,7 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg.stage1)
         batch = collate(rng.sample(examples, min(cfg.stage1.batch_size, len(examples))), device)
-        _, heat, reg, h2, r2 = net(batch["images"], batch["sample_grid"], batch["sample_valid"])
+        _, heat, reg, h2, r2 = net(batch["images"], batch["sample_grid"], batch["sample_count"])
         losses = detection_losses({"heatmap": heat, "reg": reg, "det2d_heat": h2, "det2d_reg": r2}, batch)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()

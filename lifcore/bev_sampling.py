@@ -60,3 +60,56 @@ def bev_sampling_grid(
         g[i] = np.stack([gx, gy], axis=-1).reshape(D * H, W, 2)
         valid[i] = ok
     return g, valid
+
+
+VIEW_FEATURE_STRIDE = 4  # the image features the view transform samples are at 1/4 of the input size
+
+
+def atlas_height(n_cameras: int, feat_height: int) -> int:
+    """Rows of the camera atlas: each camera's feature map followed by one zero row."""
+    return n_cameras * (feat_height + 1)
+
+
+def slot_sampling(grid_norm: F32, valid: F32, feat_height: int) -> tuple[F32, F32]:
+    """Per-camera sampling grids -> one grid into the camera atlas with S slots per (height, cell).
+
+    The network stacks the N cameras' feature maps (each ``feat_height`` rows) into one
+    image, the *atlas*, with a zero row after each camera, so a bilinear tap past a
+    camera's last row reads zero exactly as grid_sample's zero padding would. Each
+    (height, cell) gets S = the most cameras any of them is seen by (3 for the UAV3D
+    rig against 5 cameras): one GridSample over S slots instead of N cameras.
+
+    ``grid_norm`` (N, D·H, W, 2) and ``valid`` (N, D, H, W) are
+    :func:`bev_sampling_grid`'s. Returns ``slot_grid`` (S·D·H, W, 2) — slot-major, then
+    height, then row; unused slots at (−2, −2), outside the atlas — and ``count``
+    (D, H, W), the cameras seeing each (height, cell). Sum of the slots / max(count, 1)
+    is the mean over the cameras that see the point, the same number as sampling each
+    camera and averaging.
+    """
+    N, D, H, W = valid.shape
+    if grid_norm.shape != (N, D * H, W, 2):
+        raise ValueError(f"grid of shape {grid_norm.shape} does not match valid {valid.shape}")
+    ok = (valid > 0.5).reshape(N, -1)
+    count = ok.sum(axis=0)
+    S = max(1, int(count.max()))
+    slot = np.cumsum(ok, axis=0) - 1  # a seeing camera's slot: how many lower-index cameras see the point too
+    rows = atlas_height(N, feat_height)
+    g = grid_norm.reshape(N, -1, 2)
+    out = np.full((S, D * H * W, 2), -2.0, dtype=np.float32)
+    for k in range(N):  # N = 5: a loop over cameras, vectorised over points
+        pts = np.flatnonzero(ok[k])
+        out[slot[k, pts], pts, 0] = g[k, pts, 0]
+        out[slot[k, pts], pts, 1] = (k * (feat_height + 1) + (g[k, pts, 1] + 1.0) * 0.5 * feat_height) / rows * 2 - 1
+    return out.reshape(S * D * H, W, 2), count.reshape(D, H, W).astype(np.float32)
+
+
+def stack_slot_grids(slot_grids: Sequence[F32]) -> F32:
+    """Slot grids of a batch (each (S_b·D·H, W, 2)) -> (B, S·D·H, W, 2) with S the largest S_b.
+
+    Slots are the outer dimension, so the extra slots of a shorter grid go at its end, unused.
+    """
+    rows = max(g.shape[0] for g in slot_grids)
+    out = np.full((len(slot_grids), rows, *slot_grids[0].shape[1:]), -2.0, dtype=np.float32)
+    for b, g in enumerate(slot_grids):
+        out[b, : g.shape[0]] = g
+    return out

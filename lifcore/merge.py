@@ -65,3 +65,18 @@ def weighted_merge(
         out[k, YAW] = np.arctan2((w * np.sin(b[members, YAW])).sum(), (w * np.cos(b[members, YAW])).sum())
         out_s[k] = s[members].max()
     return out, out_s, clusters
+
+
+LATE_FUSION_RADIUS_M = 2.0  # centre distance under which two cars are one (a car is ~4.5 x 1.9 m)
+
+
+def late_fusion(own_boxes: ArrayLike, own_scores: ArrayLike, peer_boxes: ArrayLike, peer_scores: ArrayLike,
+                radius_m: float = LATE_FUSION_RADIUS_M) -> tuple[F64, F64]:
+    """Late fusion: the ego's and its peers' boxes (one frame) through :func:`circle_nms`.
+
+    Returns the kept boxes (N, 7) and scores, best first.
+    """
+    b = np.concatenate([as_boxes(own_boxes), as_boxes(peer_boxes)])
+    s = np.concatenate([np.asarray(own_scores, np.float64).ravel(), np.asarray(peer_scores, np.float64).ravel()])
+    keep = circle_nms(b, s, radius_m)
+    return b[keep], s[keep]

@@ -17,7 +17,17 @@ def _encoder_inputs(seed=0):
 
     grid = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
     ex = uav_example(hand_made_sample(seed), 0, grid, (200, 112))
-    return grid, {k: torch.from_numpy(v)[None] for k, v in ex.items()}
+    b = {k: torch.from_numpy(v)[None] for k, v in ex.items()}
+    b["camera_grid"], b["camera_valid"] = b.pop("sample_grid"), b.pop("sample_valid")
+    b["sample_grid"], b["sample_count"] = _slots(ex["sample_grid"], ex["sample_valid"])
+    return grid, b
+
+
+def _slots(camera_grid, camera_valid):
+    from edge.preprocess import slot_geometry
+
+    g, c = slot_geometry(np.asarray(camera_grid), np.asarray(camera_valid), 112)
+    return torch.from_numpy(g)[None], torch.from_numpy(c)[None]
 
 
 def test_untrained_fusion_is_exactly_the_single_agent_head():
@@ -44,15 +54,36 @@ def test_split_encoder_equals_forward_and_takes_any_number_of_cameras():
     enc = LifEncoder(ModelConfig(**SMALL)).eval()
     _, b = _encoder_inputs()
     with torch.no_grad():
-        f, heat, _reg, _, _ = enc(b["images"], b["sample_grid"], b["sample_valid"])
+        f, heat, _reg, _, _ = enc(b["images"], b["sample_grid"], b["sample_count"])
         f4, _, _ = enc.image_features(b["images"][0])
-        f2, heat2, _ = enc.bev_from_features(f4[None], b["sample_grid"], b["sample_valid"])
+        f2, heat2, _ = enc.bev_from_features(f4[None], b["sample_grid"], b["sample_count"])
         assert torch.allclose(f, f2, atol=1e-6) and torch.allclose(heat, heat2, atol=1e-6)
         # the same 5 cameras twice (Early fusion's stacking) average to the same BEV
         f4x2 = torch.cat([f4, f4])[None]
-        f3, _, _ = enc.bev_from_features(f4x2, b["sample_grid"].repeat(1, 2, 1, 1, 1),
-                                         b["sample_valid"].repeat(1, 2, 1, 1, 1))
+        g2, c2 = _slots(b["camera_grid"][0].repeat(2, 1, 1, 1), b["camera_valid"][0].repeat(2, 1, 1, 1))
+        f3, _, _ = enc.bev_from_features(f4x2, g2, c2)
         assert torch.allclose(f, f3, atol=1e-5)
+
+
+def test_atlas_view_transform_equals_sampling_each_camera_and_averaging():
+    """The slot/atlas sampling the network uses is the per-camera grid_sample averaged over the
+    cameras that see a point (the formulation it replaced), up to float32 coordinate rounding."""
+    import torch.nn.functional as F  # noqa: N812
+
+    from export.models import view_transform
+
+    _, b = _encoder_inputs(seed=3)
+    g, v = b["camera_grid"][0], b["camera_valid"][0]  # (N, D*H, W, 2), (N, D, H, W)
+    N, D, H, W = v.shape
+    torch.manual_seed(1)
+    feat = torch.rand(N, 8, 112 // 4, 200 // 4)
+    per_cam = F.grid_sample(feat, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    per_cam = per_cam.reshape(N, 8, D, H, W) * v.unsqueeze(1)
+    expected = (per_cam.sum(0) / v.sum(0).clamp(min=1.0)).reshape(1, 8 * D, H, W)
+    got = view_transform(feat[None], b["sample_grid"], b["sample_count"])
+    assert int(b["sample_count"].max()) >= 2  # some points are seen by several cameras
+    assert b["sample_grid"].shape[1] == int(b["sample_count"].max()) * D * H
+    assert torch.allclose(got, expected, atol=1e-4)
 
 
 def test_warp_to_ego_moves_features_by_the_origin_offset():

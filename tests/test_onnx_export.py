@@ -53,7 +53,7 @@ FP32_FILES = ["encoder.onnx"] + [f"fusion_{v}.onnx" for v in VARIANTS]
 
 
 def test_models_pass_the_checker_with_the_edge_interface_and_a_manifest(exported):
-    from export.onnx_export import ENCODER_INPUTS, ENCODER_OUTPUTS, FUSION_INPUTS, FUSION_OUTPUTS, int8_file
+    from edge.model_files import ENCODER_INPUTS, ENCODER_OUTPUTS, FUSION_INPUTS, FUSION_OUTPUTS, int8_file
 
     names = FP32_FILES
     for name in names + [int8_file(n) for n in names]:
@@ -66,8 +66,8 @@ def test_models_pass_the_checker_with_the_edge_interface_and_a_manifest(exported
         assert not any(n.op_type == "BatchNormalization" for n in m.graph.node)  # eval mode, folded
     shapes = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim]
               for i in onnx.load(str(exported / "encoder.onnx")).graph.input}
-    assert shapes == {"images": [1, 5, 3, 112, 200], "sample_grid": [1, 5, 128, 64, 2],
-                      "sample_valid": [1, 5, 2, 64, 64]}
+    assert shapes == {"images": [1, 5, 3, 112, 200], "sample_grid": [1, 0, 64, 2],  # 0: dynamic (slots)
+                      "sample_count": [1, 2, 64, 64]}
     manifest = json.loads((exported / "manifest.json").read_text())
     listed = {f["file"]: f for f in manifest["files"]}
     assert set(listed) == set(names + [int8_file(n) for n in names])
@@ -87,7 +87,7 @@ def test_metadata_round_trips_and_says_what_the_edge_needs(exported, tiny_run):
     cfg = load_config(tiny_run / "config.toml")
     enc = read_metadata(exported / "encoder.onnx")
     assert enc == model_metadata(cfg, "encoder")
-    assert enc["lif_version"] == "1" and enc["role"] == "encoder" and enc["precision"] == "fp32"
+    assert enc["lif_version"] == "2" and enc["role"] == "encoder" and enc["precision"] == "fp32"
     assert enc["bev_grid"] == {"x_min_m": -102.4, "x_max_m": 102.4, "y_min_m": -102.4, "y_max_m": 102.4,
                                "cell_m": 3.2, "rows": 64, "cols": 64}
     assert (enc["image_width_px"], enc["image_height_px"], enc["n_cameras"]) == (200, 112, 5)

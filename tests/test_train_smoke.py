@@ -45,12 +45,16 @@ def test_example_shapes_and_training_steps_reduce_loss():
     assert ex["sample_grid"].shape == (5, 2 * 64, 64, 2)
     assert ex["heatmap"].shape == (1, 64, 64) and ex["bev_mask"].sum() > 0
     assert ex["det2d_heat"].shape == (5, 1, 14, 25)
+    from edge.preprocess import slot_geometry
+
     batch = {k: torch.from_numpy(v)[None] for k, v in ex.items()}
+    g, count = slot_geometry(ex["sample_grid"], ex["sample_valid"], 112)
+    batch["sample_grid"], batch["sample_count"] = torch.from_numpy(g)[None], torch.from_numpy(count)[None]
     model = LifEncoder(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = last = None
     for _ in range(12):
-        _, heat, reg, h2, r2 = model(batch["images"], batch["sample_grid"], batch["sample_valid"])
+        _, heat, reg, h2, r2 = model(batch["images"], batch["sample_grid"], batch["sample_count"])
         losses = detection_losses({"heatmap": heat, "reg": reg, "det2d_heat": h2, "det2d_reg": r2}, batch)
         opt.zero_grad()
         losses["total"].backward()

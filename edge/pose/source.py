@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from types import ModuleType
 from typing import Any
@@ -54,6 +54,7 @@ TIMESYNC_PERIOD_S = 0.2
 RATE_REQUEST_PERIOD_S = 2.0
 RATE_REQUEST_TRIES = 5
 REBOOT_BACKSTEP_US = 1_000_000  # time_boot going back more than this: the autopilot restarted
+CAMERA_TRIGGER_QUEUE = 64  # pending CAMERA_TRIGGERs kept (32 s at 2 Hz); the oldest go first, counted
 
 
 def _now_ns() -> int:
@@ -98,6 +99,8 @@ class MavlinkPoseSource(BackgroundThread):
         self._have_quat = False
         self._newest_boot_us = -1
         self._lock = threading.Lock()
+        # (time_usec as sent: autopilot boot µs, seq = image index), oldest first; see camera_triggers()
+        self._camera_triggers: deque[tuple[int, int]] = deque(maxlen=CAMERA_TRIGGER_QUEUE)
         self._next_timesync_s = 0.0
         self._next_rate_request_s = 0.0
         self._rate_tries = 0
@@ -221,6 +224,11 @@ class MavlinkPoseSource(BackgroundThread):
                 self.counters["timesync_ignored"] += 1
         elif mtype == "SYSTEM_TIME":
             self.clock.on_system_time(m.time_unix_usec, m.time_boot_ms, t_rx)
+        elif mtype == "CAMERA_TRIGGER":
+            if len(self._camera_triggers) == self._camera_triggers.maxlen:
+                self.counters["camera_triggers_dropped"] += 1  # nobody collected them: the oldest goes
+            self._camera_triggers.append((int(m.time_usec), int(m.seq)))
+            self.counters["camera_triggers"] += 1
         elif mtype == "COMMAND_ACK":
             if m.command == MAV_CMD_SET_MESSAGE_INTERVAL and m.result == MAV_RESULT_ACCEPTED:
                 self._rates_acked.add(-1)  # at least one accepted; which one the ack does not say
@@ -258,6 +266,24 @@ class MavlinkPoseSource(BackgroundThread):
     def autopilot_time_us(self, t_local_us: int) -> int:
         """Autopilot boot time for a local (Unix, µs) time; LookupError before the clock is synced."""
         return int(t_local_us) + self.clock.offset_ns() // 1000
+
+    def local_time_us(self, t_autopilot_boot_us: int) -> int:
+        """Local (Unix, µs) time of an autopilot boot time: the inverse of :meth:`autopilot_time_us`.
+
+        LookupError before the clock is synced.
+        """
+        return int(t_autopilot_boot_us) - self.clock.offset_ns() // 1000
+
+    def camera_triggers(self) -> list[tuple[int, int]]:
+        """Take the pending CAMERA_TRIGGERs of the target autopilot, oldest first.
+
+        Each is ``(time_usec, seq)`` as sent: the capture time (autopilot boot µs on PX4 and the
+        replay; map it with :meth:`local_time_us`) and the image index. They are removed.
+        """
+        with self._lock:
+            out = list(self._camera_triggers)
+            self._camera_triggers.clear()
+        return out
 
     def pose_at(self, t_local_us: int) -> Pose:
         """Body -> world pose at a local capture time (µs, Unix clock); PoseUnavailableError if not covered."""

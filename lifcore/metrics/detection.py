@@ -283,3 +283,26 @@ def mean_over_egos(results: list[DetectionResult]) -> dict[str, float]:
         raise ValueError("no results to average")
     dicts = [r.as_dict() for r in results]
     return {k: float(np.mean([d[k] for d in dicts])) for k in dicts[0]}
+
+
+MAX_BOXES = DetectionConfig.max_boxes_per_sample  # the protocol's cap on predictions per sample
+EgoKey = tuple[str, int, int]  # (scene name, frame index, ego UAV index)
+
+
+def protocol_view(boxes: F64, scores: F64, origin_xy_m: F64) -> tuple[F64, F64]:
+    """What the protocol scores of one ego's prediction: inside the ego's range, at most 500, best first."""
+    m = in_bev_range(boxes, origin_xy_m) if len(boxes) else np.zeros(0, bool)
+    boxes, scores = boxes[m], scores[m]
+    top = np.argsort(-scores, kind="stable")[:MAX_BOXES]
+    return boxes[top], scores[top]
+
+
+def score_by_ego(gts: dict[EgoKey, F64], preds: dict[EgoKey, tuple[F64, F64]], n_uavs: int) -> dict[str, float]:
+    """The UAV3D numbers with each UAV in turn as the ego, averaged over egos (egos without frames skipped)."""
+    per_ego = []
+    for ego in range(n_uavs):
+        keys = [k for k in preds if k[2] == ego]
+        if keys:
+            per_ego.append(evaluate({f"{k[0]}/{k[1]}": gts[k] for k in keys},
+                                    {f"{k[0]}/{k[1]}": preds[k] for k in keys}))
+    return mean_over_egos(per_ego)
