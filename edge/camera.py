@@ -19,6 +19,7 @@ failed grab is counted in ``counters`` and skipped. Opening does raise, naming w
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import tomllib
@@ -267,6 +268,19 @@ class ReplayCameraSource:
         self.counters: Counter[str] = Counter()
         self.last_error = ""  # the last image that could not be read, for the node status
         self._waiting: deque[tuple[int, int]] = deque(maxlen=PENDING_TRIGGERS)
+
+    def with_uav(self, uav_index: int) -> ReplayCameraSource:
+        """The same scene's source for another UAV, sharing the samples already read (no MAVLink)."""
+        n_uavs = min(len(s.uavs) for s in self._samples.values())
+        if not 0 <= uav_index < n_uavs:
+            raise CameraSourceError(f"UAV {uav_index} is not in {self.scene_name} of {self.root}: "
+                                    f"it has UAVs 0..{n_uavs - 1}")
+        other = copy.copy(self)
+        other.uav_index = uav_index
+        other.pose_source = None
+        other.counters = Counter()
+        other._waiting = deque(maxlen=PENDING_TRIGGERS)
+        return other
 
     @property
     def frame_indices(self) -> list[int]:

@@ -1,7 +1,7 @@
 """The edge node's configuration: a TOML file, then ``--set section.key=value`` overrides.
 
     cfg = load_config("/etc/lif/edge-0.toml", {"exchange.budget_bytes": "1500"})
-    print(config_to_toml(cfg))          # what `lif edge --print-config` shows
+    print(config_to_toml(cfg))          # what `lif edge run --print-config` shows
 
 Typed frozen dataclasses, one per table (``[node]``, ``[models]``, ``[autopilot]``, ``[camera]``,
 ``[radio]``, ``[gcs]``, ``[timing]``, ``[exchange]``). Unknown tables or keys and values of the wrong

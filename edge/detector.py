@@ -81,13 +81,19 @@ def grid_from_metadata(meta: dict[str, Any]) -> BevGrid:
     return BevGrid(g["x_min_m"], g["x_max_m"], g["y_min_m"], g["y_max_m"], g["cell_m"])
 
 
-def ort_session(path: str | Path, threads: int = 2) -> Any:
-    """An onnxruntime CPU session with ``threads`` intra-op threads (the node's compute budget)."""
+def ort_session(path: str | Path, threads: int = 2, spin: bool = False) -> Any:
+    """An onnxruntime CPU session with ``threads`` intra-op threads (the node's compute budget).
+
+    ``spin`` False stops the pool's threads from spinning after a run: a node interleaves the
+    networks with numpy steps (geometry, decoding, rasterising) and the radio, and spinning
+    threads would take the cores those need.
+    """
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = max(1, int(threads))
     opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 

@@ -86,6 +86,8 @@ class FrameRecord:
     latency_ms: dict[str, float]
     bytes_out: dict[str, int]
     capture_to_output_ms: float
+    bytes_in: int = 0  # radio bytes received since the previous frame (framing and signatures included)
+    drops: dict[str, int] = field(default_factory=dict)  # cumulative: rejected packets, dropped messages, frames
 
     def log_line(self) -> str:
         """The record as one JSON line (no box arrays: counts only)."""
@@ -96,7 +98,7 @@ class FrameRecord:
             "peer_boxes": self.peer_boxes, "peer_centres": self.peer_centres, "sent_boxes": self.sent_boxes,
             "sent_centres": self.sent_centres, "ranking": self.ranking,
             "latency_ms": {k: round(v, 2) for k, v in self.latency_ms.items()}, "bytes_out": self.bytes_out,
-            "capture_to_output_ms": round(self.capture_to_output_ms, 1),
+            "bytes_in": self.bytes_in, "drops": self.drops, "capture_to_output_ms": round(self.capture_to_output_ms, 1),
         }, sort_keys=True)
 
 
@@ -138,6 +140,7 @@ class EdgeNode:
         self.history: deque[FrameRecord] = deque(maxlen=history)
         self._recent: deque[tuple[int, float]] = deque(maxlen=RECENT_FRAMES)  # (end time µs, capture->output ms)
         self._seq = 0
+        self._bytes_in_seen = 0
         self._t0_us = clock_us()
         self._cpu0 = (time.process_time(), time.monotonic())
         self._log = open(log_path, "a", encoding="utf-8") if log_path else None
@@ -249,7 +252,8 @@ class EdgeNode:
             peers=tuple(peers.peers), peer_boxes=len(peers.box_scores), peer_centres=len(peers.centre_confidences),
             sent_boxes=len(sel.box_indices) if sel else 0, sent_centres=len(sel.centre_indices) if sel else 0,
             ranking=sel.ranking if sel else "", latency_ms=dict(st.latency_ms), bytes_out=dict(st.bytes_out),
-            capture_to_output_ms=(end - st.t_capture_us) / 1e3,
+            capture_to_output_ms=(end - st.t_capture_us) / 1e3, bytes_in=self._bytes_in_since_last(),
+            drops=self.drops(),
         )
         self.history.append(rec)
         self._recent.append((end, rec.capture_to_output_ms))
@@ -259,6 +263,20 @@ class EdgeNode:
             self._log.write(rec.log_line() + "\n")
             self._log.flush()
         return rec
+
+    def _bytes_in_since_last(self) -> int:
+        total = self.link.counters()["bytes_received"]
+        n, self._bytes_in_seen = total - self._bytes_in_seen, total
+        return n
+
+    def drops(self) -> dict[str, int]:
+        """Everything dropped so far, by reason (non-zero only): link rejects, decode rejects, inbox drops, frames."""
+        link = self.link.counters()
+        out = {f"rx_{k}": link[k] for k in ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed")}
+        out["rx_undecodable"] = self.decode_rejects.total_rejects
+        out.update({f"inbox_{k}": int(v) for k, v in self.inbox.counters.items()})
+        out.update({k: int(v) for k, v in self.counters.items() if k.startswith("dropped_")})
+        return {k: v for k, v in out.items() if v}
 
     def process(self, frame: CameraFrame, world_from_body: F64) -> FrameRecord:
         """All steps of one frame in real time: waits for requests and answers up to the deadlines."""

@@ -151,7 +151,8 @@ def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: 
         transports = [bus.endpoint() for _ in specs]
         links = [SecureLink(t, SWARM_KEY, u, u + 1, 191) for u, t in enumerate(transports)]
         nodes = [EdgeNode(d, link, exchange, timing, clock_us=clock) for d, link in zip(detectors, links, strict=True)]
-        cams = [ReplayCameraSource(dataset, split, scene, u) for u in range(n_uavs)]
+        first = ReplayCameraSource(dataset, split, scene, 0)
+        cams = [first.with_uav(u) for u in range(n_uavs)]
         for k in cams[0].frame_indices[:frames] if frames else cams[0].frame_indices:
             fr = [c.frames_for_index(k) for c in cams]
             clock.t_us = fr[0].t_capture_us

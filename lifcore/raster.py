@@ -39,10 +39,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from lifcore.bev_grid import BevGrid
-from lifcore.boxes import YAW, H, L, W, as_boxes, bev_corners
+from lifcore.boxes import YAW, H, L, W, X, Y, as_boxes, bev_corners
 from lifcore.rotations import wrap_angle
 
 F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
 
 BOBEV_CHANNELS: tuple[str, ...] = ("w", "h", "l", "theta", "score")
 BOBEV_SCALE = np.array([5.0, 5.0, 10.0, np.pi, 1.0])
@@ -72,51 +73,93 @@ def rasterize_vpe(points_xy_bev_m: ArrayLike, confidences: ArrayLike, grid: BevG
 SUBSAMPLES = 8  # per cell side, for the covered fraction (0.2 m apart at 1.6 m cells)
 
 
+CHUNK_SUBSAMPLES = 1 << 22  # sub-samples evaluated at once (boxes with similar windows go together)
+
+
+def _windows(corners: F64, grid: BevGrid) -> tuple[NDArray[np.int64], ...]:
+    """Each box's window of cells [r0, r1) x [c0, c1), clipped to the grid."""
+    lo = grid.xy_to_cell_float(corners.min(axis=1))
+    hi = grid.xy_to_cell_float(corners.max(axis=1))
+    r0 = np.maximum(0, np.floor(lo[:, 0]).astype(np.int64))
+    c0 = np.maximum(0, np.floor(lo[:, 1]).astype(np.int64))
+    r1 = np.minimum(grid.height, np.floor(hi[:, 0]).astype(np.int64) + 1)
+    c1 = np.minimum(grid.width, np.floor(hi[:, 1]).astype(np.int64) + 1)
+    return r0, c0, np.maximum(r1 - r0, 0), np.maximum(c1 - c0, 0)
+
+
+def _coverage(b: F64, r0: NDArray[np.int64], c0: NDArray[np.int64], nr: NDArray[np.int64],
+              nc: NDArray[np.int64], grid: BevGrid) -> F64:
+    """Covered fraction (N, R, C) of each box's window cells (R, C the largest window; 0 outside one)."""
+    n = SUBSAMPLES
+    R, C = max(1, int(nr.max())), max(1, int(nc.max()))
+    sub = (np.arange(n) + 0.5) / n
+    rows = r0[:, None, None] + np.arange(R)[None, :, None] + sub[None, None, :]  # (N, R, n) in cells
+    cols = c0[:, None, None] + np.arange(C)[None, :, None] + sub[None, None, :]  # (N, C, n)
+    x = grid.x_min_m + cols.reshape(len(b), 1, C * n) * grid.cell_m - b[:, X, None, None]  # (N, 1, C*n)
+    y = grid.y_min_m + rows.reshape(len(b), R * n, 1) * grid.cell_m - b[:, Y, None, None]  # (N, R*n, 1)
+    cy, sy = np.cos(b[:, YAW])[:, None, None], np.sin(b[:, YAW])[:, None, None]
+    along = x * cy + y * sy
+    across = -x * sy + y * cy
+    inside = (np.abs(along) <= b[:, L, None, None] / 2) & (np.abs(across) <= b[:, W, None, None] / 2)
+    cov = inside.reshape(len(b), R, n, C, n).mean(axis=(2, 4))
+    in_window = (np.arange(R)[None, :, None] < nr[:, None, None]) & (np.arange(C)[None, None, :] < nc[:, None, None])
+    return np.where(in_window, cov, 0.0)
+
+
+def _covered_cells(b: F64, sc: F64, grid: BevGrid) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+    """(flat cell, box index, value = score x coverage as float32) of every cell a box writes."""
+    r0, c0, nr, nc = _windows(bev_corners(b), grid)
+    centre_rc, centre_in = grid.xy_to_cell(b[:, :2])
+    cells, boxes, values = [], [], []
+    order = np.argsort(nr * nc, kind="stable")  # similar windows together, bounded memory per chunk
+    start = 0
+    while start < len(order):  # bounded: every pass takes at least one box
+        stop = start + 1
+        while stop < len(order) and (stop + 1 - start) * nr[order[stop]] * nc[order[stop]] * SUBSAMPLES**2 \
+                <= CHUNK_SUBSAMPLES:
+            stop += 1
+        idx = order[start:stop]
+        cov = _coverage(b[idx], r0[idx], c0[idx], nr[idx], nc[idx], grid)
+        # the centre cell is always written (a small box is never lost between sub-samples)
+        k = np.flatnonzero(centre_in[idx] & (nr[idx] > 0) & (nc[idx] > 0))
+        a, c = centre_rc[idx[k], 0] - r0[idx[k]], centre_rc[idx[k], 1] - c0[idx[k]]
+        cov[k, a, c] = np.maximum(cov[k, a, c], 1.0 / SUBSAMPLES**2)
+        j, a, c = np.nonzero(cov)
+        cells.append((r0[idx[j]] + a) * grid.width + (c0[idx[j]] + c))
+        boxes.append(idx[j])
+        values.append((sc[idx[j]] * cov[j, a, c]).astype(np.float32))
+        start = stop
+    return np.concatenate(cells), np.concatenate(boxes), np.concatenate(values)
+
+
 def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid) -> F32:
-    """(N, 7) BEV boxes with (N,) scores -> (5, H, W) float32 BoBEV raster (channels above)."""
+    """(N, 7) BEV boxes with (N,) scores -> (5, H, W) float32 BoBEV raster (channels above).
+
+    All boxes are rasterised at once; where several reach a cell, the largest ``s`` owns it, and
+    of equal ones the first box (the order the boxes were given in).
+    """
     b = as_boxes(boxes_bev)
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if len(b) != len(s):
         raise ValueError(f"{len(b)} boxes but {len(s)} scores")
     out = np.zeros((len(BOBEV_CHANNELS), *grid.shape), dtype=np.float32)
-    if len(b) == 0:
+    keep = np.flatnonzero(np.all(np.isfinite(b), axis=1))
+    if len(keep) == 0:
         return out
-    n = SUBSAMPLES
-    sub = (np.arange(n) + 0.5) / n  # sub-sample offsets inside a cell, in cells
-    corners = bev_corners(b)
-    for i in range(len(b)):
-        box, sc = b[i], float(np.clip(s[i], 0.0, 1.0)) if np.isfinite(s[i]) else 0.0
-        if not np.all(np.isfinite(box)):
-            continue
-        lo = grid.xy_to_cell_float(corners[i].min(axis=0))
-        hi = grid.xy_to_cell_float(corners[i].max(axis=0))
-        r0, c0 = max(0, int(np.floor(lo[0]))), max(0, int(np.floor(lo[1])))
-        r1, c1 = min(grid.height, int(np.floor(hi[0])) + 1), min(grid.width, int(np.floor(hi[1])) + 1)
-        cov = np.zeros((max(0, r1 - r0), max(0, c1 - c0)))
-        if cov.size:
-            rows = (np.arange(r0, r1)[:, None] + sub[None, :]).reshape(-1)  # (R*n,)
-            cols = (np.arange(c0, c1)[:, None] + sub[None, :]).reshape(-1)  # (C*n,)
-            rr, cc = np.meshgrid(rows, cols, indexing="ij")
-            xy = grid.cell_to_xy(np.stack([rr, cc], axis=-1)) - box[:2]
-            c, sn = np.cos(box[YAW]), np.sin(box[YAW])
-            along = xy[..., 0] * c + xy[..., 1] * sn
-            across = -xy[..., 0] * sn + xy[..., 1] * c
-            inside = (np.abs(along) <= box[L] / 2) & (np.abs(across) <= box[W] / 2)
-            cov = inside.reshape(r1 - r0, n, c1 - c0, n).mean(axis=(1, 3))
-        centre_rc, centre_in = grid.xy_to_cell(box[None, :2])
-        if centre_in[0] and cov.size:  # the centre cell lies inside the footprint's window
-            rc0 = (int(centre_rc[0, 0]) - r0, int(centre_rc[0, 1]) - c0)
-            cov[rc0] = max(cov[rc0], 1.0 / n**2)
-        loc_r, loc_c = np.nonzero(cov)
-        if len(loc_r) == 0:
-            continue
-        cells_r, cells_c = loc_r + r0, loc_c + c0
-        value = (sc * cov[loc_r, loc_c]).astype(np.float32)
-        take = value > out[4, cells_r, cells_c]
-        cells_r, cells_c, value = cells_r[take], cells_c[take], value[take]
-        attrs = np.array([box[W], box[H], box[L], wrap_angle(box[YAW])]) / BOBEV_SCALE[:4]
-        out[:4, cells_r, cells_c] = attrs[:, None].astype(np.float32)
-        out[4, cells_r, cells_c] = value
+    b = b[keep]
+    sc = np.where(np.isfinite(s[keep]), np.clip(s[keep], 0.0, 1.0), 0.0)
+    cell, i, value = _covered_cells(b, sc, grid)
+    written = value > 0
+    cell, i, value = cell[written], i[written], value[written]
+    order = np.lexsort((i, -value, cell))  # per cell: the largest value, then the first box
+    cell, i, value = cell[order], i[order], value[order]
+    first = np.ones(len(cell), dtype=bool)
+    first[1:] = cell[1:] != cell[:-1]
+    cell, i, value = cell[first], i[first], value[first]
+    attrs = (np.stack([b[:, W], b[:, H], b[:, L], wrap_angle(b[:, YAW])], axis=0) / BOBEV_SCALE[:4, None])
+    flat = out.reshape(len(BOBEV_CHANNELS), -1)
+    flat[:4, cell] = attrs[:, i].astype(np.float32)
+    flat[4, cell] = value
     return out
 
 

@@ -157,3 +157,75 @@ def test_received_rasters_shift_world_to_ego_frame():
     assert vpe.shape == (1, 128, 128) and bob.shape == (5, 128, 128)
     # the 0.9 m box covers 4 x 4 of the cell's 8 x 8 sub-samples
     assert vpe[0, 64, 64] == pytest.approx(0.6) and bob[4, 64, 64] == pytest.approx(0.9 * 16 / 64)
+
+
+# --- the vectorised BoBEV rasteriser equals the box-by-box loop it replaced ----------------------------------------
+
+from lifcore.boxes import YAW, H, L, W, as_boxes, bev_corners  # noqa: E402
+from lifcore.raster import BOBEV_CHANNELS, BOBEV_SCALE, SUBSAMPLES  # noqa: E402
+from lifcore.rotations import wrap_angle  # noqa: E402
+
+
+def _reference_rasterize_boxes(boxes_bev, scores, grid):
+    """The box-by-box loop the vectorised rasteriser replaced (what stage 2 was trained with)."""
+    b = as_boxes(boxes_bev)
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(b) != len(s):
+        raise ValueError(f"{len(b)} boxes but {len(s)} scores")
+    out = np.zeros((len(BOBEV_CHANNELS), *grid.shape), dtype=np.float32)
+    if len(b) == 0:
+        return out
+    n = SUBSAMPLES
+    sub = (np.arange(n) + 0.5) / n  # sub-sample offsets inside a cell, in cells
+    corners = bev_corners(b)
+    for i in range(len(b)):
+        box, sc = b[i], float(np.clip(s[i], 0.0, 1.0)) if np.isfinite(s[i]) else 0.0
+        if not np.all(np.isfinite(box)):
+            continue
+        lo = grid.xy_to_cell_float(corners[i].min(axis=0))
+        hi = grid.xy_to_cell_float(corners[i].max(axis=0))
+        r0, c0 = max(0, int(np.floor(lo[0]))), max(0, int(np.floor(lo[1])))
+        r1, c1 = min(grid.height, int(np.floor(hi[0])) + 1), min(grid.width, int(np.floor(hi[1])) + 1)
+        cov = np.zeros((max(0, r1 - r0), max(0, c1 - c0)))
+        if cov.size:
+            rows = (np.arange(r0, r1)[:, None] + sub[None, :]).reshape(-1)  # (R*n,)
+            cols = (np.arange(c0, c1)[:, None] + sub[None, :]).reshape(-1)  # (C*n,)
+            rr, cc = np.meshgrid(rows, cols, indexing="ij")
+            xy = grid.cell_to_xy(np.stack([rr, cc], axis=-1)) - box[:2]
+            c, sn = np.cos(box[YAW]), np.sin(box[YAW])
+            along = xy[..., 0] * c + xy[..., 1] * sn
+            across = -xy[..., 0] * sn + xy[..., 1] * c
+            inside = (np.abs(along) <= box[L] / 2) & (np.abs(across) <= box[W] / 2)
+            cov = inside.reshape(r1 - r0, n, c1 - c0, n).mean(axis=(1, 3))
+        centre_rc, centre_in = grid.xy_to_cell(box[None, :2])
+        if centre_in[0] and cov.size:  # the centre cell lies inside the footprint's window
+            rc0 = (int(centre_rc[0, 0]) - r0, int(centre_rc[0, 1]) - c0)
+            cov[rc0] = max(cov[rc0], 1.0 / n**2)
+        loc_r, loc_c = np.nonzero(cov)
+        if len(loc_r) == 0:
+            continue
+        cells_r, cells_c = loc_r + r0, loc_c + c0
+        value = (sc * cov[loc_r, loc_c]).astype(np.float32)
+        take = value > out[4, cells_r, cells_c]
+        cells_r, cells_c, value = cells_r[take], cells_c[take], value[take]
+        attrs = np.array([box[W], box[H], box[L], wrap_angle(box[YAW])]) / BOBEV_SCALE[:4]
+        out[:4, cells_r, cells_c] = attrs[:, None].astype(np.float32)
+        out[4, cells_r, cells_c] = value
+    return out
+
+
+@pytest.mark.parametrize("grid", [BevGrid(), BevGrid(cell_m=3.2), BevGrid(-20, 30, -40, 10, 0.5)],
+                         ids=["1.6m", "3.2m", "offset-0.5m"])
+def test_vectorised_box_raster_equals_the_loop_bit_for_bit(grid):
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        n = int(rng.integers(0, 250))
+        b = np.column_stack([rng.uniform(-110, 110, n), rng.uniform(-110, 110, n), rng.uniform(0, 2, n),
+                             rng.uniform(0.5, 13, n), rng.uniform(0.3, 5, n), rng.uniform(1, 3, n),
+                             rng.uniform(-4, 4, n)])
+        s = rng.uniform(0, 1, n)
+        if n > 3:  # exact duplicates and equal scores: the first box must own the cell, as in the loop
+            b[1], s[1] = b[0], s[0]
+            b[3, :2] = b[2, :2] + 0.3
+            s[2] = np.nan
+        np.testing.assert_array_equal(raster.rasterize_boxes(b, s, grid), _reference_rasterize_boxes(b, s, grid))

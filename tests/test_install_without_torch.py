@@ -23,6 +23,6 @@ def test_core_data_and_edge_modules_import_without_torch():
             "sim_link.uav3d.reader", "sim_link.replay.swarm", "sim_link.radio.emulator", "edge.pose.source",
             "edge.preprocess", "edge.results", "sim_link.data_cli", "lif.eval_cli", "edge.model_files",
             "edge.exchange", "edge.inbox", "edge.camera", "edge.config", "edge.checks", "edge.detector", "edge.node",
-            "edge.run", "edge.swarm", "edge.cli"]
+            "edge.run", "edge.swarm", "edge.cli", "edge.bench", "lif.bench"]
     r = _run("import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods))
     assert r.returncode == 0, r.stderr

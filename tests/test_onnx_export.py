@@ -5,10 +5,12 @@ import hashlib
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+ROOT = Path(__file__).resolve().parents[1]
 torch = pytest.importorskip("torch", reason="needs the [train] extra")
 onnx = pytest.importorskip("onnx")
 
@@ -230,3 +232,20 @@ def test_precision_bench_scores_torch_fp32_and_int8_on_the_same_split(tiny_run, 
     for m in ("No fusion", "LIF full"):
         assert table[f"{m}, onnxruntime FP32"]["mAP"] == pytest.approx(table[f"{m}, torch"]["mAP"], abs=0.01)
     assert all(0.0 <= r["mAP"] <= 1.0 for r in table.values())
+
+
+@pytest.mark.slow
+def test_shipped_onnx_models_are_what_lif_export_writes_from_the_shipped_weights(tmp_path):
+    """edge/models/default is `lif export --weights export/weights/default --int8` output, byte for byte."""
+    from edge.model_files import sha256_of
+    from export.onnx_export import export_run
+
+    shipped = ROOT / "edge" / "models" / "default"
+    manifest = json.loads((shipped / "manifest.json").read_text())
+    for src in manifest["sources"]:  # made from the checkpoints that are shipped now
+        assert sha256_of(ROOT / "export" / "weights" / "default" / src["file"]) == src["sha256"], src["file"]
+    for f in manifest["files"]:
+        assert sha256_of(shipped / f["file"]) == f["sha256"], f["file"]
+    export_run(ROOT / "export" / "weights" / "default", tmp_path, int8=True)
+    again = json.loads((tmp_path / "manifest.json").read_text())
+    assert [(f["file"], f["sha256"]) for f in again["files"]] == [(f["file"], f["sha256"]) for f in manifest["files"]]

@@ -1,0 +1,595 @@
+"""``lif bench edge``: the edge runtime benchmark -- one UAV's full LIF frame per backend, as a table.
+
+    lif bench edge [--models edge/models/default] [--weights export/weights/default]
+                   [--dataset data/val10 --split val] [--frames 30] [--warmup 3] [--threads 2]
+                   [--backends ort-fp32,ort-int8,torch] [--json FILE]
+
+What one iteration measures (the node's steps of :mod:`edge.node`, without the radio): for the ego
+(UAV 0) of one keyframe of 5 UAVs, ``perceive`` (image resize, sampling geometry, encoder, decode and
+2D projection) -> ``request`` (:func:`edge.exchange.build_request`) -> ``select`` (:func:`edge.exchange.select_answer`
+against a request built from UAV 1's heatmap, then :func:`edge.exchange.answer_messages` encodes it) ->
+``fuse`` (VPE + BoBEV rasters, the fusion network, decode). Signing and sending are not included.
+The peers' data the ego fuses (what UAVs 1-4 answer the ego's request, :func:`edge.exchange.select_answer`
+with no byte budget) and UAV 1's heatmap are computed once with the FP32 ONNX detector, so every
+backend fuses the same inputs.
+
+Backends (the same :class:`~edge.detector.LifDetector` numpy code; only the two network runners differ):
+``ort-fp32`` (``encoder.onnx`` + ``fusion_full.onnx``), ``ort-int8`` (their ``_int8`` files), ``torch``
+(the run folder's eager modules, :mod:`export.torch_runner`; needs torch). Each backend runs in its own
+subprocess (``python -m edge.bench --worker``), so its peak RSS (:func:`peak_rss_mib`) is its own. Latencies are
+wall-clock milliseconds (``time.perf_counter``): median, 90th percentile and minimum over ``--frames``
+iterations after ``--warmup``; Hz = 1000 / median frame ms. Each row also says how many cores other
+processes kept busy while it was measured (from /proc/stat): on a shared machine that, not the backend,
+can double a row's times (torch's OpenMP spin-waiting suffers most; ``OMP_WAIT_POLICY=PASSIVE`` is passed
+through to the workers and recorded).
+
+Model cost is counted from the FP32 ONNX graphs at the frame's real input shapes (:func:`graph_gflop`);
+achieved GFLOP/s = (encoder + fusion GFLOP) / (encoder + fusion median seconds), beside DESIGN §7's
+~240 GFLOP/s fp32 matrix-product peak of the 2-core reference machine. This module does not import torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.camera import CameraFrame
+from edge.detector import LifDetector, LifOnnxDetector
+from edge.exchange import ExchangeConfig, answer_messages, build_request, select_answer
+from edge.inbox import PeerData
+from edge.model_files import ENCODER_FILE, fusion_file, int8_file
+from edge.node import frame_cameras
+from edge.preprocess import frame_geometry, slot_geometry
+
+F64 = NDArray[np.float64]
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_MODELS = REPO / "edge" / "models" / "default"
+DEFAULT_WEIGHTS = REPO / "export" / "weights" / "default"
+BACKENDS = ("ort-fp32", "ort-int8", "torch")
+FUSION_VARIANT = "full"
+ORT_FILES = {"ort-fp32": (ENCODER_FILE, fusion_file(FUSION_VARIANT)),
+             "ort-int8": (int8_file(ENCODER_FILE), int8_file(fusion_file(FUSION_VARIANT)))}
+# per-stage latency keys, in frame order (LifDetector.perceive, then the exchange, then LifDetector.fuse)
+STAGES = ("images", "geometry", "encoder", "decode", "request", "select", "rasterise", "fusion", "fused_decode")
+FRAME = "frame"  # the whole UAV frame, cameras to fused boxes
+PEAK_GFLOPS_FP32 = 240.0  # DESIGN §7: torch fp32 matmul on the reference machine's 2 cores, GFLOP/s
+TARGET_HZ = 10.0  # DESIGN §7: a full UAV frame at >= 10 Hz on 2 CPU cores
+EGO, REQUESTER = 0, 1  # the measured UAV; the peer whose request the ego answers
+SYNTH_SEED, SYNTH_SCENE, SYNTH_SIZE_PX = 0, 1, (400, 225)  # the default keyframe: val scene 1, frame 0
+TORCH_MISSING = "torch not installed"
+# environment that changes how the thread pools behave (OMP_WAIT_POLICY=PASSIVE stops OpenMP's spin-waiting,
+# which costs torch most when other work shares the cores); recorded with the machine
+THREAD_ENV = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "MKL_NUM_THREADS",
+              "OPENBLAS_NUM_THREADS")
+
+
+# --- inputs --------------------------------------------------------------------------------------------------------
+
+def frame_of_sample(sample: Any, uav_index: int) -> CameraFrame:
+    """One UAV of a :class:`~sim_link.uav3d.records.Sample` as the camera frame the node receives
+    (as :meth:`edge.camera.ReplayCameraSource.frames_for_index` builds it; K at the images' size)."""
+    from lifcore.transforms import invert_transform
+
+    uav = sample.uavs[uav_index]
+    body_from_world = invert_transform(uav.world_from_body)
+    images, Ks, mounts = [], [], []
+    for view in uav.cameras:
+        img = view.image()
+        h, w = img.shape[:2]
+        cam = view.camera if (w, h) == (view.camera.width_px, view.camera.height_px) else view.camera.resized(w, h)
+        images.append(img)
+        Ks.append(cam.K)
+        mounts.append(body_from_world @ cam.world_from_cam)
+    return CameraFrame(int(sample.timestamp_us), int(sample.frame_index), tuple(images), np.stack(Ks),
+                       np.stack(mounts), f"synth:{sample.scene_name}:uav{uav_index}",
+                       np.array(uav.world_from_body, dtype=np.float64))
+
+
+def synthetic_frames(seed: int = SYNTH_SEED, scene: int = SYNTH_SCENE,
+                     size_px: tuple[int, int] = SYNTH_SIZE_PX) -> tuple[list[CameraFrame], dict[str, Any]]:
+    """Every UAV's frame of the first keyframe of a streamed synthetic scene (no data on disk needed)."""
+    from sim_link.synth import stream_samples
+
+    sample = next(stream_samples(seed, [scene], 1, size_px))
+    frames = [frame_of_sample(sample, u) for u in range(len(sample.uavs))]
+    return frames, {"source": "synthetic", "seed": seed, "scene": sample.scene_name,
+                    "frame_index": int(sample.frame_index), "render_size_px": list(size_px)}
+
+
+def dataset_frames(dataset: str | Path, split: str) -> tuple[list[CameraFrame], dict[str, Any]]:
+    """Every UAV's frame of the first keyframe of the first scene of a UAV3D-format split.
+
+    Raises :class:`~edge.camera.CameraSourceError` for a missing dataset, split or scene.
+    """
+    from edge.camera import ReplayCameraSource
+    from sim_link.uav3d.reader import Uav3dDataset
+
+    try:
+        ds = Uav3dDataset(dataset, split)
+    except (FileNotFoundError, ValueError) as exc:
+        from edge.camera import CameraSourceError
+
+        raise CameraSourceError(f"dataset {dataset} ({split}): {exc}") from None
+    scene = ds.scene_names[0]
+    first = ReplayCameraSource(dataset, split, scene, 0)
+    k = first.frame_indices[0]
+    n_uavs = len(first.sample(k).uavs)
+    frames = [first.frames_for_index(k)] + [ReplayCameraSource(dataset, split, scene, u).frames_for_index(k)
+                                            for u in range(1, n_uavs)]
+    return frames, {"source": "dataset", "dataset": str(dataset), "split": split, "scene": scene, "frame_index": k}
+
+
+def _pose(frame: CameraFrame) -> F64:
+    if frame.gt_world_from_body is None:
+        raise ValueError(f"{frame.source} has no pose")
+    return np.asarray(frame.gt_world_from_body, dtype=np.float64)
+
+
+def prepare_inputs(frames: Sequence[CameraFrame], model_dir: str | Path, threads: int,
+                   exchange: ExchangeConfig) -> dict[str, np.ndarray]:
+    """The arrays every worker reads: the ego's frame, the peers' answers, the requester's heatmap.
+
+    Runs the FP32 ONNX detector once on every UAV: the ego's own request (from its FP32 heatmap) is
+    what UAVs 1.. answer (:func:`edge.exchange.select_answer`, no byte budget); their selected boxes and
+    centres, concatenated, are the ego's peer data. Raises ValueError for fewer than 2 UAVs.
+    """
+    from lifcore.mavlink import codec
+
+    if len(frames) < 2:
+        raise ValueError(f"the keyframe has {len(frames)} UAV(s); the benchmark needs an ego and a peer")
+    det = LifOnnxDetector(model_dir, *ORT_FILES["ort-fp32"], threads=threads)
+    perceptions = []
+    for f in frames:
+        pose = _pose(f)
+        perceptions.append(det.perceive(f.images_bgr, frame_cameras(f, pose), pose[:2, 3]))
+    ego_frame, ego = frames[EGO], perceptions[EGO]
+    msg, _ = build_request(ego.results.heatmap, det.grid, ego.origin_xy_world_m, ego_frame.t_capture_us, 0, exchange)
+    ego_request = [codec.decode_uncertainty_request(msg)]
+    boxes, b_scores, centres, c_scores = [], [], [], []
+    for u, p in enumerate(perceptions):
+        if u == EGO:
+            continue
+        _, u_map = build_request(p.results.heatmap, det.grid, p.origin_xy_world_m, frames[u].t_capture_us, 0,
+                                 exchange)
+        sel = select_answer(p.results, u_map, det.grid, p.origin_xy_world_m, ego_request, exchange, None)
+        bi, ci = np.asarray(sel.box_indices, np.int64), np.asarray(sel.centre_indices, np.int64)
+        boxes.append(p.results.boxes_world[bi])
+        b_scores.append(p.results.box_scores[bi])
+        centres.append(p.results.centres_xy_world[ci])
+        c_scores.append(p.results.centre_scores[ci])
+    req = perceptions[REQUESTER]
+    return {
+        "images": np.stack(ego_frame.images_bgr), "K": ego_frame.K, "body_from_cam": ego_frame.body_from_cam,
+        "world_from_body": _pose(ego_frame), "t_capture_us": np.array(ego_frame.t_capture_us, np.int64),
+        "peer_boxes_world": np.concatenate(boxes).reshape(-1, 7), "peer_box_scores": np.concatenate(b_scores),
+        "peer_centres_xy_world": np.concatenate(centres).reshape(-1, 2),
+        "peer_centre_confidences": np.concatenate(c_scores),
+        "peer_counts": np.array([[len(b), len(c)] for b, c in zip(b_scores, c_scores, strict=True)], np.int64),
+        "requester_heatmap": req.results.heatmap, "requester_origin_xy_world": req.origin_xy_world_m,
+        "requester_t_capture_us": np.array(frames[REQUESTER].t_capture_us, np.int64),
+    }
+
+
+def slot_rows(inputs: dict[str, np.ndarray], meta: dict[str, Any]) -> int:
+    """The encoder's ``sample_grid`` rows (S·D·H) for the ego's frame: the dynamic axis of its input."""
+    from edge.detector import grid_from_metadata
+
+    frame = _frame_from_inputs(inputs)
+    w, h = int(meta["image_width_px"]), int(meta["image_height_px"])
+    pose = inputs["world_from_body"]
+    g, valid, _ = frame_geometry(frame_cameras(frame, pose), grid_from_metadata(meta), pose[:2, 3], w, h)
+    grid, _ = slot_geometry(g, valid, h)
+    return int(grid.shape[0])
+
+
+def _frame_from_inputs(inputs: dict[str, np.ndarray]) -> CameraFrame:
+    return CameraFrame(int(inputs["t_capture_us"]), 0, tuple(np.asarray(inputs["images"])), inputs["K"],
+                       inputs["body_from_cam"], "bench", inputs["world_from_body"])
+
+
+# --- model cost ----------------------------------------------------------------------------------------------------
+
+def graph_gflop(path: str | Path, input_shapes: dict[str, Sequence[int]] | None = None) -> dict[str, Any]:
+    """GFLOP (1e9 floating-point operations) of one run of an ONNX graph at the given input shapes.
+
+    ``input_shapes`` fixes graph inputs (e.g. the dynamic ``slot_rows`` axis of ``sample_grid``) before
+    ``onnx.shape_inference``. Counted, a multiply-add as 2 FLOP: Conv 2·N·Cout·Hout·Wout·(Cin/group)·kh·kw
+    (bias ignored), GridSample 8·N·C·Hout·Wout (4 bilinear taps, one multiply-add each), MatMul 2·|Y|·K,
+    Gemm 2·M·N·K. Ignored (memory-bound, a small share here): element-wise ops (Relu, Add, Mul, Sigmoid,
+    Div, Clip), Resize, Pad, ReduceSum, reshapes/transposes/concats, and Quantize/DequantizeLinear.
+    Returns {"gflop": total, "by_op": {op: gflop}, "nodes": counted nodes}. Raises ValueError when a
+    counted node's shapes cannot be inferred.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    for inp in model.graph.input:
+        if input_shapes and inp.name in input_shapes:
+            dims = inp.type.tensor_type.shape.dim
+            want = list(input_shapes[inp.name])
+            if len(dims) != len(want):
+                raise ValueError(f"{path}: input {inp.name} has {len(dims)} axes, got shape {want}")
+            for d, v in zip(dims, want, strict=True):
+                d.Clear()
+                d.dim_value = int(v)
+    model = onnx.shape_inference.infer_shapes(model, strict_mode=True)
+    shapes: dict[str, tuple[int, ...] | None] = {}
+    for vi in [*model.graph.input, *model.graph.value_info, *model.graph.output]:
+        dims = vi.type.tensor_type.shape.dim
+        shapes[vi.name] = tuple(d.dim_value for d in dims) if all(d.HasField("dim_value") for d in dims) else None
+    for t in model.graph.initializer:
+        shapes[t.name] = tuple(t.dims)
+    for n in model.graph.node:
+        if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
+            shapes[n.output[0]] = tuple(numpy_helper.to_array(n.attribute[0].t).shape)
+
+    def shape(name: str, node: Any) -> tuple[int, ...]:
+        s = shapes.get(name)
+        if s is None:
+            raise ValueError(f"{path}: shape of {name!r} ({node.op_type} {node.name}) could not be inferred")
+        return s
+
+    by_op: dict[str, float] = {}
+    counted = 0
+    for n in model.graph.node:
+        if n.op_type == "Conv":
+            w, y = shape(n.input[1], n), shape(n.output[0], n)
+            flop = 2.0 * y[0] * y[1] * float(np.prod(y[2:])) * w[1] * float(np.prod(w[2:]))
+        elif n.op_type == "GridSample":
+            flop = 8.0 * float(np.prod(shape(n.output[0], n)))
+        elif n.op_type == "MatMul":
+            a, y = shape(n.input[0], n), shape(n.output[0], n)
+            flop = 2.0 * float(np.prod(y)) * a[-1]
+        elif n.op_type == "Gemm":
+            a, y = shape(n.input[0], n), shape(n.output[0], n)
+            trans_a = any(at.name == "transA" and at.i for at in n.attribute)
+            flop = 2.0 * float(np.prod(y)) * (a[0] if trans_a else a[1])
+        else:
+            continue
+        by_op[n.op_type] = by_op.get(n.op_type, 0.0) + flop / 1e9
+        counted += 1
+    return {"gflop": sum(by_op.values()), "by_op": by_op, "nodes": counted}
+
+
+def model_gflop(model_dir: str | Path, n_slot_rows: int) -> dict[str, Any]:
+    """GFLOP of the FP32 encoder (at ``n_slot_rows`` sample_grid rows) and fusion model of one UAV frame.
+
+    The INT8 files are the same graphs with quantize/dequantize nodes: the same count applies to them.
+    """
+    from edge.model_files import read_metadata
+
+    d = Path(model_dir)
+    enc_file, fus_file = ORT_FILES["ort-fp32"]
+    g = read_metadata(d / enc_file)["bev_grid"]
+    enc = graph_gflop(d / enc_file, {"sample_grid": (1, n_slot_rows, int(g["cols"]), 2)})
+    fus = graph_gflop(d / fus_file)
+    return {"encoder": enc["gflop"], "fusion": fus["gflop"], "total": enc["gflop"] + fus["gflop"],
+            "encoder_by_op": enc["by_op"], "fusion_by_op": fus["by_op"], "sample_grid_rows": n_slot_rows,
+            "counted": "Conv, GridSample, MatMul, Gemm (multiply-add = 2 FLOP); other ops ignored",
+            "peak_gflops_fp32_design": PEAK_GFLOPS_FP32}
+
+
+# --- the worker: one backend in its own process --------------------------------------------------------------------
+
+def make_backend(backend: str, model_dir: str | Path, weights: str | Path, threads: int) -> LifDetector:
+    """The detector of one backend name (see the module docstring). Raises ImportError without torch."""
+    if backend in ORT_FILES:
+        return LifOnnxDetector(model_dir, *ORT_FILES[backend], threads=threads, name=backend)
+    if backend == "torch":
+        import torch  # noqa: F401  (ImportError here = the torch row's "torch not installed")
+
+        from export.torch_runner import torch_detector
+
+        return torch_detector(weights, model_dir, threads, FUSION_VARIANT, name=backend)
+    raise ValueError(f"unknown backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+
+
+def _cpu_snapshot() -> tuple[float, float | None, float]:
+    """(wall s, CPU s every process spent busy on all cores -- None without /proc/stat --, this process's CPU s)."""
+    busy = None
+    try:
+        with open("/proc/stat", encoding="utf-8") as f:
+            v = [float(x) for x in f.readline().split()[1:]]
+        # user nice system idle iowait irq softirq steal (guest time is inside user): busy = all but idle, iowait
+        busy = (sum(v[:8]) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        pass
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return time.perf_counter(), busy, ru.ru_utime + ru.ru_stime
+
+
+def others_cores(start: tuple[float, float | None, float], end: tuple[float, float | None, float]) -> float | None:
+    """Cores other processes kept busy on average between two :func:`_cpu_snapshot` (0 = the machine was ours)."""
+    wall = end[0] - start[0]
+    if start[1] is None or end[1] is None or wall <= 0:
+        return None
+    return max(0.0, ((end[1] - start[1]) - (end[2] - start[2])) / wall)
+
+
+def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup: int,
+            exchange: ExchangeConfig, progress: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Run the ego's full UAV frame ``warmup + frames`` times; latencies (ms) per stage of the last ``frames``.
+
+    Returns {"samples_ms": {stage: [ms per frame]}, "fused_boxes": boxes of the last frame, "fused_method",
+    "others_cores": cores other processes used meanwhile (:func:`others_cores`)}.
+    """
+    from lifcore.mavlink import codec
+
+    frame = _frame_from_inputs(inputs)
+    pose = np.asarray(inputs["world_from_body"], dtype=np.float64)
+    origin = pose[:2, 3].copy()
+    peers = PeerData(inputs["peer_boxes_world"], inputs["peer_box_scores"], inputs["peer_centres_xy_world"],
+                     inputs["peer_centre_confidences"], tuple(range(1, 1 + len(inputs["peer_counts"]))))
+    msg, _ = build_request(inputs["requester_heatmap"], det.grid, inputs["requester_origin_xy_world"],
+                           int(inputs["requester_t_capture_us"]), 0, exchange)
+    requests = [codec.decode_uncertainty_request(msg)]  # as the ego's inbox holds UAV 1's request
+    samples: dict[str, list[float]] = {s: [] for s in (*STAGES, FRAME)}
+    fused = None
+    start = _cpu_snapshot()
+    for i in range(warmup + frames):
+        if i == warmup:
+            start = _cpu_snapshot()
+        t_frame = time.perf_counter()
+        perception = det.perceive(frame.images_bgr, frame_cameras(frame, pose), origin)
+        t0 = time.perf_counter()
+        _, u = build_request(perception.results.heatmap, det.grid, origin, frame.t_capture_us, i % 65536, exchange)
+        t_request = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        sel = select_answer(perception.results, u, det.grid, origin, requests, exchange, None)  # no byte budget
+        answer_messages(perception.results, sel, origin, frame.t_capture_us, i % 65536)
+        t_select = (time.perf_counter() - t0) * 1e3
+        fused = det.fuse(perception, peers)
+        t_total = (time.perf_counter() - t_frame) * 1e3
+        if i >= warmup:
+            lat = {**perception.latency_ms, "request": t_request, "select": t_select, **fused.latency_ms,
+                   FRAME: t_total}
+            for s in samples:
+                samples[s].append(float(lat.get(s, 0.0)))
+        if progress is not None:
+            progress()
+    return {"samples_ms": samples, "fused_boxes": len(fused.scores) if fused else 0,
+            "fused_method": fused.method if fused else "", "others_cores": others_cores(start, _cpu_snapshot())}
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident set size since its exec, MiB.
+
+    Linux: ``VmHWM`` of /proc/self/status (KiB). ``getrusage(RUSAGE_SELF).ru_maxrss`` (KiB on Linux) is
+    kept across execve, so a worker would report its parent's peak (the process that forked it holds
+    onnxruntime and the frames); it is the fallback where /proc is absent.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text(encoding="utf-8").splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def worker_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m edge.bench --worker BACKEND ...``: measure one backend, write its JSON to ``--out``."""
+    p = argparse.ArgumentParser(prog="python -m edge.bench", description="one backend of `lif bench edge`")
+    p.add_argument("--worker", required=True, choices=BACKENDS)
+    p.add_argument("--inputs", required=True, help="the .npz of prepare_inputs")
+    p.add_argument("--out", required=True, help="JSON file to write")
+    p.add_argument("--models", default=str(DEFAULT_MODELS))
+    p.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    out: dict[str, Any] = {"backend": a.worker}
+    rc = 0
+    try:
+        with np.load(a.inputs) as z:
+            inputs = {k: z[k] for k in z.files}
+        t0 = time.perf_counter()
+        det = make_backend(a.worker, a.models, a.weights, a.threads)
+        out["load_s"] = time.perf_counter() - t0
+        from tqdm import tqdm
+
+        with tqdm(total=a.warmup + a.frames, desc=f"{a.worker:<8}", unit="frame", disable=a.no_progress,
+                  file=sys.stderr, leave=True) as bar:
+            out.update(measure(det, inputs, a.frames, a.warmup, ExchangeConfig(), lambda: bar.update(1)))
+    except ImportError as exc:
+        if a.worker == "torch" and (exc.name or "").split(".")[0] == "torch":
+            out["error"] = TORCH_MISSING
+        else:
+            traceback.print_exc()
+            out["error"], rc = f"{type(exc).__name__}: {exc}", 1
+    except Exception as exc:  # reported in the backend's row; the traceback goes to stderr
+        traceback.print_exc()
+        out["error"], rc = f"{type(exc).__name__}: {exc}", 1
+    out["peak_rss_mib"] = peak_rss_mib()
+    out["load_avg_1m"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None  # others' work shows here
+    Path(a.out).write_text(json.dumps(out) + "\n", encoding="utf-8")
+    return rc
+
+
+def _worker_env(threads: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # the node's budget for every pool
+        env[k] = str(threads)
+    return env
+
+
+def run_worker(backend: str, inputs_npz: Path, out_json: Path, model_dir: str | Path, weights: str | Path,
+               frames: int, warmup: int, threads: int, progress: bool = True) -> dict[str, Any]:
+    """One backend in its own ``python -m edge.bench --worker`` process; its raw result (or {"error": ...})."""
+    cmd = [sys.executable, "-m", "edge.bench", "--worker", backend, "--inputs", str(inputs_npz), "--out",
+           str(out_json), "--models", str(Path(model_dir).resolve()), "--weights", str(Path(weights).resolve()),
+           "--frames", str(frames), "--warmup", str(warmup), "--threads", str(threads)]
+    if not progress:
+        cmd.append("--no-progress")
+    r = subprocess.run(cmd, env=_worker_env(threads), cwd=str(REPO), check=False)
+    if not out_json.is_file():
+        return {"backend": backend, "error": f"worker exited with status {r.returncode} (see its output above)"}
+    return json.loads(out_json.read_text(encoding="utf-8"))
+
+
+# --- the parent: inputs, workers, table ----------------------------------------------------------------------------
+
+def _stats(values_ms: Sequence[float]) -> dict[str, float]:
+    v = np.asarray(values_ms, dtype=np.float64)
+    return {"median_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90)), "min_ms": float(v.min())}
+
+
+def summarise(raw: dict[str, Any], gflop: dict[str, Any]) -> dict[str, Any]:
+    """A worker's samples -> the JSON row: median/p90 per stage and frame, Hz, peak RSS, achieved GFLOP/s."""
+    row: dict[str, Any] = {"peak_rss_mib": raw.get("peak_rss_mib")}
+    if "error" in raw:
+        return {"error": raw["error"], **row}
+    s = raw["samples_ms"]
+    frame = _stats(s[FRAME])
+    stages = {k: _stats(s[k]) for k in STAGES}
+    net_s = (stages["encoder"]["median_ms"] + stages["fusion"]["median_ms"]) / 1e3
+    gflops = gflop["total"] / net_s if net_s > 0 else None
+    return {**frame, "hz": 1e3 / frame["median_ms"], "stages": stages, **row, "gflops_per_s": gflops,
+            "pct_of_peak": 100.0 * gflops / PEAK_GFLOPS_FP32 if gflops else None, "frames": len(s[FRAME]),
+            "fused_boxes": raw.get("fused_boxes"), "load_s": raw.get("load_s"), "load_avg_1m": raw.get("load_avg_1m"),
+            "others_cores": raw.get("others_cores")}
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, core counts and library versions (torch's read from its metadata, not imported)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable, "platform": platform.platform(),
+            "python": platform.python_version(), "numpy": np.__version__, "onnxruntime": _version("onnxruntime"),
+            "torch": _version("torch"), "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "env": {k: os.environ[k] for k in THREAD_ENV if k in os.environ}}
+
+
+def _ratio(rows: dict[str, Any], a: str, b: str) -> float | None:
+    ra, rb = rows.get(a, {}), rows.get(b, {})
+    if "median_ms" in ra and "median_ms" in rb:
+        return ra["median_ms"] / rb["median_ms"]
+    return None
+
+
+def run_bench(backends: Sequence[str], model_dir: str | Path = DEFAULT_MODELS, weights: str | Path = DEFAULT_WEIGHTS,
+              dataset: str | Path | None = None, split: str = "val", frames: int = 30, warmup: int = 3,
+              threads: int = 2, progress: bool = True) -> dict[str, Any]:
+    """The whole benchmark (see the module docstring); returns the JSON document.
+
+    Raises ValueError for an unknown backend or bad counts, :class:`~edge.model_files.ModelFileError` for
+    bad models and :class:`~edge.camera.CameraSourceError` for a dataset that cannot be read.
+    """
+    from edge.model_files import read_metadata
+
+    unknown = [b for b in backends if b not in BACKENDS]
+    if unknown or not backends:
+        raise ValueError(f"unknown backend(s) {unknown or '(none given)'}: choose from {', '.join(BACKENDS)}")
+    if frames < 1 or warmup < 0 or threads < 1:
+        raise ValueError(f"need frames >= 1, warmup >= 0, threads >= 1 (got {frames}, {warmup}, {threads})")
+    fr, source = dataset_frames(dataset, split) if dataset else synthetic_frames()
+    exchange = ExchangeConfig()
+    inputs = prepare_inputs(fr, model_dir, threads, exchange)
+    meta = read_metadata(Path(model_dir) / ENCODER_FILE)
+    gflop = model_gflop(model_dir, slot_rows(inputs, meta))
+    h, w = inputs["images"].shape[1:3]
+    doc: dict[str, Any] = {
+        "machine": machine_info(),
+        "inputs": {**source, "uavs": len(fr), "ego_uav": EGO, "requester_uav": REQUESTER,
+                   "cameras": int(inputs["images"].shape[0]), "image_size_px": [int(w), int(h)],
+                   "model_input_px": [int(meta["image_width_px"]), int(meta["image_height_px"])],
+                   "peer_boxes": len(inputs["peer_box_scores"]),
+                   "peer_centres": len(inputs["peer_centre_confidences"]),
+                   "peer_counts": {str(u + 1): [int(b), int(c)] for u, (b, c) in enumerate(inputs["peer_counts"])},
+                   "frames": frames, "warmup": warmup, "threads": threads, "fusion_variant": FUSION_VARIANT},
+        "gflop": gflop, "backends": {}, "ratios": {},
+    }
+    with tempfile.TemporaryDirectory(prefix="lif-bench-") as tmp:
+        npz = Path(tmp) / "inputs.npz"
+        np.savez(npz, **inputs)
+        for b in backends:
+            raw = run_worker(b, npz, Path(tmp) / f"{b}.json", model_dir, weights, frames, warmup, threads, progress)
+            doc["backends"][b] = summarise(raw, gflop)
+    rows = doc["backends"]
+    doc["ratios"] = {"torch_over_ort_fp32": _ratio(rows, "torch", "ort-fp32"),
+                     "ort_fp32_over_ort_int8": _ratio(rows, "ort-fp32", "ort-int8"),
+                     "target_hz": TARGET_HZ,
+                     "meets_target": [b for b, r in rows.items() if r.get("hz", 0.0) >= TARGET_HZ]}
+    return doc
+
+
+def _f(v: float | None, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def format_table(doc: dict[str, Any]) -> str:
+    """The benchmark document as a fixed-width table with the ratios and the 10 Hz verdict."""
+    stage_w = 9
+    head = (f"{'backend':<10}{'frame ms':>9}{'p90 ms':>8}{'min ms':>8}{'Hz':>7} |"
+            + "".join(f"{s[:stage_w - 1]:>{stage_w}}" for s in STAGES)
+            + f" |{'RSS MiB':>8}{'GFLOP/s':>9}{'% peak':>7}{'boxes':>6}{'others':>7}")
+    lines = [head, "-" * len(head)]
+    for name, r in doc["backends"].items():
+        if "error" in r:
+            lines.append(f"{name:<10}{r['error']}")
+            continue
+        lines.append(f"{name:<10}{r['median_ms']:>9.1f}{r['p90_ms']:>8.1f}{r['min_ms']:>8.1f}{r['hz']:>7.1f} |"
+                     + "".join(f"{r['stages'][s]['median_ms']:>{stage_w}.1f}" for s in STAGES)
+                     + f" |{_f(r['peak_rss_mib'], '.0f'):>8}{_f(r['gflops_per_s'], '.0f'):>9}"
+                     + f"{_f(r['pct_of_peak'], '.0f'):>7}{r['fused_boxes']:>6}{_f(r['others_cores'], '.2f'):>7}")
+    g, i, m = doc["gflop"], doc["inputs"], doc["machine"]
+    floor_ms = 1e3 * g["total"] / PEAK_GFLOPS_FP32
+    lines += [
+        "",
+        f"stage columns: median ms; frame = cameras in -> fused boxes out, {i['frames']} frames after "
+        f"{i['warmup']} warm-up, {i['threads']} threads; boxes = fused boxes; others = cores other processes "
+        "kept busy meanwhile (above 0: the row was measured on shared cores)",
+        f"model: encoder {g['encoder']:.2f} + fusion {g['fusion']:.2f} = {g['total']:.2f} GFLOP per UAV frame "
+        f"({g['sample_grid_rows']} sample_grid rows); DESIGN §7 peak ~{PEAK_GFLOPS_FP32:.0f} GFLOP/s fp32 matmul "
+        f"-> networks >= {floor_ms:.0f} ms",
+        f"inputs: {i['source']} {i['scene']} frame {i['frame_index']}, UAV {i['ego_uav']} of {i['uavs']}, "
+        f"{i['cameras']} cameras {i['image_size_px'][0]}x{i['image_size_px'][1]} -> "
+        f"{i['model_input_px'][0]}x{i['model_input_px'][1]}; peers sent {i['peer_boxes']} boxes, "
+        f"{i['peer_centres']} centres",
+        f"machine: {m['cpu']}, {m['usable_cores']}/{m['cores']} cores, onnxruntime {m['onnxruntime']}, "
+        f"torch {m['torch'] or '-'}, load average {_f(m['load_avg_1m'], '.2f')} at the start",
+    ]
+    r = doc["ratios"]
+    lines.append(f"full frame: torch / ORT-FP32 = {_f(r['torch_over_ort_fp32'], '.2f')}x, "
+                 f"ORT-FP32 / ORT-INT8 = {_f(r['ort_fp32_over_ort_int8'], '.2f')}x")
+    ok = r["meets_target"]
+    lines.append(f">= {TARGET_HZ:.0f} Hz on {i['threads']} threads: {', '.join(ok) if ok else 'no backend'}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(worker_main())

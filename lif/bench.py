@@ -1,0 +1,101 @@
+"""``lif bench``: benchmarks that print tables (and write them as JSON).
+
+    lif bench edge [--models DIR] [--weights DIR] [--dataset DIR --split val] [--frames 30] [--warmup 3]
+                   [--threads 2] [--backends ort-fp32,ort-int8,torch] [--json FILE]
+
+``edge``: one UAV's full LIF frame (perceive, request, answer selection, fusion) per runtime backend:
+latency per stage, Hz, peak memory and achieved GFLOP/s (see :mod:`edge.bench`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from edge.bench import BACKENDS as _BACKENDS  # numpy and the edge modules only (no torch, no onnxruntime)
+from edge.bench import DEFAULT_MODELS as _DEFAULT_MODELS
+from edge.bench import DEFAULT_WEIGHTS as _DEFAULT_WEIGHTS
+from edge.bench import ORT_FILES as _ORT_FILES
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Add the ``lif bench`` sub-subcommands (``edge``; later ``bandwidth``, ``robust``, ``gcs``)."""
+    sub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND")
+    p = sub.add_parser("edge", help="the edge runtime: one UAV frame per backend (ms, Hz, RSS, GFLOP/s)",
+                       description="One UAV's full LIF frame (5 cameras, both stages, decoding) per runtime "
+                                   "backend, each in its own process: latency per stage, Hz, peak memory, "
+                                   "achieved GFLOP/s.")
+    p.add_argument("--models", default=str(_DEFAULT_MODELS), help="folder of `lif export` ONNX models "
+                   "(encoder.onnx, fusion_full.onnx and their _int8 files)")
+    p.add_argument("--weights", default=str(_DEFAULT_WEIGHTS),
+                   help="run folder of torch weights for the torch backend (config.toml, stage1.pt, stage2.pt)")
+    p.add_argument("--dataset", default=None, help="UAV3D-format dataset: its split's first keyframe (default: "
+                   "render one synthetic keyframe, val scene 1 at 400x225, no data needed)")
+    p.add_argument("--split", default="val", choices=("train", "val", "test"))
+    p.add_argument("--frames", type=int, default=30, help="measured frames per backend (default 30)")
+    p.add_argument("--warmup", type=int, default=3, help="unmeasured frames first (default 3)")
+    p.add_argument("--threads", type=int, default=2, help="compute threads per backend (default 2)")
+    p.add_argument("--backends", default=",".join(_BACKENDS),
+                   help=f"comma-separated, from {', '.join(_BACKENDS)} (default all)")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.set_defaults(func=edge_main)
+
+
+def _check_paths(args: argparse.Namespace, backends: list[str]) -> None:
+    from lif.cli import CliError
+
+    unknown = [b for b in backends if b not in _BACKENDS]
+    if unknown or not backends:
+        raise CliError(f"--backends: unknown {', '.join(unknown) or '(none given)'}; choose from "
+                       f"{', '.join(_BACKENDS)}")
+    if args.frames < 1 or args.warmup < 0 or args.threads < 1:
+        raise CliError(f"need --frames >= 1, --warmup >= 0, --threads >= 1 (got {args.frames}, {args.warmup}, "
+                       f"{args.threads})")
+    models = Path(args.models)
+    if not models.is_dir():
+        raise CliError(f"models folder {models} not found: export one with `lif export` or use the shipped "
+                       f"{_DEFAULT_MODELS}")
+    # the FP32 pair is always needed: it computes the peers' messages every backend fuses
+    need = {*_ORT_FILES["ort-fp32"], *(f for b in backends for f in _ORT_FILES.get(b, ()))}
+    missing = sorted(f for f in need if not (models / f).is_file())
+    if missing:
+        raise CliError(f"{models} has no {', '.join(missing)} (run `lif export` with --int8 for the _int8 files, "
+                       "or drop that backend from --backends)")
+    if "torch" in backends:
+        w = Path(args.weights)
+        if not w.is_dir():
+            raise CliError(f"weights folder {w} not found (the torch backend needs it; drop torch from "
+                           "--backends to skip it)")
+        missing = [f for f in ("config.toml", "stage1.pt", "stage2.pt") if not (w / f).is_file()]
+        if missing:
+            raise CliError(f"{w} has no {', '.join(missing)}: not a finished `lif train` run (the torch backend "
+                           "needs stage 1 and the full stage-2 checkpoint)")
+    if args.dataset is not None and not Path(args.dataset).is_dir():
+        raise CliError(f"dataset folder {args.dataset} not found: make one with `lif data synth`, or leave "
+                       "--dataset out to render one synthetic keyframe")
+
+
+def edge_main(args: argparse.Namespace) -> int:
+    """``lif bench edge``: run :func:`edge.bench.run_bench`, print its table, write its JSON.
+
+    Exit status 1 when a requested backend failed (other than torch not being installed).
+    """
+    from edge.bench import TORCH_MISSING, format_table, run_bench
+    from edge.camera import CameraSourceError
+    from lif.cli import CliError
+
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    _check_paths(args, backends)
+    try:
+        doc = run_bench(backends, args.models, args.weights, args.dataset, args.split, args.frames, args.warmup,
+                        args.threads)
+    except (CameraSourceError, FileNotFoundError, ValueError) as exc:  # ModelFileError is a ValueError
+        raise CliError(str(exc)) from None
+    print(format_table(doc))
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    failed = [b for b, r in doc["backends"].items() if r.get("error") not in (None, TORCH_MISSING)]
+    return 1 if failed else 0
