@@ -22,7 +22,6 @@ from __future__ import annotations
 import copy
 import math
 import time
-import tomllib
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -144,13 +143,10 @@ class Rig:
     @classmethod
     def load(cls, path: str | Path) -> Rig:
         """Read a calibration TOML file; CameraSourceError naming the file and the key."""
+        from edge.config import read_toml
+
         p = Path(path)
-        if not p.is_file():
-            raise CameraSourceError(f"camera calibration file not found: {p}")
-        try:
-            raw = tomllib.loads(p.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise CameraSourceError(f"{p}: invalid TOML: {exc}") from None
+        raw = read_toml(p, "camera calibration file", CameraSourceError)
         extra = sorted(set(raw) - {"camera"})
         if extra:
             raise CameraSourceError(f"{p}: unknown key(s) {', '.join(extra)}; expected [[camera]] tables")

@@ -31,6 +31,19 @@ SPLITS = ("train", "val", "test")
 RANKINGS = ("uncertainty", "objectness")
 
 
+def read_toml(path: str | Path, what: str, error: type[Exception]) -> dict[str, Any]:
+    """A TOML file as a dict; ``error`` (with ``what`` and the file in its message) if missing or invalid."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{what} not found: {p}")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{p}: invalid TOML: {exc}") from None
+    except OSError as exc:
+        raise error(f"{what} {p} cannot be read: {exc}") from None
+
+
 class ConfigError(ValueError):
     """An invalid edge configuration: the message names the file or override and the dotted key."""
 
@@ -299,16 +312,8 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, str] | N
     raw: dict[str, Any] = {}
     where = "defaults"
     if path is not None:
-        p = Path(path)
-        where = str(p)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            raw = tomllib.loads(p.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{p}: invalid TOML: {exc}") from None
-        except OSError as exc:
-            raise ConfigError(f"config file {p} cannot be read: {exc}") from None
+        where = str(path)
+        raw = read_toml(path, "config file", ConfigError)
     for key, text in (overrides or {}).items():
         section, _, name = key.partition(".")
         value = parse_override_value(key, text)

@@ -19,8 +19,9 @@ from lif.cli import CliError
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--weights", type=Path, required=True,
-                        help="run folder of lif train (or export.ship): config.toml, stage1.pt, stage2*.pt")
+    parser.add_argument("--weights", "--ckpt", dest="weights", type=Path, required=True,
+                        help="run folder of lif train (or export.ship): config.toml, stage1.pt, stage2*.pt; "
+                             "--ckpt FILE takes the folder of that checkpoint")
     parser.add_argument("--out", type=Path, required=True, help="folder for the .onnx files and manifest.json")
     parser.add_argument("--int8", action="store_true", help="also write static INT8 (QDQ) models")
     parser.add_argument("--calib-frames", type=int, default=10, metavar="N",
@@ -39,7 +40,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from export.onnx_export import ParityError, export_run
 
     try:
-        report = export_run(args.weights, args.out, opset=args.opset, int8=args.int8,
+        weights = args.weights.parent if args.weights.is_file() else args.weights  # a checkpoint: its run folder
+        report = export_run(weights, args.out, opset=args.opset, int8=args.int8,
                             calib_frames=args.calib_frames, check=args.check)
     except (FileNotFoundError, ValueError, ParityError) as exc:
         raise CliError(str(exc)) from exc

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import time
 
 import cv2
@@ -19,11 +18,12 @@ from edge.camera import (
     Rig,
 )
 from edge.pose.source import CAMERA_TRIGGER_QUEUE, MavlinkPoseSource
-from lifcore.mavlink.bindings import mavlink_module
 from sim_link.synth import generate_dataset
 from sim_link.uav3d.reader import Uav3dDataset
 from sim_link.uav3d.records import CAMERA_NAMES
 from sim_link.world import rig as uav3d_rig
+from tests.net_helpers import feed as _feed
+from tests.net_helpers import free_udp_port as _free_udp_port
 
 SCENE = "scene_0001"  # the first val scene by UAV3D's pattern
 
@@ -39,23 +39,6 @@ class _NullTransport:
 
     def close(self) -> None:
         pass
-
-
-def _feed(src: MavlinkPoseSource, msgs, sysid: int = 1) -> None:
-    d = mavlink_module()
-    mav = d.MAVLink(None, sysid, 1)
-    parser = d.MAVLink(None, 0, 0)
-    for m in msgs(mav):
-        for parsed in parser.parse_buffer(m.pack(mav)) or []:
-            src.handle(parsed, 0)
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import dataclasses
 import json
 import os
 import re
-import socket
 import tomllib
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from edge.model_files import LIF_FORMAT_VERSION
 from edge.pose.source import MavlinkPoseSource
 from lifcore.mavlink.secure_link import generate_key_file
 from sim_link.synth import generate_dataset
+from tests.net_helpers import free_udp_port as _free_udp_port
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "edge" / "deploy" / "edge.example.toml"
 
@@ -318,14 +318,6 @@ def test_check_camera_opencv(tmp_path):
 
 
 # --- startup checks: autopilot and all together -------------------------------------------
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def test_wait_for_autopilot_silent_on_a_free_port():

@@ -23,7 +23,7 @@ from sim_link.radio.emulator import RadioEmulator
 from sim_link.replay.swarm import ReplaySwarm, tracks_from_samples
 from sim_link.synth import generate_dataset
 from sim_link.uav3d.reader import Uav3dDataset
-from tests.test_replay import _free_base_port
+from tests.net_helpers import free_base_port as _free_base_port
 
 N_NODES = 3
 

@@ -25,6 +25,8 @@ from lifcore.rotations import (
 )
 from lifcore.transforms import make_transform
 from sim_link.replay.accuracy import measure_pose_interpolation
+from tests.net_helpers import feed as _feed
+from tests.net_helpers import free_udp_port as _free_udp_port
 
 angles = st.floats(-math.pi + 1e-3, math.pi - 1e-3)
 pitches = st.floats(-math.pi / 2 + 1e-3, math.pi / 2 - 1e-3)
@@ -253,16 +255,6 @@ class _NullTransport:
         pass
 
 
-def _free_udp_port() -> int:
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def test_source_over_udp_syncs_clock_requests_rates_and_gives_the_pose():
     from sim_link.replay.swarm import ReplaySwarm, UavTrack
     from sim_link.replay.trajectory import Trajectory
@@ -291,15 +283,6 @@ def test_source_over_udp_syncs_clock_requests_rates_and_gives_the_pose():
     assert vehicle.received["TIMESYNC"] > 0  # the source answered the vehicle's TIMESYNC requests
     assert np.linalg.norm(pose.xyz_world_m - truth.xyz_world_m) < 0.02
     assert math.degrees(rotation_angle_between(pose.world_from_body[:3, :3], truth.R_world_from_body)) < 0.1
-
-
-def _feed(src: MavlinkPoseSource, msgs, sysid: int = 1) -> None:
-    d = mavlink_module()
-    mav = d.MAVLink(None, sysid, 1)
-    parser = d.MAVLink(None, 0, 0)
-    for m in msgs(mav):
-        for parsed in parser.parse_buffer(m.pack(mav)) or []:
-            src.handle(parsed, 0)
 
 
 def test_source_locks_onto_the_autopilot_and_ignores_a_gcs():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import socket
 import time
 
 import numpy as np
@@ -20,6 +19,7 @@ from sim_link.replay.swarm import ReplaySwarm, scene_samples, tracks_from_sample
 from sim_link.replay.trajectory import Trajectory
 from sim_link.replay.vehicle import PX4_ONBOARD_RATES_HZ, ReplayVehicle
 from sim_link.uav3d.records import Sample, UavView
+from tests.net_helpers import free_base_port as _free_base_port
 
 
 def _pose(k: int, u: int) -> np.ndarray:
@@ -181,24 +181,6 @@ def test_speed_zero_holds_the_first_keyframe():
 
 
 # --- real clients ----------------------------------------------------------------------
-
-
-def _free_base_port(n: int) -> int:
-    """A base port with n consecutive free UDP ports on 127.0.0.1."""
-    for base in range(int(time.time() * 1000) % 20000 + 30000, 60000, 17):
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP ports")
 
 
 def test_mavsdk_discovers_every_vehicle_and_reads_the_dataset_pose():
