@@ -128,6 +128,8 @@ def check_paths(cfg: EdgeConfig) -> list[str]:
     out = []
     if cfg.node.log_path:
         out.append(_check_writable_file(cfg.node.log_path, "frame log", "node.log_path"))
+    if cfg.node.predictions_path:
+        out.append(_check_writable_file(cfg.node.predictions_path, "predictions log", "node.predictions_path"))
     if cfg.radio.state_file:
         out.append(_check_writable_file(cfg.radio.state_file, "signing state", "radio.state_file"))
     return out

@@ -71,6 +71,7 @@ class NodeConfig:
     uav_index: int = 0
     component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
     log_path: str = ""  # per-frame JSON lines; "" = none
+    predictions_path: str = ""  # per-frame single-agent and fused boxes (JSON lines, world frame); "" = none
     status_period_s: float = 1.0
 
     def __post_init__(self) -> None:

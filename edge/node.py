@@ -101,6 +101,19 @@ class FrameRecord:
             "bytes_in": self.bytes_in, "drops": self.drops, "capture_to_output_ms": round(self.capture_to_output_ms, 1),
         }, sort_keys=True)
 
+    def predictions_line(self) -> str:
+        """Single-agent and fused boxes (world frame, [x, y, z, l, w, h, yaw] metres/radians) as one JSON line."""
+        return json.dumps({
+            "uav": self.uav_sysid, "frame_index": self.frame_index, "t_capture_us": self.t_capture_us,
+            "method": self.method, "single_boxes": _rounded(self.single_boxes_world),
+            "single_scores": _rounded(self.single_scores, 4), "fused_boxes": _rounded(self.fused_boxes_world),
+            "fused_scores": _rounded(self.fused_scores, 4),
+        })
+
+
+def _rounded(a: F64, decimals: int = 3) -> list:
+    return np.round(np.asarray(a, np.float64), decimals).tolist()
+
 
 def frame_cameras(frame: CameraFrame, world_from_body: F64) -> list[Camera]:
     """The frame's cameras in the world: world_from_cam = world_from_body @ body_from_cam (DESIGN §2 step 2)."""
@@ -126,6 +139,7 @@ class EdgeNode:
         clock_us: Callable[[], int] = now_us,
         log_path: str | Path | None = None,
         history: int = 256,
+        predictions_path: str | Path | None = None,
     ) -> None:
         self.detector = detector
         self.link = link
@@ -144,6 +158,7 @@ class EdgeNode:
         self._t0_us = clock_us()
         self._cpu0 = (time.process_time(), time.monotonic())
         self._log = open(log_path, "a", encoding="utf-8") if log_path else None
+        self._pred = open(predictions_path, "a", encoding="utf-8") if predictions_path else None
 
     # --- receive ---------------------------------------------------------------------------
 
@@ -262,6 +277,9 @@ class EdgeNode:
         if self._log is not None:
             self._log.write(rec.log_line() + "\n")
             self._log.flush()
+        if self._pred is not None:
+            self._pred.write(rec.predictions_line() + "\n")
+            self._pred.flush()
         return rec
 
     def _bytes_in_since_last(self) -> int:
@@ -326,6 +344,7 @@ class EdgeNode:
         self._send(self.gcs_link or self.link, [codec.encode_node_status(self.status())], "status")
 
     def close(self) -> None:
-        if self._log is not None:
-            self._log.close()
-            self._log = None
+        for f in (self._log, self._pred):
+            if f is not None:
+                f.close()
+        self._log = self._pred = None

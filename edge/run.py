@@ -98,10 +98,12 @@ class NodeRunner:
         detector = build_detector(cfg)
         link = open_link(cfg.radio.url, cfg)
         gcs = open_link(cfg.gcs.url, cfg) if cfg.gcs.url else None
-        self.node = EdgeNode(detector, link, cfg.exchange, cfg.timing, gcs, log_path=cfg.node.log_path or None)
+        self.node = EdgeNode(detector, link, cfg.exchange, cfg.timing, gcs, log_path=cfg.node.log_path or None,
+                             predictions_path=cfg.node.predictions_path or None)
         self.node.send_status()  # the radio (emulator, router) learns where this node is
         self.pose_source = MavlinkPoseSource.open(cfg.autopilot.url)
         self.pose_source.start()
+        self.log(f"ready: models loaded, waiting for the autopilot on {cfg.autopilot.url}")
         lines.append(wait_for_autopilot(self.pose_source, cfg.autopilot.silent_timeout_s, cfg.autopilot.url))
         self.log(f"check: {lines[-1]}")
         self.camera = open_camera(cfg, self.pose_source)

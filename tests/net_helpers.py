@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import socket
-import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
 from lifcore.mavlink.bindings import mavlink_module
+from lifcore.mavlink.transport import free_udp_base_port
 
 
 def free_udp_port() -> int:
@@ -21,20 +21,7 @@ def free_udp_port() -> int:
 
 def free_base_port(n: int) -> int:
     """A base port with n consecutive free UDP ports on 127.0.0.1."""
-    for base in range(int(time.time() * 1000) % 20000 + 30000, 60000, 17):
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP ports")
+    return free_udp_base_port(n)
 
 
 def feed(src: Any, msgs: Callable[[Any], Iterable[Any]], sysid: int = 1) -> None:

@@ -16,6 +16,11 @@ python -m pip install -q -e '.[dev,train]'
 # Its pins fight numpy 2, so it goes in without its dependencies, plus what it
 # really imports (tests/requirements-devkit.txt).
 python -m pip install -q --no-deps -r tests/requirements-devkit.txt
+# The live page is tested in real headless Chromium (Debian's package); as root on Debian, install it.
+if ! command -v chromium >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  (apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && \
+    apt-get install -y -q chromium >/dev/null 2>&1; }) || echo "tests/run.sh: could not install chromium" >&2
+fi
 
 set +e
 python -m pytest -q -p no:cacheprovider "$@"

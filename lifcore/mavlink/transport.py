@@ -249,3 +249,22 @@ def open_transport(url: str | LinkUrl) -> UdpTransport | TcpTransport | SerialTr
     if u.kind in ("tcp", "tcpin"):
         return TcpTransport(u.host, u.port, listen=u.kind == "tcpin")
     return SerialTransport(u.host, u.port)
+
+
+def free_udp_base_port(n: int, host: str = "127.0.0.1", start: int | None = None) -> int:
+    """A base port with ``n`` consecutive UDP ports free on ``host`` a moment ago (for loopback swarms)."""
+    first = start if start is not None else int(time.time() * 1000) % 20000 + 30000
+    for base in range(first, 65535 - n, 17):
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((host, base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free UDP ports on {host}")

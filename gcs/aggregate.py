@@ -1,0 +1,472 @@
+"""World-frame aggregation at the ground station: merge every UAV's fused view, then track objects over time.
+
+Everything here is in the **world frame** (local ENU around the geodetic origin, metres, z up; DESIGN.md §3).
+Boxes are ``(N, 7)`` ``[x, y, z, l, w, h, yaw]`` (geometric centre, yaw radians counter-clockwise from +x),
+scores ``(N,)``; times are Unix microseconds (``_us``).
+
+Flow for one instant::
+
+    UavFrame (one per UAV) --merge_views--> merged [(box, score, seen_by)] --Tracker.update--> [AggObject]
+
+* :func:`merge_views` drops boxes under ``min_score`` and clusters all UAVs' boxes with
+  :func:`lifcore.merge.weighted_merge` (greedy distance gating around the best box, score-weighted fusion);
+  each merged object records the sysids of the UAVs whose boxes formed it.
+* :class:`Tracker` keeps identities across instants: constant-velocity prediction of every live track,
+  greedy association by increasing predicted distance inside a gate, an exponential velocity filter,
+  new tracks for unmatched detections (ids from 1, never reused) and an end for tracks missed too often.
+  Its whole state is a plain JSON-able dict (:meth:`Tracker.state` / :meth:`Tracker.from_state`) so the
+  station can persist it with each frame and resume after a crash.
+* :class:`Aggregator` is the two steps together, one :class:`AggregatedFrame` per instant.
+
+Gate (decided): a track predicted at ``p`` may take a detection within
+``gate_m + speed_m_s * dt`` of ``p``, ``dt`` = seconds since the track's last detection. ``speed_m_s`` is
+``speed_allowance_m_s`` (2 m/s: unmodelled acceleration) once the track has a velocity estimate, and
+``new_track_speed_m_s`` (20 m/s, a fast urban car) while it has only one detection and so no velocity yet —
+otherwise a car at 10 m/s seen every 0.5 s (5 m per frame) could never be picked up by its own track.
+Tracks whose last detection is older than ``max_gap_s`` also end, so a long outage (station restart) does not
+leave tracks with kilometre-wide gates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lifcore.boxes import BOX_DIM, as_boxes
+from lifcore.merge import weighted_merge
+
+F64 = NDArray[np.float64]
+
+STATE_VERSION = 1
+MergedBox = tuple[F64, float, tuple[int, ...]]  # (box_world (7,), score, seen_by sysids ascending)
+
+
+def _readonly(a: F64) -> F64:
+    a = np.array(a, dtype=np.float64, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+def _check_sysid(sysid: Any, what: str) -> int:
+    if isinstance(sysid, bool) or not isinstance(sysid, int | np.integer) or not 1 <= int(sysid) <= 255:
+        raise ValueError(f"{what} must be a MAVLink system id in 1..255, got {sysid!r}")
+    return int(sysid)
+
+
+def _check_time_us(t_us: Any, what: str) -> int:
+    if isinstance(t_us, bool) or not isinstance(t_us, int | np.integer) or int(t_us) < 0:
+        raise ValueError(f"{what} must be a non-negative integer (Unix microseconds), got {t_us!r}")
+    return int(t_us)
+
+
+def _one_box(box: ArrayLike, what: str) -> F64:
+    b = np.asarray(box, dtype=np.float64)
+    if b.shape != (BOX_DIM,):
+        raise ValueError(f"{what} must have shape (7,) [x, y, z, l, w, h, yaw], got {b.shape}")
+    return as_boxes(b[None])[0]
+
+
+def _finite(x: Any, what: str) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {x!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be finite, got {v}")
+    return v
+
+
+# --- values ---------------------------------------------------------------------------------------------------
+
+class _PartHeaderLike(Protocol):
+    sender_sysid: int
+    t_capture_us: int
+    frame_seq: int
+    origin_world_xy_m: tuple[float, float]
+
+
+class _BoxesPartLike(Protocol):
+    header: _PartHeaderLike
+    boxes_world: F64
+    scores: F64
+
+
+@dataclass(frozen=True, eq=False)
+class UavFrame:
+    """One UAV's fused result for one instant: boxes (N, 7) and scores (N,) in the world frame.
+
+    ``origin_xy_world_m``: the UAV's ground point (its BEV origin), world ENU metres. Arrays are stored as
+    read-only float64 copies; bad shapes, NaN or non-positive sizes raise ValueError.
+    """
+
+    sysid: int
+    t_capture_us: int
+    origin_xy_world_m: tuple[float, float]
+    boxes_world: F64
+    scores: F64
+
+    def __post_init__(self) -> None:
+        _check_sysid(self.sysid, "UavFrame.sysid")
+        _check_time_us(self.t_capture_us, "UavFrame.t_capture_us")
+        o = np.asarray(self.origin_xy_world_m, dtype=np.float64).reshape(-1)
+        if o.shape != (2,) or not np.all(np.isfinite(o)):
+            raise ValueError(f"UavFrame.origin_xy_world_m must be two finite metres (x, y), got "
+                             f"{self.origin_xy_world_m!r}")
+        b = as_boxes(self.boxes_world)
+        s = np.asarray(self.scores, dtype=np.float64).reshape(-1)
+        if len(s) != len(b):
+            raise ValueError(f"UavFrame from sysid {self.sysid}: {len(b)} boxes but {len(s)} scores")
+        if not np.all(np.isfinite(s)):
+            raise ValueError(f"UavFrame from sysid {self.sysid}: scores contain NaN or infinite values")
+        object.__setattr__(self, "sysid", int(self.sysid))
+        object.__setattr__(self, "t_capture_us", int(self.t_capture_us))
+        object.__setattr__(self, "origin_xy_world_m", (float(o[0]), float(o[1])))
+        object.__setattr__(self, "boxes_world", _readonly(b))
+        object.__setattr__(self, "scores", _readonly(s))
+
+    @classmethod
+    def from_parts(cls, parts: Sequence[_BoxesPartLike]) -> UavFrame:
+        """Join the decoded packets (codec ``BoxesPart``, fused) of one UAV frame into one :class:`UavFrame`.
+
+        All parts must share sender sysid, ``t_capture_us`` and ``frame_seq``; missing parts are allowed (a
+        lost packet only loses its boxes). The origin is the first part's. Raises ValueError otherwise.
+        """
+        if not parts:
+            raise ValueError("UavFrame.from_parts needs at least one part")
+        h0 = parts[0].header
+        for p in parts[1:]:
+            h = p.header
+            if (h.sender_sysid, h.t_capture_us, h.frame_seq) != (h0.sender_sysid, h0.t_capture_us, h0.frame_seq):
+                raise ValueError(
+                    f"parts of different frames: (sysid, t_capture_us, frame_seq) = "
+                    f"{(h0.sender_sysid, h0.t_capture_us, h0.frame_seq)} and "
+                    f"{(h.sender_sysid, h.t_capture_us, h.frame_seq)}")
+        boxes = np.concatenate([as_boxes(p.boxes_world) for p in parts])
+        scores = np.concatenate([np.asarray(p.scores, dtype=np.float64).reshape(-1) for p in parts])
+        return cls(h0.sender_sysid, h0.t_capture_us, tuple(h0.origin_world_xy_m), boxes, scores)
+
+
+@dataclass(frozen=True, eq=False)
+class AggObject:
+    """One tracked object at one instant (world frame).
+
+    ``box_world`` (7,) is the merged detection; ``score`` its best member score; ``seen_by`` the sysids
+    (ascending) whose boxes formed it; ``velocity_xy_m_s`` (2,) the filtered ground velocity (zero until the
+    track's second detection); ``age_frames`` tracker updates since the track began (1 at birth);
+    ``hits`` updates in which it was detected.
+    """
+
+    track_id: int
+    box_world: F64
+    score: float
+    seen_by: tuple[int, ...]
+    velocity_xy_m_s: F64
+    age_frames: int
+    hits: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "box_world", _readonly(_one_box(self.box_world, "AggObject.box_world")))
+        v = np.asarray(self.velocity_xy_m_s, dtype=np.float64).reshape(-1)
+        if v.shape != (2,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"AggObject.velocity_xy_m_s must be two finite m/s values, got {self.velocity_xy_m_s!r}")
+        object.__setattr__(self, "velocity_xy_m_s", _readonly(v))
+        object.__setattr__(self, "score", _finite(self.score, "AggObject.score"))
+        object.__setattr__(self, "seen_by", tuple(_check_sysid(s, "AggObject.seen_by") for s in self.seen_by))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (floats are exact through ``json``)."""
+        return {"track_id": self.track_id, "box_world": self.box_world.tolist(), "score": self.score,
+                "seen_by": list(self.seen_by), "velocity_xy_m_s": self.velocity_xy_m_s.tolist(),
+                "age_frames": self.age_frames, "hits": self.hits}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> AggObject:
+        """Inverse of :meth:`to_dict`; ValueError on a missing key or bad value."""
+        try:
+            return cls(int(d["track_id"]), np.asarray(d["box_world"], dtype=np.float64), d["score"],
+                       tuple(d["seen_by"]), np.asarray(d["velocity_xy_m_s"], dtype=np.float64),
+                       int(d["age_frames"]), int(d["hits"]))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"bad AggObject dict: {e!r}") from None
+
+
+@dataclass(frozen=True, eq=False)
+class AggregatedFrame:
+    """The ground station's world picture at ``t_us``: tracked objects, the UAVs that contributed
+    (sysids ascending) and how many boxes they sent (before the ``min_score`` cut)."""
+
+    t_us: int
+    objects: tuple[AggObject, ...]
+    uavs: tuple[int, ...]
+    n_input_boxes: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict."""
+        return {"t_us": self.t_us, "uavs": list(self.uavs), "n_input_boxes": self.n_input_boxes,
+                "objects": [o.to_dict() for o in self.objects]}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> AggregatedFrame:
+        """Inverse of :meth:`to_dict`; ValueError on a missing key or bad value."""
+        try:
+            return cls(_check_time_us(d["t_us"], "t_us"), tuple(AggObject.from_dict(o) for o in d["objects"]),
+                       tuple(int(u) for u in d["uavs"]), int(d["n_input_boxes"]))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"bad AggregatedFrame dict: {e!r}") from None
+
+
+# --- merging --------------------------------------------------------------------------------------------------
+
+def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.3) -> list[MergedBox]:
+    """Merge the UAVs' boxes of one instant into objects: [(box_world (7,), score, seen_by)], best first.
+
+    Boxes with score < ``min_score`` are dropped; the rest go through :func:`lifcore.merge.weighted_merge`
+    with ``radius_m`` (centre distance, metres). ``seen_by`` lists the distinct sysids of a cluster's
+    members, ascending. The caller groups frames of the same instant.
+    """
+    radius_m = _finite(radius_m, "radius_m")
+    if radius_m <= 0:
+        raise ValueError(f"radius_m must be > 0, got {radius_m}")
+    min_score = _finite(min_score, "min_score")
+    for f in frames:
+        if not isinstance(f, UavFrame):
+            raise ValueError(f"merge_views takes UavFrame objects, got {type(f).__name__}")
+    if not frames:
+        return []
+    boxes = np.concatenate([f.boxes_world for f in frames])
+    scores = np.concatenate([f.scores for f in frames])
+    sysids = np.concatenate([np.full(len(f.scores), f.sysid, dtype=np.int64) for f in frames])
+    keep = scores >= min_score
+    boxes, scores, sysids = boxes[keep], scores[keep], sysids[keep]
+    if len(boxes) == 0:
+        return []
+    out, out_s, members = weighted_merge(boxes, scores, radius_m)
+    return [(out[k], float(out_s[k]), tuple(int(s) for s in np.unique(sysids[m]))) for k, m in enumerate(members)]
+
+
+# --- tracking -------------------------------------------------------------------------------------------------
+
+@dataclass
+class _Track:
+    """Mutable tracker state of one object; position is the last detection's box at ``t_us``."""
+
+    track_id: int
+    box_world: F64  # (7,) last detection
+    score: float
+    seen_by: tuple[int, ...]
+    velocity_xy_m_s: F64  # (2,)
+    t_us: int  # time of the last detection
+    age_frames: int
+    hits: int
+    misses: int  # consecutive updates without a detection
+
+    def predicted_xy(self, t_us: int) -> F64:
+        return self.box_world[:2] + self.velocity_xy_m_s * ((t_us - self.t_us) * 1e-6)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"track_id": self.track_id, "box_world": self.box_world.tolist(), "score": self.score,
+                "seen_by": list(self.seen_by), "velocity_xy_m_s": self.velocity_xy_m_s.tolist(), "t_us": self.t_us,
+                "age_frames": self.age_frames, "hits": self.hits, "misses": self.misses}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> _Track:
+        v = np.asarray(d["velocity_xy_m_s"], dtype=np.float64)
+        if v.shape != (2,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"track velocity_xy_m_s must be two finite numbers, got {d['velocity_xy_m_s']!r}")
+        t = cls(int(d["track_id"]), _one_box(d["box_world"], "track box_world"), _finite(d["score"], "track score"),
+                tuple(_check_sysid(s, "track seen_by") for s in d["seen_by"]), v,
+                _check_time_us(d["t_us"], "track t_us"), int(d["age_frames"]), int(d["hits"]), int(d["misses"]))
+        if t.track_id < 1 or t.hits < 1 or t.age_frames < t.hits or t.misses < 0:
+            raise ValueError(f"inconsistent track counters: {d!r}")
+        return t
+
+
+class Tracker:
+    """Multi-object tracker in the world frame (constant velocity, greedy gated association).
+
+    ``gate_m``: base association radius (metres) around the predicted centre, widened by a speed allowance
+    times the seconds since the track's last detection (module docstring). ``max_misses``: a track missed in
+    more than this many consecutive updates ends. ``min_hits``: tracks are reported once detected this many
+    times. ``alpha``: weight of the newest velocity measurement in the exponential filter. ``max_gap_s``:
+    tracks not detected for longer than this end regardless of the update count.
+    """
+
+    def __init__(self, gate_m: float = 3.0, max_misses: int = 2, min_hits: int = 1, *, alpha: float = 0.5,
+                 speed_allowance_m_s: float = 2.0, new_track_speed_m_s: float = 20.0,
+                 max_gap_s: float = 5.0) -> None:
+        self.gate_m = _finite(gate_m, "gate_m")
+        self.alpha = _finite(alpha, "alpha")
+        self.speed_allowance_m_s = _finite(speed_allowance_m_s, "speed_allowance_m_s")
+        self.new_track_speed_m_s = _finite(new_track_speed_m_s, "new_track_speed_m_s")
+        self.max_gap_s = _finite(max_gap_s, "max_gap_s")
+        if self.gate_m <= 0 or self.max_gap_s <= 0:
+            raise ValueError(f"gate_m and max_gap_s must be > 0, got {self.gate_m}, {self.max_gap_s}")
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.speed_allowance_m_s < 0 or self.new_track_speed_m_s < 0:
+            raise ValueError("speed allowances must be >= 0 m/s")
+        if isinstance(max_misses, bool) or not isinstance(max_misses, int) or max_misses < 0:
+            raise ValueError(f"max_misses must be an integer >= 0, got {max_misses!r}")
+        if isinstance(min_hits, bool) or not isinstance(min_hits, int) or min_hits < 1:
+            raise ValueError(f"min_hits must be an integer >= 1, got {min_hits!r}")
+        self.max_misses = max_misses
+        self.min_hits = min_hits
+        self._tracks: list[_Track] = []
+        self._next_id = 1
+        self._last_t_us: int | None = None
+
+    @property
+    def last_t_us(self) -> int | None:
+        """Time of the last update (Unix µs), None before the first."""
+        return self._last_t_us
+
+    @property
+    def n_live(self) -> int:
+        """Live tracks, reported or not (coasting and not yet confirmed included)."""
+        return len(self._tracks)
+
+    def _check_merged(self, merged: Sequence[MergedBox]) -> list[MergedBox]:
+        out: list[MergedBox] = []
+        for i, item in enumerate(merged):
+            try:
+                box, score, seen_by = item
+            except (TypeError, ValueError):
+                raise ValueError(f"merged[{i}] must be (box (7,), score, seen_by), got {item!r}") from None
+            out.append((_one_box(box, f"merged[{i}] box"), _finite(score, f"merged[{i}] score"),
+                        tuple(_check_sysid(s, f"merged[{i}] seen_by") for s in seen_by)))
+        return out
+
+    def update(self, t_us: int, merged: Sequence[MergedBox]) -> list[AggObject]:
+        """Advance to ``t_us`` (Unix µs) with the instant's merged detections; the reported objects.
+
+        Reported: tracks detected in this update with at least ``min_hits`` detections, by track id.
+        ``t_us`` older than the last update raises ValueError and changes nothing (the station drops the
+        frame); an equal ``t_us`` is accepted (dt = 0). Bad detections raise ValueError, also unchanged.
+        """
+        t_us = _check_time_us(t_us, "t_us")
+        if self._last_t_us is not None and t_us < self._last_t_us:
+            raise ValueError(f"out-of-order update: t_us={t_us} is {(self._last_t_us - t_us) * 1e-3:.3f} ms older "
+                             f"than the last update ({self._last_t_us}); drop this frame")
+        dets = self._check_merged(merged)
+        # the gap limit ends tracks before association
+        max_gap_us = self.max_gap_s * 1e6
+        live = [tr for tr in self._tracks if t_us - tr.t_us <= max_gap_us]
+
+        pairs: list[tuple[float, int, int]] = []
+        if live and dets:
+            det_xy = np.array([d[0][:2] for d in dets])
+            for tr in live:
+                dt_s = (t_us - tr.t_us) * 1e-6
+                speed = self.speed_allowance_m_s if tr.hits > 1 else self.new_track_speed_m_s
+                gate = self.gate_m + speed * dt_s
+                dist = np.hypot(*(det_xy - tr.predicted_xy(t_us)).T)
+                pairs += [(float(dist[di]), tr.track_id, di) for di in np.flatnonzero(dist <= gate)]
+            pairs.sort()
+        det_of: dict[int, int] = {}
+        taken: set[int] = set()
+        for _, tid, di in pairs:
+            if tid in det_of or di in taken:
+                continue
+            det_of[tid] = di
+            taken.add(di)
+
+        kept: list[_Track] = []
+        reported: list[_Track] = []
+        for tr in live:
+            tr.age_frames += 1
+            di = det_of.get(tr.track_id)
+            if di is None:
+                tr.misses += 1
+                if tr.misses <= self.max_misses:
+                    kept.append(tr)
+                continue
+            box, score, seen_by = dets[di]
+            dt_s = (t_us - tr.t_us) * 1e-6
+            if dt_s > 0:
+                v_meas = (box[:2] - tr.box_world[:2]) / dt_s
+                tr.velocity_xy_m_s = v_meas if tr.hits == 1 else \
+                    self.alpha * v_meas + (1 - self.alpha) * tr.velocity_xy_m_s
+            tr.box_world, tr.score, tr.seen_by, tr.t_us = box, score, seen_by, t_us
+            tr.hits += 1
+            tr.misses = 0
+            kept.append(tr)
+            reported.append(tr)
+        for di, (box, score, seen_by) in enumerate(dets):
+            if di in taken:
+                continue
+            tr = _Track(self._next_id, box, score, seen_by, np.zeros(2), t_us, 1, 1, 0)
+            self._next_id += 1
+            kept.append(tr)
+            reported.append(tr)
+        self._tracks = kept
+        self._last_t_us = t_us
+        return [AggObject(tr.track_id, tr.box_world, tr.score, tr.seen_by, tr.velocity_xy_m_s, tr.age_frames,
+                          tr.hits)
+                for tr in sorted(reported, key=lambda tr: tr.track_id) if tr.hits >= self.min_hits]
+
+    def state(self) -> dict[str, Any]:
+        """The whole tracker as a plain JSON-able dict (parameters, id counter, last time, live tracks)."""
+        return {
+            "version": STATE_VERSION,
+            "params": {"gate_m": self.gate_m, "max_misses": self.max_misses, "min_hits": self.min_hits,
+                       "alpha": self.alpha, "speed_allowance_m_s": self.speed_allowance_m_s,
+                       "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s},
+            "next_id": self._next_id,
+            "last_t_us": self._last_t_us,
+            "tracks": [tr.to_dict() for tr in self._tracks],
+        }
+
+    @classmethod
+    def from_state(cls, d: Mapping[str, Any]) -> Tracker:
+        """Rebuild a tracker from :meth:`state`; the next update is the one the saved tracker would make.
+
+        Raises ValueError for another state version or a malformed dict.
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"tracker state must be a dict, got {type(d).__name__}")
+        if d.get("version") != STATE_VERSION:
+            raise ValueError(f"tracker state version {d.get('version')!r} is not supported (expected "
+                             f"{STATE_VERSION})")
+        try:
+            p = d["params"]
+            tr = cls(p["gate_m"], p["max_misses"], p["min_hits"], alpha=p["alpha"],
+                     speed_allowance_m_s=p["speed_allowance_m_s"], new_track_speed_m_s=p["new_track_speed_m_s"],
+                     max_gap_s=p["max_gap_s"])
+            tracks = [_Track.from_dict(t) for t in d["tracks"]]
+            next_id = int(d["next_id"])
+            last = d["last_t_us"]
+            last_t_us = None if last is None else _check_time_us(last, "last_t_us")
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"malformed tracker state: {e!r}") from None
+        ids = [t.track_id for t in tracks]
+        if len(set(ids)) != len(ids) or any(i >= next_id for i in ids):
+            raise ValueError(f"tracker state: track ids {ids} must be distinct and below next_id={next_id}")
+        if tracks and (last_t_us is None or any(t.t_us > last_t_us for t in tracks)):
+            raise ValueError("tracker state: a track is newer than last_t_us")
+        tr._tracks, tr._next_id, tr._last_t_us = tracks, next_id, last_t_us
+        return tr
+
+
+# --- both -----------------------------------------------------------------------------------------------------
+
+class Aggregator:
+    """One instant's UAV frames -> :class:`AggregatedFrame` (:func:`merge_views` then :meth:`Tracker.update`)."""
+
+    def __init__(self, radius_m: float = 2.0, min_score: float = 0.3, tracker: Tracker | None = None) -> None:
+        merge_views([], radius_m, min_score)  # validates the parameters
+        self.radius_m = float(radius_m)
+        self.min_score = float(min_score)
+        self.tracker = tracker if tracker is not None else Tracker()
+
+    def aggregate(self, t_us: int, frames: Sequence[UavFrame]) -> AggregatedFrame:
+        """Merge and track the frames of instant ``t_us`` (Unix µs). Out-of-order ``t_us`` -> ValueError,
+        and the tracker is unchanged."""
+        merged = merge_views(frames, self.radius_m, self.min_score)
+        objects = self.tracker.update(t_us, merged)
+        return AggregatedFrame(int(t_us), tuple(objects), tuple(sorted({f.sysid for f in frames})),
+                               int(sum(len(f.scores) for f in frames)))

@@ -1,0 +1,103 @@
+"""``lif gcs``: run the ground station (``run``) and export its store (``export``)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="gcs_command", metavar="GCS_COMMAND")
+    p = sub.add_parser("run", help="receive every UAV's fused results, aggregate, store, serve the live page",
+                       description="The ground station: signed LIF messages in, an aggregated world picture per "
+                                   "instant into SQLite and onto a live web page.")
+    p.add_argument("--listen", default="udpin:0.0.0.0:14550",
+                   help="link URL (udpin:HOST:PORT, or udpout:HOST:PORT to a radio emulator / router)")
+    p.add_argument("--key", default="", help="32-byte signing key file of the swarm (lif mavlink keygen)")
+    p.add_argument("--db", default="out/gcs.sqlite", help="SQLite store (created, or resumed)")
+    p.add_argument("--http-port", type=int, default=8765, help="port of the live page (0 = none)")
+    p.add_argument("--http-host", default="127.0.0.1")
+    p.add_argument("--sse-stream-s", type=float, default=30.0,
+                   help="seconds an SSE stream lasts before the page reconnects (headless screenshots want ~1)")
+    p.add_argument("--duration", type=float, default=3600.0, help="seconds to run")
+    p.add_argument("--frame-wait-ms", type=int, default=600, help="deadline of an instant after its first packet")
+    p.add_argument("--dataset", default="", help="UAV3D-format dataset being replayed: its GT on the live page")
+    p.add_argument("--split", default="val")
+    p.add_argument("--scene", default="", help="the replayed scene (with --dataset)")
+    p.set_defaults(func=_run)
+    from gcs.export import register_export
+
+    register_export(sub)
+
+
+def gt_provider(dataset: str, split: str, scene: str) -> Any:
+    """GT boxes of the keyframe whose UAV positions best match the UAVs' reported origins (a replay's truth)."""
+    from edge.camera import ReplayCameraSource
+
+    src = ReplayCameraSource(dataset, split, scene, 0)
+    frames = [src.sample(k) for k in src.frame_indices]
+    pos = np.stack([[u.ground_point_world[:2] for u in s.uavs] for s in frames])  # (K, U, 2)
+
+    def gt_at(origins: dict[int, tuple[float, float]]) -> list:
+        cost = np.zeros(len(frames))
+        for sysid, xy in origins.items():
+            if 1 <= sysid <= pos.shape[1]:
+                cost += np.hypot(*(pos[:, sysid - 1] - np.asarray(xy)).T)
+        return list(frames[int(np.argmin(cost))].boxes_world)
+
+    return gt_at
+
+
+def _run(args: argparse.Namespace) -> int:
+    from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
+    from gcs.store import GcsStore
+    from lif.cli import CliError
+    from lifcore.mavlink.secure_link import KeyFileError, SecureLink, load_key
+    from lifcore.mavlink.transport import open_transport
+
+    if not args.key:
+        raise CliError("--key is required: the ground station accepts only signed LIF messages")
+    try:
+        key = load_key(args.key)
+    except KeyFileError as exc:
+        raise CliError(str(exc)) from None
+    Path(args.db).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        link = SecureLink(open_transport(args.listen), key, 250, GCS_SYSID, GCS_COMPID)
+    except (OSError, ValueError) as exc:
+        raise CliError(f"cannot open {args.listen}: {exc}") from None
+    store = GcsStore(args.db)
+    live = None
+    if args.http_port:
+        from gcs.web import LiveServer
+
+        live = LiveServer(args.http_host, args.http_port, max_stream_s=args.sse_stream_s)
+        live.start()
+        print(f"lif gcs: live page at {live.url}", file=sys.stderr, flush=True)
+    gt = gt_provider(args.dataset, args.split, args.scene) if args.dataset and args.scene else None
+    station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt)
+    if station.counters["resumed"]:
+        print(f"lif gcs: resumed {args.db} after t = {station.last_t_us} us", file=sys.stderr, flush=True)
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    try:
+        station.run(args.duration, stop.is_set)
+    finally:
+        c = station.snapshot()["counters"]
+        print(f"lif gcs: {station.counters['frames']} frames stored in {args.db}; accepted {c['accepted']}, "
+              f"rejected {c['rejected']} (unsigned {c['unsigned']}, bad signature {c['bad_signature']}, "
+              f"replay {c['replay']}, malformed {c['malformed']}), late {station.counters['late']}",
+              file=sys.stderr, flush=True)
+        store.close()
+        link.close()
+        if live is not None:
+            live.close()
+    return 0

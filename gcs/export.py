@@ -1,0 +1,210 @@
+"""Exports of a ground-station store: JSON lines, CSV and GeoJSON; ``lif gcs export``.
+
+    lif gcs export --db gcs.db --format geojson [--out objects.geojson] [--origin LAT,LON[,ALT]] [--since-us T]
+
+One record per aggregated object per frame, oldest frame first, objects by track id. jsonl and csv carry the
+same columns (:data:`COLUMNS`): world ENU metres around the geodetic origin (box centre, size with l along the
+heading), yaw radians CCW from +x (east) and degrees, velocity m/s, and the centre's WGS-84 lat/lon/alt through
+the origin (:func:`lifcore.geodesy.geodetic_from_enu`). In csv ``seen_by`` is the sysids joined by ``;``.
+GeoJSON (RFC 7946): a FeatureCollection, one Feature per object per frame whose geometry is the Polygon of the
+box footprint ([lon, lat] positions, exterior ring counter-clockwise and closed); the origin is a foreign member.
+
+A file export is written to a temporary name and renamed when complete, so a failed export leaves no half file.
+Exporting an older-schema db migrates it (one transaction, see :mod:`gcs.store`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs.store import FrameRecord, GcsStore, ObjectRow, StoreError
+from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin, geodetic_from_enu
+
+FORMATS = ("jsonl", "csv", "geojson")
+COLUMNS = ("frame_id", "t_us", "track_id", "x_m", "y_m", "z_m", "l_m", "w_m", "h_m", "yaw_rad", "yaw_deg",
+           "score", "seen_by", "vx_mps", "vy_mps", "lat_deg", "lon_deg", "alt_m")
+_DEG_DIGITS = 9  # 1e-9 deg ~ 0.1 mm
+
+
+def footprint_enu(objects: list[ObjectRow]) -> NDArray[np.float64]:
+    """(N, 4, 2) ENU x, y of each box's ground footprint: front-right, front-left, rear-left, rear-right (CCW)."""
+    if not objects:
+        return np.zeros((0, 4, 2))
+    b = np.array([(o.x, o.y, o.l, o.w, o.yaw) for o in objects], dtype=np.float64)
+    half = np.array([[1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]]) * 0.5  # (4, 2) in (l, w) units
+    local = half[None, :, :] * b[:, None, 2:4]  # (N, 4, 2) along / across the heading
+    c, s = np.cos(b[:, 4])[:, None], np.sin(b[:, 4])[:, None]
+    x = b[:, None, 0] + c * local[..., 0] - s * local[..., 1]
+    y = b[:, None, 1] + s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y], axis=-1)
+
+
+def _records(store: GcsStore, since_t_us: int | None) -> Iterator[tuple[FrameRecord, list[ObjectRow]]]:
+    for frame in store.iter_frames(since_t_us):
+        if frame.n_objects:
+            objs = store.objects_of(frame.id)
+            if objs:
+                yield frame, objs
+
+
+def _row(frame: FrameRecord, o: ObjectRow, geo: NDArray[np.float64]) -> dict[str, Any]:
+    return {
+        "frame_id": frame.id, "t_us": frame.t_us, "track_id": o.track_id,
+        "x_m": o.x, "y_m": o.y, "z_m": o.z, "l_m": o.l, "w_m": o.w, "h_m": o.h,
+        "yaw_rad": o.yaw, "yaw_deg": math.degrees(o.yaw), "score": o.score, "seen_by": list(o.seen_by),
+        "vx_mps": o.vx, "vy_mps": o.vy,
+        "lat_deg": round(float(geo[0]), _DEG_DIGITS), "lon_deg": round(float(geo[1]), _DEG_DIGITS),
+        "alt_m": float(geo[2]),
+    }
+
+
+def _write_jsonl(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int | None) -> int:
+    n = 0
+    for frame, objs in _records(store, since_t_us):
+        geo = geodetic_from_enu([(o.x, o.y, o.z) for o in objs], origin)
+        for o, g in zip(objs, geo, strict=True):
+            f.write(json.dumps(_row(frame, o, g), allow_nan=False) + "\n")
+            n += 1
+    return n
+
+
+def _write_csv(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int | None) -> int:
+    w = csv.DictWriter(f, fieldnames=COLUMNS, lineterminator="\n")
+    w.writeheader()
+    n = 0
+    for frame, objs in _records(store, since_t_us):
+        geo = geodetic_from_enu([(o.x, o.y, o.z) for o in objs], origin)
+        for o, g in zip(objs, geo, strict=True):
+            row = _row(frame, o, g)
+            row["seen_by"] = ";".join(str(s) for s in o.seen_by)
+            w.writerow(row)
+            n += 1
+    return n
+
+
+def _write_geojson(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int | None) -> int:
+    head = {"type": "FeatureCollection",
+            "lif_origin": {"lat_deg": origin.lat_deg, "lon_deg": origin.lon_deg, "alt_m": origin.alt_m}}
+    f.write(json.dumps(head)[:-1] + ', "features": [')
+    n = 0
+    for frame, objs in _records(store, since_t_us):
+        corners = footprint_enu(objs)  # (N, 4, 2)
+        xyz = np.concatenate([corners, np.zeros(corners.shape[:-1] + (1,))], axis=-1)
+        geo = geodetic_from_enu(xyz, origin)  # (N, 4, 3) lat, lon, alt
+        centre = geodetic_from_enu([(o.x, o.y, o.z) for o in objs], origin)
+        for o, g, c in zip(objs, geo, centre, strict=True):
+            ring = [[round(float(lon), _DEG_DIGITS), round(float(lat), _DEG_DIGITS)] for lat, lon, _ in g]
+            ring.append(list(ring[0]))
+            feature = {
+                "type": "Feature",
+                "id": f"{frame.id}:{o.track_id}",
+                "geometry": {"type": "Polygon", "coordinates": [ring]},
+                "properties": {
+                    "frame_id": frame.id, "t_us": frame.t_us, "track_id": o.track_id, "score": o.score,
+                    "seen_by": list(o.seen_by), "yaw_deg": math.degrees(o.yaw), "size": [o.l, o.w, o.h],
+                    "z_m": o.z, "alt_m": float(c[2]), "vx_mps": o.vx, "vy_mps": o.vy,
+                    "center": [round(float(c[1]), _DEG_DIGITS), round(float(c[0]), _DEG_DIGITS)],
+                },
+            }
+            f.write(("\n" if n == 0 else ",\n") + json.dumps(feature, allow_nan=False))
+            n += 1
+    f.write("\n]}\n")
+    return n
+
+
+_WRITERS = {"jsonl": _write_jsonl, "csv": _write_csv, "geojson": _write_geojson}
+
+
+def export(db_path: str | Path, fmt: str, out_path: str | Path, origin: GeoOrigin = DEFAULT_ORIGIN,
+           *, since_t_us: int | None = None) -> int:
+    """Write every aggregated object of every frame (``t_us >= since_t_us``) of ``db_path`` as ``fmt`` to
+    ``out_path`` (``"-"``: stdout); returns the number of object records written.
+
+    Raises ValueError for an unknown format, StoreError for a missing / foreign / too-new db, OSError for I/O.
+    """
+    if fmt not in _WRITERS:
+        raise ValueError(f"unknown export format {fmt!r}; choose from {', '.join(FORMATS)}")
+    writer = _WRITERS[fmt]
+    with GcsStore(db_path, create=False) as store:
+        if str(out_path) == "-":
+            n = writer(store, sys.stdout, origin, since_t_us)
+            sys.stdout.flush()
+            return n
+        out = Path(out_path)
+        if out.resolve() == Path(db_path).resolve():
+            raise ValueError(f"refusing to overwrite the database {db_path} with the export")
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        try:
+            with open(tmp, "w", encoding="utf-8", newline="") as f:
+                n = writer(store, f, origin, since_t_us)
+            os.replace(tmp, out)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+    return n
+
+
+# --- CLI ------------------------------------------------------------------------------------------------------------
+
+def parse_origin(text: str) -> GeoOrigin:
+    """``LAT,LON`` or ``LAT,LON,ALT`` (degrees, degrees, metres) -> GeoOrigin; argparse type."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError("expected LAT,LON or LAT,LON,ALT")
+        return GeoOrigin(*(float(p) for p in parts))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"bad --origin {text!r}: {exc}") from exc
+
+
+def _format_of(args: argparse.Namespace) -> str:
+    if args.format:
+        return str(args.format)
+    suffix = Path(args.out).suffix.lower().lstrip(".") if args.out != "-" else ""
+    guess = {"json": "geojson", "ndjson": "jsonl"}.get(suffix, suffix)
+    if guess in FORMATS:
+        return guess
+    from lif.cli import CliError
+
+    raise CliError(f"give --format ({', '.join(FORMATS)}): it cannot be told from --out {args.out!r}")
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from lif.cli import CliError
+
+    fmt = _format_of(args)
+    try:
+        n = export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us)
+    except (StoreError, ValueError, OSError) as exc:
+        raise CliError(str(exc)) from exc
+    where = "stdout" if args.out == "-" else args.out
+    print(f"lif gcs export: {n} object records from {args.db} written to {where} as {fmt}", file=sys.stderr)
+    return 0
+
+
+def register_export(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``export`` to the ``lif gcs`` subcommands (``subparsers`` from ``parser.add_subparsers()``)."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "export", help="export the stored aggregated objects as JSON lines, CSV or GeoJSON",
+        description="Export every aggregated object of every stored frame (one record per object per frame).")
+    p.add_argument("--db", required=True, metavar="FILE", help="the ground-station SQLite database")
+    p.add_argument("--format", choices=FORMATS, help="output format (default: from --out's extension)")
+    p.add_argument("--out", default="-", metavar="FILE", help="output file (default: stdout)")
+    p.add_argument("--origin", type=parse_origin, default=DEFAULT_ORIGIN, metavar="LAT,LON[,ALT]",
+                   help="geodetic origin of the world frame, degrees and metres (default "
+                   f"{DEFAULT_ORIGIN.lat_deg},{DEFAULT_ORIGIN.lon_deg},{DEFAULT_ORIGIN.alt_m})")
+    p.add_argument("--since-us", type=int, default=None, metavar="T",
+                   help="only frames with t_us >= T (Unix microseconds)")
+    p.set_defaults(func=_cmd_export)
+    return p

@@ -1,0 +1,290 @@
+"""The ground station: signed LIF messages in, one aggregated world picture per instant out.
+
+    link (signed MAVLink) -> decode -> fused-box parts grouped per UAV frame -> frames of one instant
+    grouped into a slot -> at the slot's deadline: merge + track (gcs.aggregate) -> one SQLite
+    transaction (gcs.store: the slot's messages, the objects, the tracker state) -> the live page
+
+A slot is every UAV frame whose capture time lies within ``match_tolerance_ms`` of the slot's first;
+it closes when every UAV heard recently has reported, or ``frame_wait_ms`` after its first message.
+A frame older than the last committed instant is late: counted, stored nowhere. Every packet goes
+through the hardened signed receive path: forged, unsigned, replayed and malformed packets are
+counted and nothing they carried reaches the store. After a crash (even ``kill -9``) the station
+resumes from the store's last committed frame and tracker state.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gcs.aggregate import AggregatedFrame, Aggregator, Tracker, UavFrame
+from gcs.store import GcsStore, MessageRow, ObjectRow, StatusRow
+from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
+from lifcore.mavlink import codec
+from lifcore.mavlink.secure_link import SecureLink
+
+GCS_SYSID, GCS_COMPID = 255, 190
+HEARTBEAT_PERIOD_S = 1.0
+PUBLISH_PERIOD_S = 0.25
+RATE_WINDOW_S = 5.0
+TRAIL_POINTS = 40
+
+
+def now_us() -> int:
+    return time.time_ns() // 1000
+
+
+@dataclass
+class UavLinkStats:
+    """What the station knows of one UAV's link (for the live panel)."""
+
+    sysid: int
+    last_rx_us: int = 0
+    rx_times: deque = field(default_factory=lambda: deque(maxlen=512))  # (t_us, bytes)
+    seqs: set = field(default_factory=set)
+    first_seq: int | None = None
+    xy: tuple[float, float] | None = None
+    prev_xy: tuple[float, float] | None = None
+    heading_rad: float = 0.0
+    status: codec.NodeStatus | None = None
+    frames: int = 0
+    n_msgs: int = 0
+    n_bytes: int = 0
+
+    def note(self, t_us: int, nbytes: int) -> None:
+        self.last_rx_us = t_us
+        self.rx_times.append((t_us, nbytes))
+        self.n_msgs += 1
+        self.n_bytes += nbytes
+
+    def note_origin(self, xy: tuple[float, float]) -> None:
+        if self.xy is not None and np.hypot(xy[0] - self.xy[0], xy[1] - self.xy[1]) > 0.5:
+            self.prev_xy = self.xy
+            self.heading_rad = float(np.arctan2(xy[1] - self.prev_xy[1], xy[0] - self.prev_xy[0]))
+        self.xy = xy
+
+    def panel(self, t_us: int) -> dict[str, Any]:
+        recent = [(t, b) for t, b in self.rx_times if t_us - t <= RATE_WINDOW_S * 1e6]
+        age_s = (t_us - self.last_rx_us) / 1e6
+        expected = (max(self.seqs) - min(self.seqs) + 1) if self.seqs else 0
+        return {
+            "sysid": self.sysid, "x": self.xy[0] if self.xy else 0.0, "y": self.xy[1] if self.xy else 0.0,
+            "heading_rad": self.heading_rad, "link": "ok" if age_s < 2 else "stale" if age_s < 5 else "lost",
+            "msg_rate_hz": len(recent) / RATE_WINDOW_S, "bytes_per_s": sum(b for _, b in recent) / RATE_WINDOW_S,
+            "loss_pct": 100.0 * (1 - len(self.seqs) / expected) if expected else 0.0,
+            "latency_ms": self.status.latency_p50_ms if self.status else None,
+            "frames": self.status.frames_done if self.status else self.frames,
+            "peers": self.status.peers_heard if self.status else None,
+            "msgs": self.n_msgs, "bytes": self.n_bytes,
+        }
+
+
+@dataclass
+class _Slot:
+    t_us: int
+    first_rx_wall_s: float
+    parts: dict[tuple[int, int], list[codec.BoxesPart]] = field(default_factory=dict)  # (sysid, seq) -> parts
+    rows: list[MessageRow] = field(default_factory=list)
+
+
+class GroundStation:
+    """Aggregates every UAV's fused boxes; ``store`` and ``live`` (a :class:`gcs.web.LiveServer`) optional."""
+
+    def __init__(self, link: SecureLink, store: GcsStore | None = None, live: Any = None,
+                 aggregator: Aggregator | None = None, frame_wait_ms: int = 400, match_tolerance_ms: int = 100,
+                 origin: GeoOrigin = DEFAULT_ORIGIN, gt_at: Callable[[dict[int, tuple[float, float]]], list] | None
+                 = None, clock_us: Callable[[], int] = now_us) -> None:
+        self.link = link
+        self.store = store
+        self.live = live
+        self.aggregator = aggregator or Aggregator()
+        self.frame_wait_s = frame_wait_ms / 1e3
+        self.tol_us = match_tolerance_ms * 1000
+        self.origin = origin
+        self.gt_at = gt_at
+        self.clock_us = clock_us
+        self.counters: Counter[str] = Counter()
+        self.uavs: dict[int, UavLinkStats] = {}
+        self.slots: list[_Slot] = []
+        self.statuses: list[StatusRow] = []
+        self.last_t_us = -1
+        self.last_frame: AggregatedFrame | None = None
+        self.history: deque[AggregatedFrame] = deque(maxlen=1024)
+        self.trails: dict[int, deque] = {}
+        self.decode_rejects = codec.RejectCounters()
+        self.last_error = ""
+        self._next_hb = 0.0
+        self._next_pub = 0.0
+        if store is not None:
+            last = store.last_frame()
+            if last is not None:  # resume where the last run committed
+                _, self.last_t_us, tracker_state = last
+                self.aggregator.tracker = Tracker.from_state(tracker_state)
+                self.counters["resumed"] += 1
+
+    # --- receive -----------------------------------------------------------------------------
+
+    def receive(self, data: bytes) -> None:
+        """Check and use one datagram (never raises on its content)."""
+        now = self.clock_us()
+        for msg in self.link.accept_frames(data):
+            if not codec.is_lif_message(msg):
+                self.counters["non_lif"] += 1
+                continue
+            item = codec.decode_message(msg, self.decode_rejects)
+            if item is None:
+                continue
+            raw = bytes(msg.get_msgbuf())
+            sysid = int(msg.get_srcSystem())
+            stats = self.uavs.setdefault(sysid, UavLinkStats(sysid))
+            stats.note(now, len(raw))
+            if isinstance(item, codec.NodeStatus):
+                stats.status = item
+                self.statuses.append(StatusRow.from_status(now, sysid, item))
+                self.counters["status"] += 1
+            elif isinstance(item, codec.BoxesPart) and item.fused:
+                self._add_part(item, raw, now, stats)
+            else:
+                self.counters[f"ignored_{item.kind}"] += 1  # peer-to-peer traffic on a shared radio
+
+    def _add_part(self, part: codec.BoxesPart, raw: bytes, now: int, stats: UavLinkStats) -> None:
+        h = part.header
+        if h.t_capture_us <= self.last_t_us:
+            self.counters["late"] += 1
+            return
+        stats.seqs.add(h.frame_seq)
+        if len(stats.seqs) > 4096:
+            stats.seqs = set(sorted(stats.seqs)[-2048:])
+        stats.note_origin(h.origin_world_xy_m)
+        slot = next((s for s in self.slots if abs(s.t_us - h.t_capture_us) <= self.tol_us), None)
+        if slot is None:
+            slot = _Slot(h.t_capture_us, time.monotonic())
+            self.slots.append(slot)
+        parts = slot.parts.setdefault((h.sender_sysid, h.frame_seq), [])
+        if any(p.header.part_index == h.part_index for p in parts):
+            self.counters["duplicate_parts"] += 1
+            return
+        parts.append(part)
+        slot.rows.append(MessageRow.from_decoded(now, raw, part))
+        self.counters["fused_parts"] += 1
+
+    # --- aggregate ---------------------------------------------------------------------------
+
+    def _slot_done(self, slot: _Slot, now_wall_s: float) -> bool:
+        if now_wall_s - slot.first_rx_wall_s >= self.frame_wait_s:
+            return True
+        if self.last_frame is None:  # who is out there is not known yet: wait the deadline
+            return False
+        # early when every UAV of the previous instant that is still heard has sent all its parts
+        expected = {s for s in self.last_frame.uavs if self.clock_us() - self.uavs[s].last_rx_us < 3e6}
+        complete = {sysid for (sysid, _), parts in slot.parts.items() if len(parts) == parts[0].header.part_count}
+        return bool(expected) and expected <= complete
+
+    def close_due(self, force: bool = False) -> list[AggregatedFrame]:
+        """Aggregate, store and publish every slot whose deadline passed (all of them with ``force``)."""
+        out = []
+        now_wall = time.monotonic()
+        for slot in sorted(self.slots, key=lambda s: s.t_us):
+            if not (force or self._slot_done(slot, now_wall)):
+                continue
+            self.slots.remove(slot)
+            if slot.t_us <= self.last_t_us:
+                self.counters["late"] += len(slot.rows)
+                continue
+            try:
+                out.append(self._commit(slot))
+            except ValueError as exc:  # a frame the aggregator refuses (bad values, out of order): drop it
+                self.counters["refused_frames"] += 1
+                self.last_error = str(exc)
+        return out
+
+    def _commit(self, slot: _Slot) -> AggregatedFrame:
+        frames = []
+        for (sysid, _), parts in sorted(slot.parts.items()):
+            boxes = np.concatenate([p.boxes_world for p in parts]) if parts else np.zeros((0, 7))
+            scores = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
+            frames.append(UavFrame(sysid, parts[0].header.t_capture_us, parts[0].header.origin_world_xy_m,
+                                   boxes, scores))
+            self.uavs[sysid].frames += 1
+            if len(parts) < parts[0].header.part_count:
+                self.counters["incomplete_frames"] += 1
+        agg = self.aggregator.aggregate(slot.t_us, frames)
+        if self.store is not None:
+            objs = [ObjectRow(o.track_id, *(float(v) for v in o.box_world), float(o.score), tuple(o.seen_by),
+                              float(o.velocity_xy_m_s[0]), float(o.velocity_xy_m_s[1])) for o in agg.objects]
+            self.store.commit_frame(slot.rows, slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
+                                    self.statuses)
+            self.statuses = []
+        self.last_t_us = slot.t_us
+        self.last_frame = agg
+        self.history.append(agg)
+        for o in agg.objects:
+            self.trails.setdefault(o.track_id, deque(maxlen=TRAIL_POINTS)).append(
+                (round(float(o.box_world[0]), 2), round(float(o.box_world[1]), 2)))
+        live_ids = {o.track_id for o in agg.objects}
+        for tid in [t for t in self.trails if t not in live_ids]:
+            del self.trails[tid]
+        self.counters["frames"] += 1
+        return agg
+
+    # --- live ---------------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """The live page's state (schema: gcs.web)."""
+        t = self.clock_us()
+        agg = self.last_frame
+        objects = [] if agg is None else [
+            {"id": o.track_id, "x": float(o.box_world[0]), "y": float(o.box_world[1]), "l": float(o.box_world[3]),
+             "w": float(o.box_world[4]), "yaw": float(o.box_world[6]), "score": float(o.score),
+             "seen_by": list(o.seen_by)} for o in agg.objects]
+        gt = []
+        if self.gt_at is not None:
+            origins = {s: st.xy for s, st in self.uavs.items() if st.xy is not None}
+            gt = [{"x": float(b[0]), "y": float(b[1]), "l": float(b[3]), "w": float(b[4]), "yaw": float(b[6])}
+                  for b in self.gt_at(origins)] if origins else []
+        link = self.link.counters()
+        rejected = sum(link[k] for k in ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed"))
+        return {"t_us": agg.t_us if agg else t, "origin": {"lat": self.origin.lat_deg, "lon": self.origin.lon_deg},
+                "uavs": [st.panel(t) for _, st in sorted(self.uavs.items())], "objects": objects,
+                "trails": {str(k): list(v) for k, v in self.trails.items()}, "gt": gt,
+                "counters": {"accepted": link["accepted"], "rejected": rejected, **{k: link[k] for k in (
+                    "unsigned", "bad_signature", "replay", "malformed")}, **dict(self.counters)}}
+
+    # --- loop ---------------------------------------------------------------------------------
+
+    def step(self, timeout_s: float = 0.05) -> None:
+        """Receive for up to ``timeout_s``, close due slots, heartbeat and publish when due."""
+        data = self.link.transport.recv(timeout_s)
+        if data:
+            self.receive(data)
+        self.close_due()
+        now = time.monotonic()
+        if now >= self._next_hb:  # a GCS heartbeat: routers and the radio emulator learn where we are
+            self._next_hb = now + HEARTBEAT_PERIOD_S
+            self.link.send(self.link.mav.heartbeat_encode(6, 8, 0, 0, 4))  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
+        if self.live is not None and now >= self._next_pub:
+            self._next_pub = now + PUBLISH_PERIOD_S
+            self.publish()
+
+    def publish(self) -> None:
+        """Hand the live page the current picture (a bad value costs one update, never the station)."""
+        try:
+            self.live.publish(self.snapshot())
+        except (TypeError, ValueError) as exc:
+            self.counters["publish_errors"] += 1
+            self.last_error = str(exc)
+
+    def run(self, duration_s: float, stop: Callable[[], bool] = lambda: False) -> None:
+        """Serve for ``duration_s`` seconds (or until ``stop()``), then commit what is pending."""
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end and not stop():  # bounded by t_end
+            self.step(min(0.05, max(0.0, t_end - time.monotonic())))
+        self.close_due(force=True)
+        if self.live is not None:
+            self.publish()
+

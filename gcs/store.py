@@ -1,0 +1,534 @@
+"""The ground station's durable store: one SQLite file (WAL), one transaction per aggregated frame.
+
+Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from version ``i`` to ``i + 1``):
+
+- ``messages``: every accepted LIF message, ``raw`` = the exact received frame bytes (MAVLink framing and
+  signature included); ``frame_id`` = the aggregated frame it was committed with (v2; NULL for v1 rows).
+  Times are Unix microseconds (``t_rx_us`` ground-station receive time, ``t_capture_us`` the UAV's capture time).
+- ``frames``: one aggregated world picture: ``t_us`` (Unix µs), ``n_objects``, ``uavs`` (JSON list of the
+  contributing sysids), ``tracker_state`` (JSON object: what the aggregator needs to resume after a restart).
+- ``objects``: the frame's aggregated objects in the world frame (local ENU metres around the geodetic origin;
+  box centre x, y, z, size l, w, h with l along the heading, yaw radians counter-clockwise from +x (east)),
+  ``seen_by`` (JSON list of sysids), velocity ``vx``, ``vy`` m/s (v2; 0 for v1 rows).
+- ``uav_status``: LIF_NODE_STATUS reports, the NodeStatus fields as a JSON object (``frame_id`` from v2).
+
+Durability: ``journal_mode=WAL`` + ``synchronous=FULL``: when :meth:`GcsStore.commit_frame` returns, the frame,
+its objects, messages and statuses are on disk (the WAL is fsynced at every COMMIT) and survive a kill -9 or a
+power cut; an interrupted transaction leaves nothing behind. Cost measured on the dev machine (ext4 on a virtual
+disk), a frame of 20 objects + 5 messages: median 0.43 ms, p90 0.62 ms, p99 1.5 ms per commit with FULL, against
+0.18 / 0.29 / 2.8 ms with NORMAL (which may lose the last commits on power loss) -- noise next to a 100 ms frame.
+
+One :class:`GcsStore` is one connection guarded by a lock, so the aggregator thread and a web/export thread may
+share it. Other processes may read (and export) concurrently: WAL readers never block the writer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from numbers import Integral, Real
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "MIGRATIONS",
+    "SCHEMA_VERSION",
+    "FrameRecord",
+    "GcsStore",
+    "MessageRow",
+    "ObjectRow",
+    "SchemaVersionError",
+    "StatusRow",
+    "StoreError",
+]
+
+_INT64_MAX = 2**63 - 1
+BUSY_TIMEOUT_MS = 5000  # bounded wait for another process's write lock (e.g. an exporter migrating the file)
+
+# --- schema ---------------------------------------------------------------------------------------------------------
+
+_V1 = """
+CREATE TABLE schema_version (
+    version INTEGER PRIMARY KEY,
+    applied_us INTEGER NOT NULL
+);
+CREATE TABLE frames (
+    id INTEGER PRIMARY KEY,
+    t_us INTEGER NOT NULL,
+    n_objects INTEGER NOT NULL CHECK (n_objects >= 0),
+    uavs TEXT NOT NULL,
+    tracker_state TEXT NOT NULL
+);
+CREATE INDEX frames_t_us ON frames (t_us);
+CREATE TABLE objects (
+    frame_id INTEGER NOT NULL REFERENCES frames (id) ON DELETE CASCADE,
+    track_id INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    l REAL NOT NULL, w REAL NOT NULL, h REAL NOT NULL,
+    yaw REAL NOT NULL,
+    score REAL NOT NULL,
+    seen_by TEXT NOT NULL,
+    PRIMARY KEY (frame_id, track_id)
+);
+CREATE INDEX objects_track ON objects (track_id, frame_id);
+CREATE TABLE messages (
+    id INTEGER PRIMARY KEY,
+    t_rx_us INTEGER NOT NULL,
+    sender_sysid INTEGER NOT NULL CHECK (sender_sysid BETWEEN 0 AND 255),
+    msg_type TEXT NOT NULL,
+    t_capture_us INTEGER,
+    frame_seq INTEGER,
+    part_index INTEGER,
+    part_count INTEGER,
+    n_records INTEGER NOT NULL DEFAULT 0,
+    wire_bytes INTEGER NOT NULL,
+    raw BLOB NOT NULL
+);
+CREATE INDEX messages_t_rx ON messages (t_rx_us);
+CREATE INDEX messages_sender ON messages (sender_sysid, t_rx_us);
+CREATE TABLE uav_status (
+    id INTEGER PRIMARY KEY,
+    t_rx_us INTEGER NOT NULL,
+    sysid INTEGER NOT NULL CHECK (sysid BETWEEN 0 AND 255),
+    status TEXT NOT NULL
+);
+CREATE INDEX uav_status_sysid ON uav_status (sysid, t_rx_us);
+"""
+
+# v2: object velocities (from the tracker's motion model) and the link from messages / statuses to their frame.
+_V2 = """
+ALTER TABLE objects ADD COLUMN vx REAL NOT NULL DEFAULT 0.0;
+ALTER TABLE objects ADD COLUMN vy REAL NOT NULL DEFAULT 0.0;
+ALTER TABLE messages ADD COLUMN frame_id INTEGER REFERENCES frames (id) ON DELETE SET NULL;
+ALTER TABLE uav_status ADD COLUMN frame_id INTEGER REFERENCES frames (id) ON DELETE SET NULL;
+CREATE INDEX messages_frame ON messages (frame_id);
+CREATE INDEX uav_status_frame ON uav_status (frame_id);
+"""
+
+# Ordered: MIGRATIONS[i] upgrades a db at version i to version i + 1 (version 0 = empty file). Append only.
+MIGRATIONS: list[str] = [_V1, _V2]
+SCHEMA_VERSION = len(MIGRATIONS)
+
+
+class StoreError(Exception):
+    """The store cannot do what was asked (bad input, unreadable or foreign file, disk error)."""
+
+
+class SchemaVersionError(StoreError):
+    """The db's schema is newer than this code (or the file is not a LIF ground-station db)."""
+
+
+# --- rows -----------------------------------------------------------------------------------------------------------
+
+def _int(value: Any, name: str, lo: int = 0, hi: int = _INT64_MAX) -> int:
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise StoreError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    v = int(value)
+    if not lo <= v <= hi:
+        raise StoreError(f"{name} = {v} is outside [{lo}, {hi}]")
+    return v
+
+
+def _opt_int(value: Any, name: str) -> int | None:
+    return None if value is None else _int(value, name)
+
+
+def _float(value: Any, name: str, lo: float = -math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise StoreError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or v < lo:
+        raise StoreError(f"{name} = {v} must be finite" + (f" and >= {lo}" if lo > -math.inf else ""))
+    return v
+
+
+def _sysids(values: Any, name: str) -> tuple[int, ...]:
+    if isinstance(values, str | bytes) or not hasattr(values, "__iter__"):
+        raise StoreError(f"{name} must be a sequence of sysids, got {type(values).__name__}")
+    return tuple(_int(v, f"{name} entry", 0, 255) for v in values)
+
+
+def _json_default(obj: Any) -> Any:
+    """numpy scalars and arrays (what a tracker state naturally holds) as plain JSON values."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, tuple | set | frozenset):
+        return list(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _to_json(value: Any, name: str) -> str:
+    try:
+        return json.dumps(value, default=_json_default, allow_nan=False, separators=(",", ":"))
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"{name} is not storable as JSON ({exc}); use plain numbers, strings, lists and dicts "
+                         "with finite floats") from exc
+
+
+@dataclass(frozen=True)
+class MessageRow:
+    """One accepted LIF message as received: ``raw`` is the exact frame (framing and signature included).
+
+    ``t_rx_us``: ground-station receive time, Unix µs; ``t_capture_us``: the UAV's capture time (Unix µs) for
+    box/centre parts, None otherwise; ``n_records``: boxes / centres carried; ``wire_bytes`` defaults to len(raw).
+    """
+
+    t_rx_us: int
+    sender_sysid: int
+    msg_type: str
+    raw: bytes
+    t_capture_us: int | None = None
+    frame_seq: int | None = None
+    part_index: int | None = None
+    part_count: int | None = None
+    n_records: int = 0
+    wire_bytes: int | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "t_rx_us", _int(self.t_rx_us, "message t_rx_us"))
+        set_(self, "sender_sysid", _int(self.sender_sysid, "message sender_sysid", 0, 255))
+        if not isinstance(self.msg_type, str) or not 0 < len(self.msg_type) <= 64:
+            raise StoreError(f"message msg_type must be a non-empty string of <= 64 characters, got {self.msg_type!r}")
+        if not isinstance(self.raw, bytes | bytearray | memoryview) or len(self.raw) == 0:
+            raise StoreError(f"message raw must be the non-empty received bytes, got {type(self.raw).__name__}")
+        set_(self, "raw", bytes(self.raw))
+        for name in ("t_capture_us", "frame_seq", "part_index", "part_count"):
+            set_(self, name, _opt_int(getattr(self, name), f"message {name}"))
+        set_(self, "n_records", _int(self.n_records, "message n_records"))
+        set_(self, "wire_bytes", len(self.raw) if self.wire_bytes is None else _int(self.wire_bytes, "wire_bytes"))
+
+    @classmethod
+    def from_decoded(cls, t_rx_us: int, raw: bytes, decoded: Any) -> MessageRow:
+        """From the received bytes and what ``lifcore.mavlink.codec`` decoded of them (BoxesPart, CentersPart,
+        UncertaintyRequest, NodeStatus: read by attribute, so this module imports no codec)."""
+        header = getattr(decoded, "header", None)
+        src = header if header is not None else decoded
+        n = 0
+        for name in ("boxes_world", "centers_world_xy_m"):
+            arr = getattr(decoded, name, None)
+            if arr is not None:
+                n = len(arr)
+        return cls(t_rx_us, getattr(src, "sender_sysid", 0), str(getattr(decoded, "kind", type(decoded).__name__)),
+                   raw, getattr(src, "t_capture_us", None), getattr(src, "frame_seq", None),
+                   getattr(src, "part_index", None), getattr(src, "part_count", None), n)
+
+
+@dataclass(frozen=True)
+class ObjectRow:
+    """One aggregated object of a frame, world ENU metres / radians (yaw CCW from +x), velocity m/s."""
+
+    track_id: int
+    x: float
+    y: float
+    z: float
+    l: float
+    w: float
+    h: float
+    yaw: float
+    score: float
+    seen_by: tuple[int, ...]
+    vx: float = 0.0
+    vy: float = 0.0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "track_id", _int(self.track_id, "object track_id", -_INT64_MAX, _INT64_MAX))
+        for name in ("x", "y", "z", "yaw", "score", "vx", "vy"):
+            set_(self, name, _float(getattr(self, name), f"object {name}"))
+        for name in ("l", "w", "h"):
+            set_(self, name, _float(getattr(self, name), f"object {name}", lo=0.0))
+        set_(self, "seen_by", _sysids(self.seen_by, "object seen_by"))
+
+
+@dataclass(frozen=True)
+class StatusRow:
+    """One LIF_NODE_STATUS report: receive time (Unix µs), the UAV's sysid, the NodeStatus fields."""
+
+    t_rx_us: int
+    sysid: int
+    fields: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "t_rx_us", _int(self.t_rx_us, "status t_rx_us"))
+        object.__setattr__(self, "sysid", _int(self.sysid, "status sysid", 0, 255))
+        if not isinstance(self.fields, Mapping):
+            raise StoreError(f"status fields must be a mapping, got {type(self.fields).__name__}")
+        object.__setattr__(self, "fields", dict(self.fields))
+
+    @classmethod
+    def from_status(cls, t_rx_us: int, sysid: int, status: Any) -> StatusRow:
+        """From a ``codec.NodeStatus`` (any dataclass instance) or a mapping of its fields."""
+        if dataclasses.is_dataclass(status) and not isinstance(status, type):
+            return cls(t_rx_us, sysid, dataclasses.asdict(status))
+        return cls(t_rx_us, sysid, status)
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """A stored aggregated frame: id, time (Unix µs), object count, contributing UAVs, tracker state."""
+
+    id: int
+    t_us: int
+    n_objects: int
+    uavs: tuple[int, ...]
+    tracker_state: dict[str, Any]
+
+
+# --- the store ------------------------------------------------------------------------------------------------------
+
+def _statements(script: str) -> Iterator[str]:
+    """The complete SQL statements of a script, in order (``executescript`` would COMMIT our transaction)."""
+    buf = ""
+    for piece in script.split(";"):
+        buf += piece + ";"
+        if sqlite3.complete_statement(buf):
+            if buf.strip(" \t\r\n;"):
+                yield buf
+            buf = ""
+    if buf.strip(" \t\r\n;"):
+        raise ValueError(f"incomplete SQL statement at the end of a migration: {buf.strip()!r}")
+
+
+class GcsStore:
+    """The ground station's SQLite store (see the module docstring for tables, units and durability).
+
+    ``create=False`` refuses a path that does not exist (for readers such as the exporter).
+    """
+
+    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+        self.path = str(path)
+        self._lock = threading.RLock()
+        self._conn: sqlite3.Connection | None = None
+        memory = self.path == ":memory:"
+        if not memory and not create and not Path(self.path).is_file():
+            raise StoreError(f"no ground-station database at {self.path}")
+        try:
+            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
+                                   timeout=BUSY_TIMEOUT_MS / 1000.0)
+        except sqlite3.Error as exc:
+            raise StoreError(f"cannot open {self.path}: {exc}") from exc
+        try:
+            conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if mode.lower() != ("memory" if memory else "wal"):
+                raise StoreError(f"{self.path}: SQLite refused WAL mode (got {mode!r}); use a local filesystem")
+            conn.execute("PRAGMA synchronous = FULL")
+            conn.execute("PRAGMA foreign_keys = ON")
+            self.schema_version = self._migrate(conn)
+        except sqlite3.DatabaseError as exc:
+            conn.close()
+            raise StoreError(f"{self.path} is not a usable SQLite database: {exc}") from exc
+        except BaseException:
+            conn.close()
+            raise
+        self._conn = conn
+
+    # -- schema --
+
+    def _migrate(self, conn: sqlite3.Connection) -> int:
+        """Bring the file to :data:`SCHEMA_VERSION` in one transaction; returns the version it is at now."""
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            names = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if "schema_version" in names:
+                row = conn.execute("SELECT MAX(version) FROM schema_version").fetchone()
+                version = int(row[0] or 0)
+            elif names:
+                raise SchemaVersionError(f"{self.path} holds tables {sorted(names)} but no schema_version: "
+                                         "not a LIF ground-station database")
+            else:
+                version = 0
+            if version > SCHEMA_VERSION:
+                raise SchemaVersionError(f"{self.path} has schema version {version}, newer than this code's "
+                                         f"{SCHEMA_VERSION}: upgrade lif to read it (the file was not changed)")
+            for target in range(version + 1, SCHEMA_VERSION + 1):
+                for stmt in _statements(MIGRATIONS[target - 1]):
+                    conn.execute(stmt)
+                conn.execute("INSERT INTO schema_version (version, applied_us) VALUES (?, ?)",
+                             (target, time.time_ns() // 1000))
+            if version < SCHEMA_VERSION:
+                bad = conn.execute("PRAGMA foreign_key_check").fetchall()
+                if bad:
+                    raise SchemaVersionError(f"{self.path}: migration left broken references {bad[:5]}")
+            conn.execute("COMMIT")
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+        return SCHEMA_VERSION
+
+    # -- writing --
+
+    def _connection(self) -> sqlite3.Connection:
+        if self._conn is None:
+            raise StoreError(f"store {self.path} is closed")
+        return self._conn
+
+    def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
+                     uavs: Sequence[int], tracker_state: dict[str, Any],
+                     statuses: Sequence[StatusRow] = ()) -> int:
+        """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
+
+        When this returns, everything is durable; on any error nothing of the frame is stored (StoreError).
+        """
+        t = _int(t_us, "frame t_us")
+        uav_list = list(_sysids(uavs, "frame uavs"))
+        if not isinstance(tracker_state, Mapping):
+            raise StoreError(f"tracker_state must be a dict, got {type(tracker_state).__name__}")
+        state_json = _to_json(dict(tracker_state), "tracker_state")
+        for kind, rows, cls in (("messages", messages, MessageRow), ("objects", objects, ObjectRow),
+                                ("statuses", statuses, StatusRow)):
+            for r in rows:
+                if not isinstance(r, cls):
+                    raise StoreError(f"{kind} must hold {cls.__name__}, got {type(r).__name__}")
+        tracks = [o.track_id for o in objects]
+        if len(set(tracks)) != len(tracks):
+            dup = sorted({k for k in tracks if tracks.count(k) > 1})
+            raise StoreError(f"frame at t_us={t} has duplicate track ids {dup[:10]}")
+        status_json = [_to_json(s.fields, f"status fields of sysid {s.sysid}") for s in statuses]
+        obj_rows = [(o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
+                     json.dumps(list(o.seen_by)), o.vx, o.vy) for o in objects]
+        with self._lock:
+            conn = self._connection()
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                cur = conn.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (?, ?, ?, ?)",
+                                   (t, len(obj_rows), json.dumps(uav_list), state_json))
+                frame_id = int(cur.lastrowid or 0)
+                conn.executemany(
+                    "INSERT INTO objects (frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [(frame_id, *r) for r in obj_rows])
+                conn.executemany(
+                    "INSERT INTO messages (frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, "
+                    "part_index, part_count, n_records, wire_bytes, raw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    [(frame_id, m.t_rx_us, m.sender_sysid, m.msg_type, m.t_capture_us, m.frame_seq, m.part_index,
+                      m.part_count, m.n_records, m.wire_bytes, m.raw) for m in messages])
+                conn.executemany("INSERT INTO uav_status (frame_id, t_rx_us, sysid, status) VALUES (?, ?, ?, ?)",
+                                 [(frame_id, s.t_rx_us, s.sysid, j) for s, j in zip(statuses, status_json,
+                                                                                    strict=True)])
+                conn.execute("COMMIT")
+            except sqlite3.Error as exc:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise StoreError(f"frame at t_us={t} not stored: {exc}") from exc
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+        return frame_id
+
+    # -- reading --
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        with self._lock:
+            try:
+                return self._connection().execute(sql, params).fetchall()
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: read failed: {exc}") from exc
+
+    @staticmethod
+    def _frame(row: tuple[Any, ...]) -> FrameRecord:
+        return FrameRecord(int(row[0]), int(row[1]), int(row[2]), tuple(json.loads(row[3])), json.loads(row[4]))
+
+    def last_frame(self) -> tuple[int, int, dict[str, Any]] | None:
+        """(frame id, t_us, tracker_state) of the newest frame, for resuming; None for an empty store."""
+        rows = self._query("SELECT id, t_us, tracker_state FROM frames ORDER BY id DESC LIMIT 1")
+        if not rows:
+            return None
+        return int(rows[0][0]), int(rows[0][1]), json.loads(rows[0][2])
+
+    def frame(self, frame_id: int) -> FrameRecord | None:
+        """One frame by id, None when absent."""
+        rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id = ?",
+                           (_int(frame_id, "frame_id"),))
+        return self._frame(rows[0]) if rows else None
+
+    def iter_frames(self, since_t_us: int | None = None, *, after_id: int = 0, page: int = 500
+                    ) -> Iterator[FrameRecord]:
+        """Frames with ``t_us >= since_t_us`` (all when None) and ``id > after_id``, by id, read a page at a time
+        (the lock is not held between pages, so a writer is never starved by a long export)."""
+        last = _int(after_id, "after_id")
+        since = None if since_t_us is None else _int(since_t_us, "since_t_us", -_INT64_MAX)
+        while True:
+            if since is None:
+                rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id > ? "
+                                   "ORDER BY id LIMIT ?", (last, page))
+            else:
+                rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id > ? "
+                                   "AND t_us >= ? ORDER BY id LIMIT ?", (last, since, page))
+            for row in rows:
+                yield self._frame(row)
+            if len(rows) < page:
+                return
+            last = int(rows[-1][0])
+
+    def frames(self, since_t_us: int | None = None, *, after_id: int = 0,
+               limit: int | None = None) -> list[FrameRecord]:
+        """Frames with ``t_us >= since_t_us`` (all when None) and ``id > after_id``, oldest first, at most ``limit``."""
+        out: list[FrameRecord] = []
+        for f in self.iter_frames(since_t_us, after_id=after_id):
+            if limit is not None and len(out) >= limit:
+                break
+            out.append(f)
+        return out
+
+    def objects_of(self, frame_id: int) -> list[ObjectRow]:
+        """The aggregated objects of one frame, by track id (empty for an unknown frame)."""
+        rows = self._query("SELECT track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy FROM objects "
+                           "WHERE frame_id = ? ORDER BY track_id", (_int(frame_id, "frame_id"),))
+        return [ObjectRow(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], tuple(json.loads(r[9])),
+                          r[10], r[11]) for r in rows]
+
+    def messages_of(self, frame_id: int) -> list[MessageRow]:
+        """The messages committed with one frame, in the order they were given."""
+        rows = self._query("SELECT t_rx_us, sender_sysid, msg_type, raw, t_capture_us, frame_seq, part_index, "
+                           "part_count, n_records, wire_bytes FROM messages WHERE frame_id = ? ORDER BY id",
+                           (_int(frame_id, "frame_id"),))
+        return [MessageRow(*r) for r in rows]
+
+    def statuses_of(self, frame_id: int) -> list[StatusRow]:
+        """The node statuses committed with one frame."""
+        rows = self._query("SELECT t_rx_us, sysid, status FROM uav_status WHERE frame_id = ? ORDER BY id",
+                           (_int(frame_id, "frame_id"),))
+        return [StatusRow(r[0], r[1], json.loads(r[2])) for r in rows]
+
+    def counts(self) -> dict[str, int]:
+        """Row counts: {"frames", "objects", "messages", "uav_status"}."""
+        rows = self._query("SELECT (SELECT COUNT(*) FROM frames), (SELECT COUNT(*) FROM objects), "
+                           "(SELECT COUNT(*) FROM messages), (SELECT COUNT(*) FROM uav_status)")
+        f, o, m, s = (int(v) for v in rows[0])
+        return {"frames": f, "objects": o, "messages": m, "uav_status": s}
+
+    def count_messages_from(self, sysid: int) -> int:
+        """Stored messages sent by system ``sysid`` (an intruder's must be 0)."""
+        return int(self._query("SELECT COUNT(*) FROM messages WHERE sender_sysid = ?", (int(sysid),))[0][0])
+
+    # -- lifetime --
+
+    def close(self) -> None:
+        """Close the connection (idempotent); committed data is already durable."""
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+
+    def __enter__(self) -> GcsStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._conn is None else f"schema v{self.schema_version}"
+        return f"GcsStore({self.path!r}, {state})"

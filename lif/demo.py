@@ -1,0 +1,465 @@
+"""``lif demo``: the whole swarm on this machine, end to end, on an embedded default scene.
+
+    lif demo            # ~1-3 min: writes out/demo/ (report.json, bev.png, gcs.sqlite, logs/)
+
+What runs, each a separate process on loopback: the radio emulator (5 UAVs, one intruder slot and
+the ground station), the ground station (``lif gcs run``: SQLite store and the live page), five edge
+nodes (``lif edge run``, the shipped ONNX models) and the replay autopilots (``lif sim replay``) playing
+a synthetic scene (written once to ``data/demo`` with ``lif data synth``'s renderer, then reused).
+An intruder sends a forged and an unsigned LIF_FUSED_BOXES to the ground station meanwhile.
+
+At the end, a report from the processes' own outputs: mAP/NDS of every UAV's single-agent and fused
+boxes against the scene's ground truth (the nodes' prediction logs, every UAV as the ego), the ground
+station's aggregate mAP (from its database), bytes per UAV per frame on the wire vs the paper's
+formula, stage latencies, packets lost and rejected, and BEV pictures. Ctrl-C, or any process
+failing, stops every process and says which one failed and why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+N_UAVS = 5
+INTRUDER_SYSID = 77
+DEMO_SCENE = 1
+STOP_TIMEOUT_S = 8.0
+
+
+class ChildFailedError(RuntimeError):
+    """A process of the demo exited when it should not have."""
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+    must_succeed: bool = True
+
+    def tail(self, n: int = 12) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class Supervisor:
+    """The demo's processes: started, watched, and all stopped on any exit path."""
+
+    log_dir: Path
+    children: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, args: list[str], must_succeed: bool = True) -> Child:
+        log = self.log_dir / f"{name}.log"
+        f = open(log, "w", encoding="utf-8")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        proc = subprocess.Popen([sys.executable, "-m", "lif", *args], stdout=f, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True)  # our own Ctrl-C handling stops them in order
+        child = Child(name, proc, log, must_succeed)
+        self.children.append(child)
+        with open(self.log_dir / "pids", "a", encoding="utf-8") as pids:  # for whoever checks nothing is left
+            pids.write(f"{name} {proc.pid}\n")
+        return child
+
+    def check(self) -> None:
+        """Raise ChildFailedError if a process that must keep running has exited with an error."""
+        for c in self.children:
+            rc = c.proc.poll()
+            if rc is not None and rc != 0 and c.must_succeed:
+                raise ChildFailedError(f"{c.name} exited with status {rc}; the end of {c.log}:\n{c.tail()}")
+
+    def stop(self, child: Child, sig: int = signal.SIGTERM) -> int | None:
+        if child.proc.poll() is None:
+            try:
+                child.proc.send_signal(sig)
+                child.proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+                child.proc.wait(STOP_TIMEOUT_S)
+        return child.proc.returncode
+
+    def stop_all(self) -> None:
+        for c in reversed(self.children):
+            self.stop(c)
+
+
+def ensure_dataset(root: Path, frames: int) -> Path:
+    """The demo scene on disk (written once, then reused)."""
+    from sim_link.uav3d.reader import Uav3dDataset
+
+    try:
+        ds = Uav3dDataset(root, "val")
+        if len(ds) >= frames:
+            return root
+    except (FileNotFoundError, ValueError):
+        pass
+    from sim_link.synth import generate_dataset
+
+    print(f"lif demo: rendering the demo scene ({frames} keyframes x 5 UAVs x 5 cameras) into {root}", flush=True)
+    generate_dataset(root, scenes=[DEMO_SCENE], n_frames=frames, seed=0, image_size=(400, 225), progress=True)
+    return root
+
+
+def _send_intruder(port: int) -> None:
+    """A forged (wrong key) and an unsigned LIF_FUSED_BOXES, from an intruder's radio slot."""
+    from lifcore.mavlink import codec
+    from lifcore.mavlink.bindings import new_mavlink
+    from lifcore.mavlink.secure_link import SecureLink
+    from lifcore.mavlink.transport import UdpTransport
+
+    box = codec.encode_fused_boxes(np.array([[5.0, 5.0, 0.8, 4.5, 1.9, 1.6, 0.0]]), [0.99], (0.0, 0.0),
+                                   time.time_ns() // 1000, 1)[0]
+    forged = SecureLink(UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port)), os.urandom(32), 9, INTRUDER_SYSID, 191)
+    forged.send(box)
+    forged.transport.send(bytes(box.pack(new_mavlink(INTRUDER_SYSID, 191))))
+    forged.close()
+
+
+def _jsonl(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line cut by a stop
+    return out
+
+
+def _percentiles(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": float("nan"), "p90": float("nan")}
+    return {"p50": float(np.percentile(values, 50)), "p90": float(np.percentile(values, 90))}
+
+
+def score_predictions(dataset: Path, preds: list[dict], out: Path | None = None) -> dict[str, Any]:
+    """Single-agent and fused mAP/NDS of the nodes' prediction lines against the scene's GT (every UAV as ego).
+
+    With ``out``, also writes them as submissions (``pred_single.json``, ``pred_fused.json``) that
+    ``lif eval --dataset DATASET --split val`` scores the same way.
+    """
+    from edge.camera import ReplayCameraSource
+    from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
+    from lifcore.metrics.submission import ego_key, write_submission
+
+    src = ReplayCameraSource(dataset, "val", str(DEMO_SCENE), 0)
+    gts, single, fused, subs = {}, {}, {}, {"single": {}, "fused": {}}
+    for p in preds:
+        k, u = int(p["frame_index"]), int(p["uav"]) - 1
+        s = src.sample(k)
+        origin = s.uavs[u].ground_point_world[:2]
+        key = (s.scene_name, k, u)
+        gts[key] = s.boxes_world[in_bev_range(s.boxes_world, origin)]
+        single[key] = protocol_view(np.array(p["single_boxes"]).reshape(-1, 7), np.array(p["single_scores"]), origin)
+        fused[key] = protocol_view(np.array(p["fused_boxes"]).reshape(-1, 7), np.array(p["fused_scores"]), origin)
+        subs["single"][ego_key(s.token, u)] = single[key]
+        subs["fused"][ego_key(s.token, u)] = fused[key]
+    if not gts:
+        return {}
+    files = {}
+    if out is not None:
+        for name, res in subs.items():
+            files[name] = str(out / f"pred_{name}.json")
+            write_submission(files[name], res, {"method": f"lif demo, {name}"})
+    return {"single": score_by_ego(gts, single, N_UAVS), "fused": score_by_ego(gts, fused, N_UAVS),
+            "ego_frames": len(gts), "submissions": files}
+
+
+def score_gcs(dataset: Path, db: Path, preds: list[dict]) -> dict[str, Any]:
+    """The ground station's aggregate against all GT within range of any UAV, per stored instant."""
+    from edge.camera import ReplayCameraSource
+    from gcs.store import GcsStore
+    from lifcore.metrics.detection import evaluate, in_bev_range
+
+    times = {}  # t_capture_us -> frame index, from the nodes' own lines
+    for p in preds:
+        times[int(p["t_capture_us"])] = int(p["frame_index"])
+    if not times or not db.is_file():
+        return {}
+    tk = np.array(sorted(times))
+    src = ReplayCameraSource(dataset, "val", str(DEMO_SCENE), 0)
+    store = GcsStore(db)
+    gts, out = {}, {}
+    try:
+        for frame in store.frames():
+            fid, t_us = int(frame.id), int(frame.t_us)
+            j = int(np.argmin(np.abs(tk - t_us)))
+            if abs(int(tk[j]) - t_us) > 100_000:
+                continue
+            s = src.sample(times[int(tk[j])])
+            near = np.zeros(len(s.boxes_world), bool)
+            for uav in s.uavs:
+                near |= in_bev_range(s.boxes_world, uav.ground_point_world[:2])
+            objs = store.objects_of(fid)
+            b = np.array([[o.x, o.y, o.z, o.l, o.w, o.h, o.yaw] for o in objs]).reshape(-1, 7)
+            sc = np.array([o.score for o in objs])
+            key = f"{s.scene_name}/{s.frame_index}"
+            gts[key], out[key] = s.boxes_world[near], (b, sc)
+    finally:
+        store.close()
+    if not gts:
+        return {}
+    r = evaluate(gts, out).as_dict()
+    return {"mAP": r["mAP"], "NDS": r["NDS"], "frames": len(gts)}
+
+
+def draw_bev(dataset: Path, preds: list[dict], path: Path, n_frames: int = 3) -> Path | None:
+    """A picture of a few keyframes: every UAV's fused boxes (red) over the ground truth (green), world frame."""
+    import cv2
+
+    from edge.camera import ReplayCameraSource
+    from lifcore.boxes import bev_corners
+
+    by_frame: dict[int, list[dict]] = {}
+    for p in preds:
+        by_frame.setdefault(int(p["frame_index"]), []).append(p)
+    frames = sorted(k for k, v in by_frame.items() if len(v) == N_UAVS)
+    if not frames:
+        return None
+    picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(n_frames, len(frames))).astype(int)]
+    src = ReplayCameraSource(dataset, "val", str(DEMO_SCENE), 0)
+    tiles = []
+    px_m, size = 3.0, 720  # 3 px per metre: 240 m across
+
+    def to_px(xy: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        return np.stack([(xy[..., 0] - centre[0]) * px_m + size / 2, size / 2 - (xy[..., 1] - centre[1]) * px_m],
+                        -1).astype(np.int32)
+
+    for k in picks:
+        s = src.sample(k)
+        centre = np.mean([u.ground_point_world[:2] for u in s.uavs], axis=0)
+
+        img = np.full((size, size, 3), 255, np.uint8)
+        for corners in bev_corners(s.boxes_world):
+            cv2.polylines(img, [to_px(corners, centre)], True, (0, 160, 0), 2)
+        for p in by_frame[k]:
+            b, sc = np.array(p["fused_boxes"]).reshape(-1, 7), np.array(p["fused_scores"])
+            for corners in bev_corners(b[sc >= 0.3]):
+                cv2.polylines(img, [to_px(corners, centre)], True, (0, 0, 220), 1)
+        for u in s.uavs:
+            cv2.circle(img, tuple(int(v) for v in to_px(u.ground_point_world[:2], centre)), 5, (200, 100, 0), -1)
+        cv2.putText(img, f"{s.scene_name} frame {k}: GT green, fused (all UAVs, score >= 0.3) red", (10, 22),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        tiles.append(img)
+    cv2.imwrite(str(path), np.concatenate(tiles, axis=1))
+    return path
+
+
+def _wait_for(pred: Any, timeout_s: float, sup: Supervisor, what: str) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not pred():  # bounded by t_end
+        sup.check()
+        if time.monotonic() > t_end:
+            raise ChildFailedError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.1)
+
+
+def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int) -> dict[str, Any]:
+    """Run everything, stop everything, return the report (also written to OUT/report.json)."""
+    from tqdm import tqdm
+
+    from lifcore.mavlink.secure_link import generate_key_file
+    from lifcore.mavlink.transport import free_udp_base_port
+
+    t_start = time.monotonic()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    for old in [*logs.glob("*"), out / "gcs.sqlite", out / "gcs.sqlite-wal", out / "gcs.sqlite-shm"]:
+        old.unlink(missing_ok=True)
+    ensure_dataset(dataset, frames)
+    key = out / "swarm.key"
+    generate_key_file(key, overwrite=True)
+    radio_base = free_udp_base_port(N_UAVS + 2)
+    ap_base = free_udp_base_port(N_UAVS, start=radio_base + 100)
+    gcs_port, intruder_port = radio_base + N_UAVS + 1, radio_base + N_UAVS
+    sup = Supervisor(logs)
+    playback_s = frames * 0.5 / speed
+    budget_s = playback_s + 45.0
+    try:
+        radio = sup.start("radio", ["sim", "radio", "--uavs", str(N_UAVS + 1), "--gcs", "--base-port",
+                                    str(radio_base), "--duration", str(budget_s + 20)])
+        gcs = sup.start("gcs", ["gcs", "run", "--listen", f"udpout:127.0.0.1:{gcs_port}", "--key", str(key),
+                                "--db", str(out / "gcs.sqlite"), "--http-port", str(http_port), "--dataset",
+                                str(dataset), "--scene", str(DEMO_SCENE), "--duration", str(budget_s + 15),
+                                "--sse-stream-s", "1"])
+        nodes = []
+        for u in range(N_UAVS):
+            sets = {"node.uav_index": u, "node.log_path": logs / f"uav{u}.jsonl",
+                    "node.predictions_path": logs / f"uav{u}_predictions.jsonl", "models.threads": 1,
+                    "camera.dataset": dataset, "camera.split": "val", "camera.scene": DEMO_SCENE,
+                    "radio.key_file": key, "radio.url": f"udpout:127.0.0.1:{radio_base + u}",
+                    "autopilot.url": f"udpin:127.0.0.1:{ap_base + u}", "autopilot.silent_timeout_s": 60,
+                    "timing.request_wait_ms": 500, "timing.deadline_ms": 900, "timing.max_age_ms": 3000}
+            args = ["edge", "run", "--duration", str(budget_s)]
+            for k, v in sets.items():
+                args += ["--set", f"{k}={v}"]
+            nodes.append(sup.start(f"uav{u}", args))
+        _wait_for(lambda: all("ready:" in n.log.read_text(errors="replace") for n in nodes), 90, sup,
+                  "the nodes to load their models")
+        replay = sup.start("replay", ["sim", "replay", "--dataset", str(dataset), "--scene", str(DEMO_SCENE),
+                                      "--base-port", str(ap_base), "--speed", str(speed), "--duration",
+                                      str(playback_s + 3)])
+        expected = frames * N_UAVS
+        bar = tqdm(total=expected, desc="swarm frames", unit="UAV-frame")
+        done = 0
+        sent_intruder = False
+        live_capture: dict[str, Any] | None = None
+        t_end = time.monotonic() + playback_s + 30
+        while time.monotonic() < t_end:  # bounded by t_end
+            sup.check()
+            n = sum(len(_jsonl(logs / f"uav{u}.jsonl")) for u in range(N_UAVS))
+            bar.update(n - done)
+            done = n
+            if not sent_intruder and done >= N_UAVS:
+                _send_intruder(intruder_port)
+                sent_intruder = True
+            if live_capture is None and http_port and done >= 3 * N_UAVS:  # mid-replay: objects, trails, GT
+                live_capture = _capture_live(f"http://127.0.0.1:{http_port}/", out)
+            if replay.proc.poll() is not None and (done >= expected or time.monotonic() > t_end - 25):
+                time.sleep(2.0)  # the last frames' deadlines
+                break
+            time.sleep(0.3)
+        bar.close()
+        for n in nodes:
+            sup.stop(n)
+        time.sleep(1.0)  # the GCS closes its last instant
+        sup.stop(gcs)
+        sup.stop(radio, signal.SIGINT)  # SIGINT: it prints its link table
+        sup.check()
+    except KeyboardInterrupt:
+        print(f"lif demo: interrupted: stopping {len(sup.children)} processes", file=sys.stderr, flush=True)
+        raise
+    finally:
+        sup.stop_all()
+    report = build_report(out, dataset, logs, sup, http_port, time.monotonic() - t_start)
+    report["live_page_drawn"] = live_capture or {}
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    return report
+
+
+def _capture_live(url: str, out: Path) -> dict[str, Any]:
+    """What headless Chromium drew of the live page mid-replay, and a screenshot (``{}`` without Chromium)."""
+    from gcs.web import CHROMIUM, chromium_capture
+
+    if not CHROMIUM.exists():
+        return {"skipped": f"{CHROMIUM} is not installed"}
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            return chromium_capture(url, Path(tmp), out / "live.png")
+    except RuntimeError as exc:
+        return {"error": str(exc)}
+
+
+def build_report(out: Path, dataset: Path, logs: Path, sup: Supervisor, http_port: int, wall_s: float) -> dict:
+    """The end-of-demo report from the processes' outputs (printed and written to OUT/report.json)."""
+    from gcs.store import GcsStore
+    from lifcore.mavlink.sizes import paper_bytes
+
+    preds = [p for u in range(N_UAVS) for p in _jsonl(logs / f"uav{u}_predictions.jsonl")]
+    lines = {u: _jsonl(logs / f"uav{u}.jsonl") for u in range(N_UAVS)}
+    report: dict[str, Any] = {"wall_s": round(wall_s, 1), "edge": score_predictions(dataset, preds, out),
+                              "gcs": score_gcs(dataset, out / "gcs.sqlite", preds)}
+    per_uav = {}
+    stages: dict[str, list[float]] = {}
+    for u, ls in lines.items():
+        wire = [r["bytes_out"].get("request", 0) + r["bytes_out"].get("answer", 0) for r in ls]
+        paper = [paper_bytes(r["sent_centres"], r["sent_boxes"]) for r in ls]
+        per_uav[f"uav{u}"] = {"frames": len(ls), "wire_bytes_per_frame": float(np.mean(wire)) if wire else 0.0,
+                              "paper_bytes_per_frame": float(np.mean(paper)) if paper else 0.0,
+                              "drops": ls[-1]["drops"] if ls else {}}
+        for r in ls:
+            for k, v in r["latency_ms"].items():
+                stages.setdefault(k, []).append(v)
+            stages.setdefault("capture_to_output", []).append(r["capture_to_output_ms"])
+    report["uavs"] = per_uav
+    report["latency_ms"] = {k: _percentiles(v) for k, v in stages.items()}
+    counts = {}
+    db = out / "gcs.sqlite"
+    if db.is_file():
+        store = GcsStore(db)
+        try:
+            counts = store.counts()
+            counts["intruder_messages_stored"] = store.count_messages_from(INTRUDER_SYSID)
+        finally:
+            store.close()
+    gcs_log = next((c for c in sup.children if c.name == "gcs"), None)
+    summary = [ln for ln in (gcs_log.log.read_text(errors="replace").splitlines() if gcs_log else [])
+               if "frames stored" in ln]
+    report["gcs_store"] = counts
+    report["gcs_summary"] = summary[-1] if summary else ""
+    radio_log = next((c for c in sup.children if c.name == "radio"), None)
+    report["radio_table"] = radio_log.tail(60) if radio_log else ""
+    report["live_page"] = f"http://127.0.0.1:{http_port}/" if http_port else ""
+    report["bev_picture"] = str(draw_bev(dataset, preds, out / "bev.png") or "")
+    report.update(dataset=str(dataset), database=str(out / "gcs.sqlite"), report=str(out / "report.json"))
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    return report
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """The report as text."""
+    rows = [f"lif demo: {r['wall_s']:.0f} s"]
+    e = r.get("edge") or {}
+    if e:
+        rows.append(f"  edge ({e['ego_frames']} ego-frames, every UAV as the ego): single-agent mAP "
+                    f"{e['single']['mAP']:.3f} NDS {e['single']['NDS']:.3f} -> LIF fused mAP {e['fused']['mAP']:.3f} "
+                    f"NDS {e['fused']['NDS']:.3f}")
+    g = r.get("gcs") or {}
+    if g:
+        rows.append(f"  ground station aggregate ({g['frames']} instants): mAP {g['mAP']:.3f} NDS {g['NDS']:.3f}")
+    rows.append("  bytes to peers per UAV-frame on the wire (signed MAVLink) vs the paper's 12 K + 32 K^ formula:")
+    for name, u in r["uavs"].items():
+        rows.append(f"    {name}: {u['frames']} frames, {u['wire_bytes_per_frame']:,.0f} B vs paper "
+                    f"{u['paper_bytes_per_frame']:,.0f} B; drops {u['drops'] or 'none'}")
+    lat = r["latency_ms"]
+    rows.append("  latency ms (p50 / p90): " + ", ".join(
+        f"{k} {v['p50']:.0f}/{v['p90']:.0f}" for k, v in lat.items() if k in (
+            "encoder", "fusion", "rasterise", "geometry", "capture_to_output")))
+    if r.get("gcs_summary"):
+        rows.append("  " + r["gcs_summary"])
+    if r.get("gcs_store"):
+        rows.append(f"  store: {r['gcs_store']}")
+    if e.get("submissions"):
+        rows.append(f"  check: lif eval --pred {e['submissions']['fused']} --dataset {r['dataset']} --split val")
+    rows.append(f"  BEV picture: {r['bev_picture']}; database: {r['database']}; report: {r['report']}")
+    if r.get("live_page"):
+        drawn = r.get("live_page_drawn") or {}
+        seen = (f"; headless Chromium saw {drawn.get('objects')} objects, {drawn.get('uavs')} UAVs, "
+                f"{drawn.get('gt')} GT boxes drawn ({drawn.get('screenshot')})") if "objects" in drawn else ""
+        rows.append(f"  the live page was at {r['live_page']} (served while the demo ran){seen}")
+    return "\n".join(rows)
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="out/demo", help="folder for the report, pictures, database and logs")
+    parser.add_argument("--dataset", default="data/demo", help="the demo scene (rendered there once if missing)")
+    parser.add_argument("--frames", type=int, default=10, help="keyframes of the scene to play (0.5 s apart)")
+    parser.add_argument("--speed", type=float, default=0.5, help="replay speed (the 5 nodes share 2 cores here)")
+    parser.add_argument("--http-port", type=int, default=8765, help="port of the ground station's live page")
+    parser.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    from lif.cli import CliError
+
+    try:
+        report = run_demo(Path(args.out), Path(args.dataset), args.frames, args.speed, args.http_port)
+    except ChildFailedError as exc:
+        raise CliError(f"stopped every process: {exc}") from None
+    print(format_report(report))
+    return 0

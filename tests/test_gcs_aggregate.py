@@ -1,0 +1,331 @@
+"""Ground-station aggregation: merging the UAVs' views in the world frame and tracking objects over frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gcs.aggregate import AggObject, AggregatedFrame, Aggregator, Tracker, UavFrame, merge_views
+from lifcore.mavlink import codec
+from lifcore.mavlink.bindings import new_mavlink
+
+T0_US = 1_700_000_000_000_000  # a Unix time in µs
+FRAME_US = 500_000  # 0.5 s between frames
+
+
+def car(x: float, y: float, yaw: float = 0.0) -> list[float]:
+    """A car box in the world frame: centre (x, y, 0.75 m), 4.5 x 1.9 x 1.5 m."""
+    return [x, y, 0.75, 4.5, 1.9, 1.5, yaw]
+
+
+def frame(sysid: int, boxes: list[list[float]], scores: list[float], t_us: int = T0_US) -> UavFrame:
+    return UavFrame(sysid, t_us, (0.0, 0.0), np.array(boxes, dtype=np.float64).reshape(-1, 7), np.array(scores))
+
+
+def det(x: float, y: float, score: float = 0.9, seen_by: tuple[int, ...] = (1,)) -> tuple:
+    """One merged detection as the tracker takes it."""
+    return (np.array(car(x, y)), score, seen_by)
+
+
+# --- merging --------------------------------------------------------------------------------------------------
+
+def test_duplicates_from_three_uavs_merge_into_one_score_weighted_object():
+    xs, scores = [10.0, 10.5, 11.0], [0.9, 0.6, 0.5]
+    frames = [frame(sid, [car(x, 20.0 + 0.1 * k, 0.05 * k)], [s]) for k, (sid, x, s) in
+              enumerate(zip((3, 1, 2), xs, scores, strict=True))]
+    out = Aggregator().aggregate(T0_US, frames)
+    assert isinstance(out, AggregatedFrame)
+    assert out.uavs == (1, 2, 3) and out.n_input_boxes == 3 and len(out.objects) == 1
+    obj = out.objects[0]
+    w = np.array(scores) / sum(scores)
+    assert obj.seen_by == (1, 2, 3) and obj.track_id == 1 and obj.score == 0.9
+    assert obj.box_world[0] == pytest.approx(float(w @ xs))
+    assert obj.box_world[1] == pytest.approx(float(w @ [20.0, 20.1, 20.2]))
+    assert obj.age_frames == 1 and obj.hits == 1 and obj.velocity_xy_m_s.tolist() == [0.0, 0.0]
+
+
+def test_two_cars_six_metres_apart_stay_two():
+    frames = [frame(1, [car(0, 0), car(6, 0)], [0.8, 0.7]), frame(2, [car(0.3, 0), car(6.2, 0.1)], [0.6, 0.9])]
+    merged = merge_views(frames)
+    assert len(merged) == 2
+    assert all(seen == (1, 2) for _, _, seen in merged)
+    xs = sorted(b[0] for b, _, _ in merged)
+    assert xs[0] == pytest.approx((0.8 * 0 + 0.6 * 0.3) / 1.4) and xs[1] == pytest.approx((0.7 * 6 + 0.9 * 6.2) / 1.6)
+
+
+def test_min_score_drops_boxes_and_their_uav_from_seen_by():
+    frames = [frame(1, [car(0, 0)], [0.8]), frame(2, [car(0.5, 0)], [0.2]), frame(3, [], [])]
+    merged = merge_views(frames, min_score=0.3)
+    assert len(merged) == 1 and merged[0][2] == (1,) and merged[0][0][0] == 0.0
+    out = Aggregator().aggregate(T0_US, frames)
+    assert out.uavs == (1, 2, 3) and out.n_input_boxes == 2  # counted before the cut
+    assert merge_views([]) == [] and merge_views([frame(2, [car(0, 0)], [0.1])]) == []
+
+
+def test_merged_centre_stays_within_twice_the_radius_of_each_member():
+    """The score-weighted centre is a convex combination of members within radius of the seed: a member can end
+    up to 2 x radius from it (never further). This pins the bound the property test below relies on."""
+    frames = [frame(1, [car(0, 0)], [0.9]), frame(2, [car(2, 0)], [0.35]), frame(3, [car(-2, 0)], [0.8])]
+    (box, score, seen), = merge_views(frames, radius_m=2.0)
+    assert seen == (1, 2, 3) and score == 0.9
+    assert 2.0 < abs(2.0 - box[0]) <= 4.0
+
+
+@st.composite
+def view_sets(draw: st.DrawFn) -> list[UavFrame]:
+    n_uav = draw(st.integers(0, 5))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    frames = []
+    for sid in range(1, n_uav + 1):
+        n = int(rng.integers(0, 12))
+        boxes = np.column_stack([rng.uniform(-20, 20, (n, 2)), np.full(n, 0.75), rng.uniform(0.5, 5, (n, 3)),
+                                 rng.uniform(-np.pi, np.pi, n)])
+        frames.append(UavFrame(sid, T0_US, (0.0, 0.0), boxes, rng.uniform(0, 1, n)))
+    return frames
+
+
+@settings(max_examples=60, deadline=None)
+@given(view_sets(), st.floats(0.5, 5.0), st.floats(0.0, 0.9))
+def test_merging_never_adds_boxes_and_covers_every_kept_input(frames, radius_m, min_score):
+    merged = merge_views(frames, radius_m=radius_m, min_score=min_score)
+    n_in = sum(len(f.scores) for f in frames)
+    kept = [(f.sysid, b) for f in frames for b, s in zip(f.boxes_world, f.scores, strict=True) if s >= min_score]
+    assert len(merged) <= len(kept) <= n_in
+    out_xy = np.array([b[:2] for b, _, _ in merged]).reshape(-1, 2)
+    for sysid, b in kept:
+        d = np.hypot(*(out_xy - b[:2]).T)
+        # the box's own cluster centre is within 2 x radius (see the test above), and it saw the object
+        near = np.flatnonzero(d <= 2 * radius_m + 1e-9)
+        assert any(sysid in merged[k][2] for k in near)
+    for _, s, seen in merged:
+        assert 0 <= s <= 1 and list(seen) == sorted(set(seen)) and seen
+
+
+# --- tracking -------------------------------------------------------------------------------------------------
+
+def test_car_at_ten_metres_per_second_keeps_one_id_and_its_velocity_converges():
+    rng = np.random.default_rng(0)
+    agg = Aggregator()
+    ids, v = set(), None
+    for k in range(5):
+        t = T0_US + k * FRAME_US
+        x = -20.0 + 10.0 * k * 0.5
+        views = [frame(sid, [car(x + rng.normal(0, 0.1), 5 + rng.normal(0, 0.1))], [0.8], t) for sid in (1, 2)]
+        out = agg.aggregate(t, views)
+        assert len(out.objects) == 1
+        obj = out.objects[0]
+        ids.add(obj.track_id)
+        v = obj.velocity_xy_m_s
+        assert obj.hits == k + 1 and obj.age_frames == k + 1 and obj.seen_by == (1, 2)
+    assert ids == {1}
+    assert v[0] == pytest.approx(10.0, abs=0.6) and abs(v[1]) < 0.6
+
+
+def test_exponential_velocity_filter_alpha_half():
+    tr = Tracker()
+    tr.update(T0_US, [det(0, 0)])
+    (o,) = tr.update(T0_US + FRAME_US, [det(5, 0)])  # first velocity: the measurement itself
+    assert o.velocity_xy_m_s.tolist() == pytest.approx([10.0, 0.0])
+    (o,) = tr.update(T0_US + 2 * FRAME_US, [det(11, 0)])  # measured 12 m/s -> 0.5 * 12 + 0.5 * 10
+    assert o.velocity_xy_m_s.tolist() == pytest.approx([11.0, 0.0])
+
+
+@pytest.mark.parametrize(("missed", "same_id"), [(2, True), (3, False)])
+def test_a_track_missed_more_than_max_misses_ends_and_a_new_id_starts(missed, same_id):
+    tr = Tracker(max_misses=2)
+    t = T0_US
+    for _ in range(2):
+        (o,) = tr.update(t, [det(0, 0)])
+        t += FRAME_US
+    assert o.track_id == 1
+    for _ in range(missed):
+        assert tr.update(t, []) == []
+        t += FRAME_US
+    assert tr.n_live == (1 if same_id else 0)
+    (o,) = tr.update(t, [det(0.2, 0)])
+    assert o.track_id == (1 if same_id else 2)
+    assert o.hits == (3 if same_id else 1)
+
+
+def test_ids_are_never_reused():
+    tr = Tracker(max_misses=0)
+    seen = []
+    for k in range(6):
+        out = tr.update(T0_US + k * FRAME_US, [det(100.0 * k, 0)])  # each far from the last: a new track
+        seen.append(out[0].track_id)
+    assert seen == [1, 2, 3, 4, 5, 6]
+
+
+def test_a_crossing_keeps_ids_thanks_to_motion_prediction():
+    """A drives along +x on y = 0, B along +y on x = 0, both at 10 m/s, B through the crossing 0.1 s after A.
+    Frames every 0.1 s: when B reaches the crossing point, A's last position is exactly where B now is, so
+    nearest-neighbour association without prediction would swap them."""
+    tr = Tracker()
+    ids_a, ids_b = set(), set()
+    for k in range(21):
+        s = k * 0.1
+        a, b = (-10.0 + 10 * s, 0.0), (0.0, -11.0 + 10 * s)
+        out = tr.update(T0_US + k * 100_000, [det(*b, 0.8, (2,)), det(*a, 0.9, (1,))])
+        assert len(out) == 2
+        for o in out:
+            (ids_a if o.seen_by == (1,) else ids_b).add(o.track_id)
+            want = a if o.seen_by == (1,) else b
+            assert o.box_world[:2].tolist() == pytest.approx(list(want))
+    assert len(ids_a) == 1 and len(ids_b) == 1 and ids_a != ids_b
+
+
+def test_the_gate_refuses_a_jump():
+    tr = Tracker(gate_m=3.0)
+    t = T0_US
+    for k in range(3):
+        tr.update(t + k * FRAME_US, [det(0, 0)])
+    # 0.5 s later a stationary track may move 3 m + 2 m/s x 0.5 s = 4 m
+    (o,) = tr.update(t + 3 * FRAME_US, [det(3.9, 0)])
+    assert o.track_id == 1
+    # the filtered velocity is now 0.5 x 7.8 m/s: predicted 3.9 + 1.95 = 5.85 m, the detection is 7.55 m off
+    out = tr.update(t + 4 * FRAME_US, [det(13.4, 0)])
+    assert [o.track_id for o in out] == [2]
+
+
+def test_min_hits_hides_unconfirmed_tracks():
+    tr = Tracker(min_hits=2)
+    assert tr.update(T0_US, [det(0, 0)]) == []
+    (o,) = tr.update(T0_US + FRAME_US, [det(0.1, 0)])
+    assert o.track_id == 1 and o.hits == 2
+
+
+def test_out_of_order_update_raises_and_changes_nothing():
+    tr = Tracker()
+    tr.update(T0_US + FRAME_US, [det(0, 0)])
+    before = json.dumps(tr.state())
+    with pytest.raises(ValueError, match="out-of-order"):
+        tr.update(T0_US, [det(0, 0)])
+    assert json.dumps(tr.state()) == before
+    agg = Aggregator(tracker=tr)
+    with pytest.raises(ValueError, match="out-of-order"):
+        agg.aggregate(T0_US, [frame(1, [car(0, 0)], [0.9], T0_US)])
+    assert json.dumps(tr.state()) == before
+    assert len(tr.update(T0_US + FRAME_US, [det(0, 0)])) == 1  # the same instant again is accepted
+
+
+def test_a_long_gap_ends_tracks():
+    tr = Tracker(max_gap_s=5.0)
+    tr.update(T0_US, [det(0, 0)])
+    (o,) = tr.update(T0_US + 6_000_000, [det(0, 0)])
+    assert o.track_id == 2
+
+
+def test_state_round_trip_through_json_gives_the_same_next_update():
+    rng = np.random.default_rng(3)
+    tr = Tracker(gate_m=2.5, max_misses=1, min_hits=1)
+    for k in range(6):
+        dets = [det(10.0 * k * 0.5 + rng.normal(0, 0.2), 0.0), det(40.0, -8.0 * k * 0.5 + rng.normal(0, 0.2))]
+        tr.update(T0_US + k * FRAME_US, dets[: 1 + (k % 3 != 1)])
+    restored = Tracker.from_state(json.loads(json.dumps(tr.state())))
+    assert restored.state() == tr.state()
+    nxt = [det(30.2, 0.1), det(40.0, -24.1), det(-50, -50)]
+    a = [o.to_dict() for o in tr.update(T0_US + 6 * FRAME_US, nxt)]
+    b = [o.to_dict() for o in restored.update(T0_US + 6 * FRAME_US, nxt)]
+    assert a == b and len(a) == 3 and max(o["track_id"] for o in a) == tr.state()["next_id"] - 1
+
+
+def test_from_state_rejects_bad_dicts():
+    good = Tracker().state()
+    with pytest.raises(ValueError, match="version"):
+        Tracker.from_state({**good, "version": 99})
+    with pytest.raises(ValueError, match="malformed"):
+        Tracker.from_state({k: v for k, v in good.items() if k != "params"})
+    tr = Tracker()
+    tr.update(T0_US, [det(0, 0)])
+    st_ = tr.state()
+    with pytest.raises(ValueError, match="next_id"):
+        Tracker.from_state({**st_, "next_id": 1})
+    bad_track = {**st_["tracks"][0], "box_world": [0, 0, 0, -1, 1, 1, 0]}
+    with pytest.raises(ValueError, match="positive"):
+        Tracker.from_state({**st_, "tracks": [bad_track]})
+    with pytest.raises(ValueError):
+        Tracker.from_state("not a dict")  # type: ignore[arg-type]
+
+
+def test_aggregated_frame_dict_round_trip():
+    agg = Aggregator()
+    agg.aggregate(T0_US, [frame(1, [car(0, 0)], [0.9])])
+    out = agg.aggregate(T0_US + FRAME_US, [frame(1, [car(5, 0)], [0.9]), frame(4, [car(5.2, 0), car(30, 3)],
+                                                                            [0.7, 0.5])])
+    d = json.loads(json.dumps(out.to_dict()))
+    back = AggregatedFrame.from_dict(d)
+    assert back.to_dict() == out.to_dict()
+    assert [o.track_id for o in back.objects] == [1, 2] and back.objects[0].seen_by == (1, 4)
+    with pytest.raises(ValueError):
+        AggregatedFrame.from_dict({"t_us": 1})
+    with pytest.raises(ValueError):
+        AggObject.from_dict({**d["objects"][0], "box_world": [1, 2, 3]})
+
+
+# --- bad input ------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"boxes_world": np.full((1, 7), np.nan)}, "NaN"),
+    ({"boxes_world": np.zeros((1, 6))}, "shape"),
+    ({"scores": np.array([0.5, 0.5])}, "scores"),
+    ({"scores": np.array([np.inf])}, "infinite"),
+    ({"sysid": 0}, "system id"),
+    ({"t_capture_us": -1}, "Unix microseconds"),
+    ({"origin_xy_world_m": (1.0,)}, "origin"),
+])
+def test_bad_uav_frames_are_refused_clearly(kwargs, match):
+    args = {"sysid": 1, "t_capture_us": T0_US, "origin_xy_world_m": (0.0, 0.0),
+            "boxes_world": np.array([car(0, 0)]), "scores": np.array([0.5])}
+    with pytest.raises(ValueError, match=match):
+        UavFrame(**{**args, **kwargs})
+
+
+def test_bad_detections_and_parameters_are_refused():
+    tr = Tracker()
+    with pytest.raises(ValueError, match=r"merged\[0\]"):
+        tr.update(T0_US, [(np.zeros(3), 0.5, (1,))])
+    with pytest.raises(ValueError, match="seen_by"):
+        tr.update(T0_US, [(np.array(car(0, 0)), 0.5, (300,))])
+    with pytest.raises(ValueError, match="must be"):
+        tr.update(T0_US, [42])  # type: ignore[list-item]
+    assert tr.last_t_us is None and tr.n_live == 0
+    with pytest.raises(ValueError):
+        Tracker(gate_m=0)
+    with pytest.raises(ValueError):
+        Tracker(max_misses=-1)
+    with pytest.raises(ValueError):
+        Aggregator(radius_m=float("nan"))
+    with pytest.raises(ValueError, match="UavFrame"):
+        merge_views([{"boxes": []}])  # type: ignore[list-item]
+
+
+def test_frames_are_read_only_copies():
+    boxes = np.array([car(0, 0)])
+    f = frame(1, boxes.tolist(), [0.5])
+    with pytest.raises(ValueError):
+        f.boxes_world[0, 0] = 3.0
+
+
+def test_uav_frame_from_decoded_fused_packets():
+    """A 30-box fused frame goes over (unsigned) MAVLink as 2 LIF_FUSED_BOXES parts and is joined back."""
+    rng = np.random.default_rng(1)
+    origin = (120.0, -40.0)
+    boxes_bev = np.column_stack([rng.uniform(-80, 80, (30, 2)), np.full(30, 0.75), np.tile([4.5, 1.9, 1.5], (30, 1)),
+                                 rng.uniform(-3, 3, 30)])
+    msgs = codec.encode_fused_boxes(boxes_bev, rng.uniform(0.3, 1, 30), origin, T0_US, frame_seq=7)
+    tx, rx = new_mavlink(5, 191), codec.LifPacketDecoder()
+    parts = [p for m in msgs for p in rx.feed(m.pack(tx))]
+    assert len(parts) == 2 and all(p.fused for p in parts)
+    f = UavFrame.from_parts(parts)
+    assert (f.sysid, f.t_capture_us, len(f.scores)) == (5, T0_US, 30)
+    assert f.origin_xy_world_m == pytest.approx(origin, abs=0.01)
+    assert np.allclose(f.boxes_world[:, :2], boxes_bev[:, :2] + origin, atol=0.02)
+    with pytest.raises(ValueError, match="different frames"):
+        other = codec.encode_fused_boxes(boxes_bev[:1], [0.5], origin, T0_US, frame_seq=8)
+        UavFrame.from_parts([parts[0], *rx.feed(other[0].pack(tx))])
+    with pytest.raises(ValueError, match="at least one"):
+        UavFrame.from_parts([])

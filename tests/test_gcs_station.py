@@ -1,0 +1,141 @@
+"""The ground station: signed fused boxes from several UAVs in, merged tracks in SQLite; intruders and kill -9."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from gcs.station import GroundStation
+from gcs.store import GcsStore
+from lifcore.mavlink import codec
+from lifcore.mavlink.bindings import new_mavlink
+from lifcore.mavlink.secure_link import SecureLink, generate_key_file, load_key
+from lifcore.mavlink.transport import UdpTransport
+from tests.net_helpers import free_udp_port
+
+KEY = bytes(range(32))
+T0 = 1_800_000_000_000_000
+
+
+def _uav_links(n: int, port: int, key: bytes = KEY) -> list[SecureLink]:
+    return [SecureLink(UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port)), key, u, u + 1, 191) for u in range(n)]
+
+
+def _send_frame(link: SecureLink, t_us: int, seq: int, cars_xy: list[tuple[float, float]], origin=(0.0, 0.0)):
+    b = np.array([[x - origin[0], y - origin[1], 0.8, 4.5, 1.9, 1.6, 0.0] for x, y in cars_xy]).reshape(-1, 7)
+    for m in codec.encode_fused_boxes(b, np.full(len(b), 0.8), origin, t_us, seq):
+        link.send(m)
+
+
+def _station(port: int, db) -> GroundStation:
+    link = SecureLink(UdpTransport(("127.0.0.1", port), None), KEY, 250, 255, 190)
+    return GroundStation(link, GcsStore(db), frame_wait_ms=300)
+
+
+def _serve(station: GroundStation, seconds: float) -> None:
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:  # bounded
+        station.step(0.02)
+
+
+def test_three_uavs_merge_into_tracks_and_intruders_store_nothing(tmp_path):
+    port = free_udp_port()
+    station = _station(port, tmp_path / "gcs.sqlite")
+    uavs = _uav_links(3, port)
+    forged = SecureLink(UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port)), os.urandom(32), 9, 77, 191)
+    try:
+        for k in range(4):
+            t = T0 + k * 500_000
+            car_a, car_b = (10.0 + 5.0 * k, 0.0), (-30.0, 20.0)  # car A drives east at 10 m/s
+            for u, link in enumerate(uavs):  # every UAV sees A (within 0.3 m), only UAV 3 sees B
+                _send_frame(link, t + u * 1000, k, [(car_a[0] + 0.1 * u, car_a[1])] + ([car_b] if u == 2 else []),
+                            origin=(5.0 * u, 0.0))
+            _send_frame(forged, t, k, [(0.0, 0.0)])  # wrong key
+            box = codec.encode_fused_boxes(np.zeros((1, 7)) + [0, 0, 0.8, 4.5, 1.9, 1.6, 0], [0.9], (0, 0), t, k)[0]
+            station.link.transport.sock.sendto(bytes(box.pack(new_mavlink(77, 191))), ("127.0.0.1", port))  # unsigned
+            _serve(station, 0.4)
+        _serve(station, 0.5)
+        station.close_due(force=True)
+        store = station.store
+        frames = store.frames()
+        assert len(frames) == 4
+        for f in frames:
+            objs = store.objects_of(f.id)
+            assert len(objs) == 2
+            a = min(objs, key=lambda o: abs(o.y))
+            assert tuple(a.seen_by) == (1, 2, 3)
+        ids = {o.track_id for f in frames for o in store.objects_of(f.id)}
+        assert len(ids) == 2  # the same two tracks through all four instants
+        last_a = min(store.objects_of(frames[-1].id), key=lambda o: abs(o.y))
+        assert abs(last_a.vx - 10.0) < 1.0
+        c = station.link.counters()
+        assert c["bad_signature"] >= 4 and c["unsigned"] >= 4
+        assert store.count_messages_from(77) == 0 and store.count_messages_from(1) == 4
+    finally:
+        for link in [*uavs, forged, station.link]:
+            link.close()
+        station.store.close()
+
+
+def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path):
+    """`lif gcs run` killed with SIGKILL mid-stream: committed frames stay; a restart continues the tracks."""
+    key_file = tmp_path / "swarm.key"
+    generate_key_file(key_file)
+    db = tmp_path / "gcs.sqlite"
+    port = free_udp_port()
+    cmd = [sys.executable, "-m", "lif", "gcs", "run", "--listen", f"udpin:127.0.0.1:{port}", "--key", str(key_file),
+           "--db", str(db), "--http-port", "0", "--duration", "60", "--frame-wait-ms", "200"]
+
+    def stream(k0: int, k1: int) -> None:
+        uavs = _uav_links(2, port, load_key(key_file))
+        for k in range(k0, k1):
+            for link in uavs:
+                _send_frame(link, T0 + k * 500_000, k, [(10.0 + 5.0 * k, 0.0)])
+            time.sleep(0.3)
+        for link in uavs:
+            link.close()
+
+    def stored() -> int:
+        try:
+            with GcsStore(db, create=False) as s:
+                return s.counts()["frames"]
+        except Exception:
+            return 0
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        time.sleep(2.0)
+        stream(0, 6)
+        t_end = time.monotonic() + 10
+        while stored() < 4 and time.monotonic() < t_end:  # bounded
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        with GcsStore(db, create=False) as s:
+            before = [(f.id, f.t_us, [(o.track_id, o.x) for o in s.objects_of(f.id)]) for f in s.frames()]
+        assert len(before) >= 4
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        time.sleep(2.0)
+        stream(6, 9)
+        t_end = time.monotonic() + 10
+        while stored() < len(before) + 3 and time.monotonic() < t_end:  # bounded
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=15)
+        assert b"resumed" in out
+        with GcsStore(db, create=False) as s:
+            frames = s.frames()
+            after = [(f.id, f.t_us, [(o.track_id, o.x) for o in s.objects_of(f.id)]) for f in frames]
+            assert after[: len(before)] == before  # nothing committed before the kill changed
+            new = [o.track_id for f in frames[len(before):] for o in s.objects_of(f.id)]
+        assert len(after) >= len(before) + 3
+        assert set(new) == {before[-1][2][0][0]}  # the car keeps its track id across the restart
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
