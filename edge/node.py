@@ -166,13 +166,8 @@ class EdgeNode:
         """Check, decode and keep what one datagram carries; returns how many LIF items were kept."""
         kept = 0
         now = self.clock_us()
-        for msg in self.link.accept_frames(data):
-            if not codec.is_lif_message(msg):
-                self.counters["non_lif"] += 1
-                continue
-            item = codec.decode_message(msg, self.decode_rejects)
-            if item is not None and self.inbox.add(item, now):
-                kept += 1
+        for _, item in codec.decode_accepted(self.link.accept_frames(data), self.decode_rejects, self.counters):
+            kept += self.inbox.add(item, now)
         return kept
 
     def pump(self, timeout_s: float) -> int:

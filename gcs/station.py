@@ -132,13 +132,7 @@ class GroundStation:
     def receive(self, data: bytes) -> None:
         """Check and use one datagram (never raises on its content)."""
         now = self.clock_us()
-        for msg in self.link.accept_frames(data):
-            if not codec.is_lif_message(msg):
-                self.counters["non_lif"] += 1
-                continue
-            item = codec.decode_message(msg, self.decode_rejects)
-            if item is None:
-                continue
+        for msg, item in codec.decode_accepted(self.link.accept_frames(data), self.decode_rejects, self.counters):
             raw = bytes(msg.get_msgbuf())
             sysid = int(msg.get_srcSystem())
             stats = self.uavs.setdefault(sysid, UavLinkStats(sysid))

@@ -746,6 +746,22 @@ def decode_message(msg: Any, counters: RejectCounters | None = None) -> Decoded 
     return out
 
 
+def decode_accepted(msgs: Any, rejects: RejectCounters, counters: Any) -> list[tuple[Any, Decoded]]:
+    """The LIF items of messages a signed link accepted, as (message, decoded) pairs.
+
+    Non-LIF messages count as ``counters["non_lif"]``; malformed LIF ones are counted in ``rejects``.
+    """
+    out = []
+    for msg in msgs:
+        if not is_lif_message(msg):
+            counters["non_lif"] += 1
+            continue
+        item = decode_message(msg, rejects)
+        if item is not None:
+            out.append((msg, item))
+    return out
+
+
 class LifPacketDecoder:
     """Raw datagrams -> decoded LIF results, with its own MAVLink parser and reject counters.
 
