@@ -75,8 +75,8 @@ class NodeConfig:
     status_period_s: float = 1.0
 
     def __post_init__(self) -> None:
-        _check(0 <= self.uav_index <= 254, "node.uav_index",
-               f"must be in 0..254 (system id 1..255), got {self.uav_index}")
+        _check(0 <= self.uav_index <= 253, "node.uav_index",
+               f"must be in 0..253 (system id 1..254; 255 is the ground station), got {self.uav_index}")
         _check(1 <= self.component_id <= 255, "node.component_id", f"must be in 1..255, got {self.component_id}")
         _check(self.status_period_s > 0, "node.status_period_s", f"must be > 0, got {self.status_period_s}")
 

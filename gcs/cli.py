@@ -25,7 +25,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--http-host", default="127.0.0.1")
     p.add_argument("--sse-stream-s", type=float, default=30.0,
                    help="seconds an SSE stream lasts before the page reconnects (headless screenshots want ~1)")
-    p.add_argument("--duration", type=float, default=3600.0, help="seconds to run")
+    p.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until SIGTERM/SIGINT)")
     p.add_argument("--frame-wait-ms", type=int, default=600, help="deadline of an instant after its first packet")
     p.add_argument("--dataset", default="", help="UAV3D-format dataset being replayed: its GT on the live page")
     p.add_argument("--split", default="val")
@@ -89,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
     try:
-        station.run(args.duration, stop.is_set)
+        station.run(args.duration if args.duration > 0 else float("inf"), stop.is_set)
     finally:
         c = station.snapshot()["counters"]
         print(f"lif gcs: {station.counters['frames']} frames stored in {args.db}; accepted {c['accepted']}, "

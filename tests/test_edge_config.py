@@ -106,7 +106,7 @@ def test_overrides_are_parsed_to_the_field_type_and_win_over_the_file(tmp_path):
     ("[camera]\ndevices = [1, 2]\n", {}, r"camera\.devices must be a list of strings"),
     ("[camera]\nrate_hz = nan\n", {}, r"camera\.rate_hz must be a finite number"),
     ("node = 3\n", {}, r"node must be a table"),
-    ("[node]\nuav_index = 300\n", {}, r"node\.uav_index must be in 0\.\.254"),
+    ("[node]\nuav_index = 300\n", {}, r"node\.uav_index must be in 0\.\.253"),
     ('[camera]\nsource = "usb"\n', {}, r"camera\.source must be one of"),
     ('[autopilot]\nurl = "udp:14540"\n', {}, r"autopilot\.url: link URL 'udp:14540'"),
     ('[exchange]\nranking = "random"\n', {}, r"exchange\.ranking must be one of"),
