@@ -380,32 +380,7 @@ def plot_robust(r: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def register_bandwidth(sub: Any) -> None:
-    p = sub.add_parser("bandwidth", help="mAP/NDS vs measured wire bytes per agent-frame (needs the [train] extra)",
-                       description=__doc__.split("\n\n")[0])
-    _common(p)
-    p.add_argument("--budgets", default=",".join(str(b) for b in BUDGETS), help="bytes per agent-frame; 0 = none")
-    p.set_defaults(func=_bandwidth_main)
-
-
-def register_robust(sub: Any) -> None:
-    p = sub.add_parser("robust", help="LIF vs Late vs No fusion under pose noise, latency, packet loss "
-                       "(needs the [train] extra)", description=__doc__.split("\n\n")[0])
-    _common(p)
-    p.set_defaults(func=_robust_main)
-
-
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--weights", default="export/weights/default", type=Path)
-    p.add_argument("--onnx", default="edge/models/default", type=Path)
-    p.add_argument("--cache", default=None, type=Path, help="folder for the rendered val examples (kept)")
-    p.add_argument("--scenes", type=int, default=4,
-                   help="first N val scenes (default 4: 400 ego-frames; the preset has 10)")
-    p.add_argument("--json", default=None, type=Path)
-    p.add_argument("--figure", default=None, type=Path, help="PNG of the curves")
-
-
-def _bandwidth_main(args: argparse.Namespace) -> int:
+def bandwidth_main(args: argparse.Namespace) -> int:
     setup = prepare(args.weights, args.onnx, args.cache, args.scenes)
     rows = bandwidth(setup, [int(b) for b in args.budgets.split(",")])
     print(format_bandwidth(rows))
@@ -413,7 +388,7 @@ def _bandwidth_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _robust_main(args: argparse.Namespace) -> int:
+def robust_main(args: argparse.Namespace) -> int:
     setup = prepare(args.weights, args.onnx, args.cache, args.scenes)
     r = robust(setup)
     print(format_robust(r))
@@ -433,6 +408,8 @@ def _write(args: argparse.Namespace, data: Any, plot: Any) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m export.bench_comm bandwidth|robust ...`` (the same as ``lif bench bandwidth|robust``)."""
+    from export.bench_comm_cli import register_bandwidth, register_robust
+
     parser = argparse.ArgumentParser(prog="python -m export.bench_comm")
     sub = parser.add_subparsers(dest="which", required=True)
     register_bandwidth(sub)

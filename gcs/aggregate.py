@@ -8,8 +8,9 @@ Flow for one instant::
 
     UavFrame (one per UAV) --merge_views--> merged [(box, score, seen_by)] --Tracker.update--> [AggObject]
 
-* :func:`merge_views` drops boxes under ``min_score`` and clusters all UAVs' boxes with
-  :func:`lifcore.merge.weighted_merge` (greedy distance gating around the best box, score-weighted fusion);
+* :func:`merge_views` drops boxes under ``min_score`` and clusters all UAVs' boxes as
+  :func:`lifcore.merge.weighted_merge` does (greedy distance gating around the best box, score-weighted
+  fusion; here by an equivalent O(n log n) version, thousands of boxes per instant at 100 UAVs);
   each merged object records the sysids of the UAVs whose boxes formed it.
 * :class:`Tracker` keeps identities across instants: constant-velocity prediction of every live track,
   greedy association by increasing predicted distance inside a gate, an exponential velocity filter,
@@ -37,8 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from lifcore.boxes import BOX_DIM, as_boxes
-from lifcore.merge import weighted_merge
+from lifcore.boxes import BOX_DIM, YAW, as_boxes
 
 F64 = NDArray[np.float64]
 
@@ -178,6 +178,30 @@ class AggObject:
         object.__setattr__(self, "score", _finite(self.score, "AggObject.score"))
         object.__setattr__(self, "seen_by", tuple(_check_sysid(s, "AggObject.seen_by") for s in self.seen_by))
 
+    @classmethod
+    def _from_table(cls, tb: _TrackTable) -> list[AggObject]:
+        """One object per (validated) tracker row, without re-checking each one: boxes and velocities are copied
+        once into read-only arrays whose rows the objects hold. A non-finite velocity (the only value the tracker
+        computes) goes through the checking constructor, which raises as before."""
+        if not len(tb):
+            return []
+        rows = zip(tb.ids.tolist(), tb.score.tolist(), tb.seen, tb.age.tolist(), tb.hits.tolist(), strict=True)
+        if not np.all(np.isfinite(tb.vel)):
+            return [cls(i, b, s, sb, v, a, h) for (i, s, sb, a, h), b, v in zip(rows, tb.box, tb.vel, strict=True)]
+        boxes = np.array(tb.box, dtype=np.float64)
+        vels = np.array(tb.vel, dtype=np.float64)
+        boxes.setflags(write=False)
+        vels.setflags(write=False)
+        out = []
+        new = object.__new__
+        for (i, s, sb, a, h), b, v in zip(rows, boxes, vels, strict=True):
+            o = new(cls)
+            # what the frozen dataclass's own __init__ stores, in one step (it sets the same instance dict)
+            o.__dict__.update(track_id=i, box_world=b, score=s, seen_by=tuple(sb), velocity_xy_m_s=v, age_frames=a,
+                              hits=h)
+            out.append(o)
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (floats are exact through ``json``)."""
         return {"track_id": self.track_id, "box_world": self.box_world.tolist(), "score": self.score,
@@ -222,13 +246,183 @@ class AggregatedFrame:
 
 # --- merging --------------------------------------------------------------------------------------------------
 
+def _close_pairs(xy: F64, radius: NDArray[np.float64] | float, centres: F64 | None = None
+                 ) -> tuple[NDArray[np.int64], NDArray[np.int64], F64]:
+    """Every (a, b, dist) with ``dist = hypot(xy[b] - c[a]) <= radius[a]`` (c = ``centres``, default ``xy``).
+
+    ``dist`` is computed exactly as the per-row loops compute it (``np.hypot`` of the coordinate differences),
+    so a pair is found here iff the loop would find it; each pair once. Candidates: points in horizontal strips
+    of height ``h`` (twice the median radius) sorted by strip then x; a centre whose radius is below ``h``
+    looks at its own strip and the two beside it, within ``radius`` in x (a few candidates each). The rare
+    centres with a bigger radius (a track's gate after a long gap) look at every point within ``radius`` in
+    x. Small margins keep rounding in these windows from losing a pair.
+    """
+    c = xy if centres is None else centres
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c),))
+    empty = np.zeros(0, dtype=np.int64)
+    if len(xy) == 0 or len(c) == 0:
+        return empty, empty, np.zeros(0)
+    h = 2.0 * float(np.median(r))
+    in_grid = r * (1 + 1e-6) + 1e-9 < h  # |dy| <= r < h: the point is in the centre's strip or the next one
+    a_parts, b_parts = [], []
+
+    def windows(keys_sorted: F64, order: NDArray[np.int64], q: NDArray[np.int64], base: F64, rq: F64,
+                margin: float) -> None:
+        lo = np.searchsorted(keys_sorted, base - rq - margin, side="left")
+        hi = np.searchsorted(keys_sorted, base + rq + margin, side="right")
+        counts = np.maximum(hi - lo, 0)
+        total = int(counts.sum())
+        if not total:
+            return
+        starts = np.repeat(lo - (np.cumsum(counts) - counts), counts)
+        a_parts.append(np.repeat(q, counts))
+        b_parts.append(order[np.arange(total) + starts])
+
+    if np.any(in_grid):
+        y0 = min(float(xy[:, 1].min()), float(c[:, 1].min()))
+        x0 = min(float(xy[:, 0].min()), float(c[:, 0].min())) - h
+        width = max(float(xy[:, 0].max()), float(c[:, 0].max())) - x0 + 2.0 * h + 1.0  # > x span + 2 radii
+        key = np.floor((xy[:, 1] - y0) / h) * width + (xy[:, 0] - x0)
+        order = np.argsort(key, kind="stable")
+        skey = key[order]
+        margin = 1e-6 + 1e-12 * float(np.abs(skey).max())
+        q = np.flatnonzero(in_grid)
+        strip_q = np.floor((c[q, 1] - y0) / h)
+        for ds in (-1.0, 0.0, 1.0):
+            windows(skey, order, q, (strip_q + ds) * width + (c[q, 0] - x0), r[q], margin)
+    if not np.all(in_grid):
+        order = np.argsort(xy[:, 0], kind="stable")
+        skey = xy[order, 0]
+        q = np.flatnonzero(~in_grid)
+        windows(skey, order, q, c[q, 0], r[q], 1e-6 + 1e-12 * float(np.abs(skey).max()))
+    if not a_parts:
+        return empty, empty, np.zeros(0)
+    a = np.concatenate(a_parts)
+    b = np.concatenate(b_parts)
+    d = np.hypot(xy[b, 0] - c[a, 0], xy[b, 1] - c[a, 1])
+    keep = d <= r[a]
+    return a[keep], b[keep], d[keep]
+
+
+def _components(n: int, a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Connected-component label (its smallest index) of each of ``n`` nodes joined by edges a-b."""
+    labels = np.arange(n)
+    while True:  # label propagation with pointer jumping; ends when no label changes (at most n rounds)
+        new = labels.copy()
+        np.minimum.at(new, a, labels[b])
+        np.minimum.at(new, b, labels[a])
+        new = new[new]
+        if np.array_equal(new, labels):
+            return labels
+        labels = new
+
+
+def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> list[NDArray[np.int64]]:
+    """:func:`lifcore.merge._greedy_clusters`, the same clusters in the same order, in ~O(n log n).
+
+    The greedy pass (best free box first takes every free box within ``radius_m``) only ever looks at boxes
+    joined by a chain of within-radius pairs, so it runs separately in each connected component of that
+    graph, in the global score order: a component of one or two boxes is one cluster; bigger ones run the
+    original loop on their few boxes (ascending index, so ties break as in the global ``argsort``). The
+    clusters are then put back in the order of their seeds in the global pass.
+    """
+    n = len(boxes)
+    order = np.argsort(-scores, kind="stable")
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    xy = boxes[:, :2]
+    a, b, _ = _close_pairs(xy, radius_m)
+    off = a != b
+    labels = _components(n, a[off], b[off])
+    sizes = np.bincount(labels, minlength=n)
+    seeds: list[int] = []
+    clusters: list[NDArray[np.int64]] = []
+    node_size = sizes[labels]
+    singles = np.flatnonzero(node_size == 1)
+    seeds += singles.tolist()
+    clusters += list(singles[:, None])
+    # a component of two boxes is one cluster (the two are within radius): the better first, ties by index
+    pairs = np.flatnonzero(node_size == 2)
+    if len(pairs):
+        pairs = pairs[np.argsort(labels[pairs], kind="stable")].reshape(-1, 2)  # ascending index in each
+        swap = scores[pairs[:, 1]] > scores[pairs[:, 0]]
+        pairs[swap] = pairs[swap][:, ::-1]
+        seeds += pairs[:, 0].tolist()
+        clusters += list(pairs)
+    multi = np.flatnonzero(node_size > 2)
+    if len(multi):
+        by_label = multi[np.argsort(labels[multi], kind="stable")]  # ascending index within each component
+        cuts = np.flatnonzero(np.diff(labels[by_label])) + 1
+        for idx in np.split(by_label, cuts):
+            sub_xy, sub_s = xy[idx], scores[idx]
+            free = np.ones(len(idx), dtype=bool)
+            for i in np.argsort(-sub_s, kind="stable"):
+                if not free[i]:
+                    continue
+                d = np.hypot(*(sub_xy - sub_xy[i]).T)
+                members = np.flatnonzero(free & (d <= radius_m))
+                members = members[np.argsort(-sub_s[members], kind="stable")]
+                free[members] = False
+                seeds.append(int(idx[i]))
+                clusters.append(idx[members])
+    perm = np.argsort(rank[np.asarray(seeds, dtype=np.int64)], kind="stable")
+    return [clusters[k] for k in perm.tolist()]
+
+
+def _weighted_merge(boxes: F64, scores: F64, radius_m: float) -> tuple[F64, F64, list[NDArray[np.int64]]]:
+    """:func:`lifcore.merge.weighted_merge` (validated inputs), bit for bit, for thousands of boxes per instant.
+
+    Clusters from :func:`_greedy_clusters`; clusters of one and of two boxes (nearly all of them at the ground
+    station) are fused in one vectorised step with the same floating-point operations as the per-cluster loop
+    (a one- or two-term sum does not depend on the summation order), bigger ones by that loop.
+    """
+    clusters = _greedy_clusters(boxes, scores, radius_m)
+    m = len(clusters)
+    out = np.zeros((m, BOX_DIM))
+    out_s = np.zeros(m)
+    sizes = np.fromiter((len(c) for c in clusters), dtype=np.int64, count=m)
+    for size in (1, 2):
+        ks = np.flatnonzero(sizes == size)
+        if not len(ks):
+            continue
+        idx = np.stack([clusters[k] for k in ks.tolist()])  # (K, size)
+        w = np.maximum(scores[idx], 1e-6)
+        tot = w[:, 0] if size == 1 else w[:, 0] + w[:, 1]
+        w = w / tot[:, None]
+        part = boxes[idx, :YAW] * w[:, :, None]
+        sin = w * np.sin(boxes[idx, YAW])
+        cos = w * np.cos(boxes[idx, YAW])
+        if size == 1:
+            out[ks, :YAW], ys, yc = part[:, 0], sin[:, 0], cos[:, 0]
+        else:
+            out[ks, :YAW], ys, yc = part[:, 0] + part[:, 1], sin[:, 0] + sin[:, 1], cos[:, 0] + cos[:, 1]
+        out[ks, YAW] = np.arctan2(ys, yc)
+        out_s[ks] = scores[idx].max(axis=1)
+    for k in np.flatnonzero(sizes > 2).tolist():
+        members = clusters[k]
+        w = np.maximum(scores[members], 1e-6)
+        w = w / w.sum()
+        out[k, :YAW] = (boxes[members, :YAW] * w[:, None]).sum(axis=0)
+        out[k, YAW] = np.arctan2((w * np.sin(boxes[members, YAW])).sum(), (w * np.cos(boxes[members, YAW])).sum())
+        out_s[k] = scores[members].max()
+    return out, out_s, clusters
+
+
 def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.3) -> list[MergedBox]:
     """Merge the UAVs' boxes of one instant into objects: [(box_world (7,), score, seen_by)], best first.
 
-    Boxes with score < ``min_score`` are dropped; the rest go through :func:`lifcore.merge.weighted_merge`
-    with ``radius_m`` (centre distance, metres). ``seen_by`` lists the distinct sysids of a cluster's
-    members, ascending. The caller groups frames of the same instant.
+    Boxes with score < ``min_score`` are dropped; the rest are merged as :func:`lifcore.merge.weighted_merge`
+    merges them with ``radius_m`` (centre distance, metres) -- by :func:`_weighted_merge`, which gives the same
+    clusters, order and values in about O(n log n) instead of O(n x clusters). ``seen_by`` lists the distinct
+    sysids of a cluster's members, ascending. The caller groups frames of the same instant.
     """
+    out, out_s, seen = _merge_arrays(frames, radius_m, min_score)
+    return [(out[k], float(out_s[k]), seen[k]) for k in range(len(seen))]
+
+
+def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
+                  ) -> tuple[F64, F64, list[tuple[int, ...]]]:
+    """:func:`merge_views` as arrays: merged boxes (M, 7), scores (M,), seen_by per merged box."""
     radius_m = _finite(radius_m, "radius_m")
     if radius_m <= 0:
         raise ValueError(f"radius_m must be > 0, got {radius_m}")
@@ -236,17 +430,25 @@ def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: fl
     for f in frames:
         if not isinstance(f, UavFrame):
             raise ValueError(f"merge_views takes UavFrame objects, got {type(f).__name__}")
+    empty = (np.zeros((0, BOX_DIM)), np.zeros(0), [])
     if not frames:
-        return []
+        return empty
     boxes = np.concatenate([f.boxes_world for f in frames])
     scores = np.concatenate([f.scores for f in frames])
     sysids = np.concatenate([np.full(len(f.scores), f.sysid, dtype=np.int64) for f in frames])
     keep = scores >= min_score
     boxes, scores, sysids = boxes[keep], scores[keep], sysids[keep]
     if len(boxes) == 0:
-        return []
-    out, out_s, members = weighted_merge(boxes, scores, radius_m)
-    return [(out[k], float(out_s[k]), tuple(int(s) for s in np.unique(sysids[m]))) for k, m in enumerate(members)]
+        return empty
+    out, out_s, members = _weighted_merge(boxes, scores, radius_m)
+    sys_list = sysids.tolist()
+    seen: list[tuple[int, ...]] = []
+    for m in members:
+        if len(m) == 1:
+            seen.append((sys_list[m[0]],))
+        else:
+            seen.append(tuple(sorted({sys_list[i] for i in m.tolist()})))
+    return out, out_s, seen
 
 
 # --- tracking -------------------------------------------------------------------------------------------------
@@ -286,6 +488,58 @@ class _Track:
         return t
 
 
+@dataclass
+class _TrackTable:
+    """Every live track of a :class:`Tracker`, one row each (a structure of arrays, so that an update at 100 UAVs
+    -- ~2000 tracks -- is a few vectorised steps rather than a Python loop per track). Rows keep the tracker's
+    track order; the values are those a list of :class:`_Track` would hold."""
+
+    ids: NDArray[np.int64]
+    box: F64  # (T, 7) last detection
+    score: F64
+    seen: list[tuple[int, ...]]
+    vel: F64  # (T, 2)
+    t_us: NDArray[np.int64]  # time of the last detection
+    age: NDArray[np.int64]
+    hits: NDArray[np.int64]
+    misses: NDArray[np.int64]
+
+    @classmethod
+    def from_tracks(cls, tracks: Sequence[_Track]) -> _TrackTable:
+        i64 = np.int64
+        return cls(np.array([t.track_id for t in tracks], dtype=i64),
+                   np.array([t.box_world for t in tracks], dtype=np.float64).reshape(-1, BOX_DIM),
+                   np.array([t.score for t in tracks], dtype=np.float64), [tuple(t.seen_by) for t in tracks],
+                   np.array([t.velocity_xy_m_s for t in tracks], dtype=np.float64).reshape(-1, 2),
+                   np.array([t.t_us for t in tracks], dtype=i64), np.array([t.age_frames for t in tracks], dtype=i64),
+                   np.array([t.hits for t in tracks], dtype=i64), np.array([t.misses for t in tracks], dtype=i64))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def take(self, idx: NDArray[np.int64]) -> _TrackTable:
+        seen = self.seen
+        return _TrackTable(self.ids[idx], self.box[idx], self.score[idx], [seen[i] for i in idx.tolist()],
+                           self.vel[idx], self.t_us[idx], self.age[idx], self.hits[idx], self.misses[idx])
+
+    def then(self, other: _TrackTable) -> _TrackTable:
+        """These rows followed by ``other``'s."""
+        return _TrackTable(*(np.concatenate([a, b]) if isinstance(a, np.ndarray) else a + b
+                             for a, b in ((self.ids, other.ids), (self.box, other.box), (self.score, other.score),
+                                          (self.seen, other.seen), (self.vel, other.vel), (self.t_us, other.t_us),
+                                          (self.age, other.age), (self.hits, other.hits),
+                                          (self.misses, other.misses))))
+
+    def to_dicts(self) -> list[dict[str, Any]]:
+        """What ``[_Track.to_dict() ...]`` gives for these rows (the same keys, order and Python values)."""
+        return [{"track_id": i, "box_world": b, "score": s, "seen_by": list(sb), "velocity_xy_m_s": v, "t_us": t,
+                 "age_frames": a, "hits": h, "misses": m}
+                for i, b, s, sb, v, t, a, h, m in zip(self.ids.tolist(), self.box.tolist(), self.score.tolist(),
+                                                      self.seen, self.vel.tolist(), self.t_us.tolist(),
+                                                      self.age.tolist(), self.hits.tolist(), self.misses.tolist(),
+                                                      strict=True)]
+
+
 class Tracker:
     """Multi-object tracker in the world frame (constant velocity, greedy gated association).
 
@@ -316,7 +570,7 @@ class Tracker:
             raise ValueError(f"min_hits must be an integer >= 1, got {min_hits!r}")
         self.max_misses = max_misses
         self.min_hits = min_hits
-        self._tracks: list[_Track] = []
+        self._tracks = _TrackTable.from_tracks([])
         self._next_id = 1
         self._last_t_us: int | None = None
 
@@ -331,6 +585,9 @@ class Tracker:
         return len(self._tracks)
 
     def _check_merged(self, merged: Sequence[MergedBox]) -> list[MergedBox]:
+        fast = self._check_merged_fast(merged)
+        if fast is not None:
+            return fast
         out: list[MergedBox] = []
         for i, item in enumerate(merged):
             try:
@@ -341,6 +598,31 @@ class Tracker:
                         tuple(_check_sysid(s, f"merged[{i}] seen_by") for s in seen_by)))
         return out
 
+    @staticmethod
+    def _check_merged_fast(merged: Sequence[MergedBox]) -> list[MergedBox] | None:
+        """:meth:`_check_merged` for what :func:`merge_views` makes (float64 (7,) arrays, float scores, tuples of
+        int sysids), checked in one vectorised pass: the same result, or None (anything else, or anything
+        invalid: the per-item path then names the problem)."""
+        if not isinstance(merged, list | tuple):
+            return None
+        out: list[MergedBox] = []
+        boxes = []
+        for item in merged:
+            if type(item) is not tuple or len(item) != 3:
+                return None
+            box, score, seen_by = item
+            if (type(box) is not np.ndarray or box.dtype != np.float64 or box.shape != (BOX_DIM,)
+                    or type(score) is not float or not math.isfinite(score) or type(seen_by) is not tuple
+                    or not all(type(s) is int and 1 <= s <= 255 for s in seen_by)):
+                return None
+            boxes.append(box)
+            out.append(item)
+        if boxes:
+            b = np.stack(boxes)
+            if not np.all(np.isfinite(b)) or np.any(b[:, 3:6] <= 0):
+                return None
+        return out
+
     def update(self, t_us: int, merged: Sequence[MergedBox]) -> list[AggObject]:
         """Advance to ``t_us`` (Unix µs) with the instant's merged detections; the reported objects.
 
@@ -348,66 +630,90 @@ class Tracker:
         ``t_us`` older than the last update raises ValueError and changes nothing (the station drops the
         frame); an equal ``t_us`` is accepted (dt = 0). Bad detections raise ValueError, also unchanged.
         """
+        t_us = self._check_t(t_us)
+        return self._advance(t_us, self._check_merged(merged))
+
+    def _check_t(self, t_us: Any) -> int:
         t_us = _check_time_us(t_us, "t_us")
         if self._last_t_us is not None and t_us < self._last_t_us:
             raise ValueError(f"out-of-order update: t_us={t_us} is {(self._last_t_us - t_us) * 1e-3:.3f} ms older "
                              f"than the last update ({self._last_t_us}); drop this frame")
-        dets = self._check_merged(merged)
+        return t_us
+
+    def _update_arrays(self, t_us: int, boxes: F64, scores: F64, seen: list[tuple[int, ...]]) -> list[AggObject]:
+        """:meth:`update` with :func:`_merge_arrays`' output: its boxes are checked in one vectorised pass (the
+        per-detection checks only run, and raise, when that finds a bad value)."""
+        t_us = self._check_t(t_us)
+        if len(boxes) and (not np.all(np.isfinite(boxes)) or np.any(boxes[:, 3:6] <= 0)
+                           or not np.all(np.isfinite(scores))):
+            return self._advance(t_us, self._check_merged(
+                [(boxes[k], float(scores[k]), seen[k]) for k in range(len(seen))]))
+        dets = [(b, s, sb) for b, s, sb in zip(boxes, scores.tolist(), seen, strict=True)]
+        return self._advance(t_us, dets, boxes)
+
+    def _advance(self, t_us: int, dets: list[MergedBox], det_boxes: F64 | None = None) -> list[AggObject]:
+        """The update proper, with checked ``t_us`` and detections (``det_boxes``: their boxes as one array, if at
+        hand). Vectorised over all tracks with the per-track formulas, so the values are those of a per-track
+        loop: predict, gate, pairs closest first (ties: track id, then detection index) taken greedily, the
+        exponential velocity filter, new tracks for the detections left."""
         # the gap limit ends tracks before association
         max_gap_us = self.max_gap_s * 1e6
-        live = [tr for tr in self._tracks if t_us - tr.t_us <= max_gap_us]
-
-        pairs: list[tuple[float, int, int]] = []
-        if live and dets:
-            det_xy = np.array([d[0][:2] for d in dets])
-            for tr in live:
-                dt_s = (t_us - tr.t_us) * 1e-6
-                speed = self.speed_allowance_m_s if tr.hits > 1 else self.new_track_speed_m_s
-                gate = self.gate_m + speed * dt_s
-                dist = np.hypot(*(det_xy - tr.predicted_xy(t_us)).T)
-                pairs += [(float(dist[di]), tr.track_id, di) for di in np.flatnonzero(dist <= gate)]
-            pairs.sort()
-        det_of: dict[int, int] = {}
-        taken: set[int] = set()
-        for _, tid, di in pairs:
-            if tid in det_of or di in taken:
-                continue
-            det_of[tid] = di
-            taken.add(di)
-
-        kept: list[_Track] = []
-        reported: list[_Track] = []
-        for tr in live:
-            tr.age_frames += 1
-            di = det_of.get(tr.track_id)
-            if di is None:
-                tr.misses += 1
-                if tr.misses <= self.max_misses:
-                    kept.append(tr)
-                continue
-            box, score, seen_by = dets[di]
-            dt_s = (t_us - tr.t_us) * 1e-6
-            if dt_s > 0:
-                v_meas = (box[:2] - tr.box_world[:2]) / dt_s
-                tr.velocity_xy_m_s = v_meas if tr.hits == 1 else \
-                    self.alpha * v_meas + (1 - self.alpha) * tr.velocity_xy_m_s
-            tr.box_world, tr.score, tr.seen_by, tr.t_us = box, score, seen_by, t_us
-            tr.hits += 1
-            tr.misses = 0
-            kept.append(tr)
-            reported.append(tr)
-        for di, (box, score, seen_by) in enumerate(dets):
-            if di in taken:
-                continue
-            tr = _Track(self._next_id, box, score, seen_by, np.zeros(2), t_us, 1, 1, 0)
-            self._next_id += 1
-            kept.append(tr)
-            reported.append(tr)
-        self._tracks = kept
+        tb = self._tracks
+        lv = tb.take(np.flatnonzero((t_us - tb.t_us) <= max_gap_us)) if len(tb) else tb
+        n, n_det = len(lv), len(dets)
+        if det_boxes is None:
+            det_boxes = np.array([d[0] for d in dets], dtype=np.float64).reshape(-1, BOX_DIM)
+        det_xy = det_boxes[:, :2]
+        dt_s = (t_us - lv.t_us) * 1e-6
+        matched = np.full(n, -1, dtype=np.int64)  # live row -> its detection
+        used: set[int] = set()
+        if n and n_det:
+            speed = np.where(lv.hits > 1, self.speed_allowance_m_s, self.new_track_speed_m_s)
+            gate = self.gate_m + speed * dt_s
+            pred = lv.box[:, :2] + lv.vel * dt_s[:, None]  # each track's constant-velocity prediction at t_us
+            ti, di, dist = _close_pairs(det_xy, gate, pred)
+            order = np.lexsort((di, lv.ids[ti], dist))
+            assigned: dict[int, int] = {}
+            for t, d in zip(ti[order].tolist(), di[order].tolist(), strict=True):
+                if t in assigned or d in used:
+                    continue
+                assigned[t] = d
+                used.add(d)
+            if assigned:
+                matched[list(assigned)] = list(assigned.values())
+        m = matched >= 0
+        mi = np.flatnonzero(m)
+        dm = matched[mi]
+        det_scores = np.array([d[1] for d in dets], dtype=np.float64)
+        vel = lv.vel.copy()
+        moving = mi[dt_s[mi] > 0]
+        if len(moving):  # v = (new - old) / dt for a track's 2nd detection, else alpha v + (1 - alpha) v_old
+            v_meas = (det_xy[matched[moving]] - lv.box[moving, :2]) / dt_s[moving][:, None]
+            vel[moving] = np.where((lv.hits[moving] == 1)[:, None], v_meas,
+                                   self.alpha * v_meas + (1 - self.alpha) * lv.vel[moving])
+        box = lv.box.copy()
+        box[mi] = det_boxes[dm]
+        score = lv.score.copy()
+        score[mi] = det_scores[dm]
+        seen = list(lv.seen)
+        for i, d in zip(mi.tolist(), dm.tolist(), strict=True):
+            seen[i] = dets[d][2]
+        t_new = lv.t_us.copy()
+        t_new[mi] = t_us
+        misses = np.where(m, 0, lv.misses + 1)
+        upd = _TrackTable(lv.ids, box, score, seen, vel, t_new, lv.age + 1, lv.hits + m, misses)
+        fresh = np.array([d for d in range(n_det) if d not in used], dtype=np.int64)
+        k = len(fresh)
+        ones = np.ones(k, dtype=np.int64)
+        born = _TrackTable(self._next_id + np.arange(k, dtype=np.int64), det_boxes[fresh], det_scores[fresh],
+                           [dets[d][2] for d in fresh.tolist()], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
+                           ones, ones.copy(), np.zeros(k, dtype=np.int64))
+        self._next_id += k
+        self._tracks = upd.take(np.flatnonzero(m | (misses <= self.max_misses))).then(born)
         self._last_t_us = t_us
-        return [AggObject(tr.track_id, tr.box_world, tr.score, tr.seen_by, tr.velocity_xy_m_s, tr.age_frames,
-                          tr.hits)
-                for tr in sorted(reported, key=lambda tr: tr.track_id) if tr.hits >= self.min_hits]
+        rep = upd.take(mi).then(born)
+        rep = rep.take(np.argsort(rep.ids, kind="stable"))
+        return AggObject._from_table(rep.take(np.flatnonzero(rep.hits >= self.min_hits)))
 
     def state(self) -> dict[str, Any]:
         """The whole tracker as a plain JSON-able dict (parameters, id counter, last time, live tracks)."""
@@ -418,7 +724,7 @@ class Tracker:
                        "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s},
             "next_id": self._next_id,
             "last_t_us": self._last_t_us,
-            "tracks": [tr.to_dict() for tr in self._tracks],
+            "tracks": self._tracks.to_dicts(),
         }
 
     @classmethod
@@ -448,7 +754,7 @@ class Tracker:
             raise ValueError(f"tracker state: track ids {ids} must be distinct and below next_id={next_id}")
         if tracks and (last_t_us is None or any(t.t_us > last_t_us for t in tracks)):
             raise ValueError("tracker state: a track is newer than last_t_us")
-        tr._tracks, tr._next_id, tr._last_t_us = tracks, next_id, last_t_us
+        tr._tracks, tr._next_id, tr._last_t_us = _TrackTable.from_tracks(tracks), next_id, last_t_us
         return tr
 
 
@@ -466,7 +772,7 @@ class Aggregator:
     def aggregate(self, t_us: int, frames: Sequence[UavFrame]) -> AggregatedFrame:
         """Merge and track the frames of instant ``t_us`` (Unix µs). Out-of-order ``t_us`` -> ValueError,
         and the tracker is unchanged."""
-        merged = merge_views(frames, self.radius_m, self.min_score)
-        objects = self.tracker.update(t_us, merged)
+        boxes, scores, seen = _merge_arrays(frames, self.radius_m, self.min_score)
+        objects = self.tracker._update_arrays(t_us, boxes, scores, seen)  # = tracker.update(t_us, merge_views(...))
         return AggregatedFrame(int(t_us), tuple(objects), tuple(sorted({f.sysid for f in frames})),
                                int(sum(len(f.scores) for f in frames)))

@@ -14,6 +14,7 @@ resumes from the store's last committed frame and tracker state.
 
 from __future__ import annotations
 
+import socket
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -33,6 +34,12 @@ HEARTBEAT_PERIOD_S = 1.0
 PUBLISH_PERIOD_S = 0.25
 RATE_WINDOW_S = 5.0
 TRAIL_POINTS = 40
+# UDP receive buffer the station asks for: every UAV reports the same instant, so 100 UAVs arrive as a burst of
+# ~200 datagrams within a few ms; Linux's default (208 KiB: ~200 datagrams of ~1 KiB kernel accounting each)
+# overflows and drops some. Linux grants twice the request (2 MiB: ~2000 datagrams, ~1 s at 100 UAVs) and caps it
+# at net.core.rmem_max (raise that with sysctl where it is lower); a bigger buffer would only turn an overload into
+# seconds of queueing instead of drops.
+RCVBUF_BYTES = 1 << 20
 
 
 def now_us() -> int:
@@ -90,6 +97,9 @@ class _Slot:
     first_rx_wall_s: float
     parts: dict[tuple[int, int], list[codec.BoxesPart]] = field(default_factory=dict)  # (sysid, seq) -> parts
     rows: list[MessageRow] = field(default_factory=list)
+    complete: dict[int, int] = field(default_factory=dict)  # sysid -> its frames here with all parts, kept by
+    # _add_part: a sysid is complete when > 0 (len(parts) == part_count of the first part, as _slot_done checked)
+    blocker: tuple[Any, int] = (None, 0)  # (last_frame, sysid): the UAV of it this slot waited for last check
 
 
 class GroundStation:
@@ -114,18 +124,31 @@ class GroundStation:
         self.statuses: list[StatusRow] = []
         self.last_t_us = -1
         self.last_frame: AggregatedFrame | None = None
-        self.history: deque[AggregatedFrame] = deque(maxlen=1024)
+        self.history: deque[AggregatedFrame] = deque(maxlen=32)  # the latest instants (the store has them all)
         self.trails: dict[int, deque] = {}
         self.decode_rejects = codec.RejectCounters()
         self.last_error = ""
         self._next_hb = 0.0
         self._next_pub = 0.0
+        self.rcvbuf_bytes = self._grow_rcvbuf()
         if store is not None:
             last = store.last_frame()
             if last is not None:  # resume where the last run committed
                 _, self.last_t_us, tracker_state = last
                 self.aggregator.tracker = Tracker.from_state(tracker_state)
                 self.counters["resumed"] += 1
+
+    def _grow_rcvbuf(self) -> int | None:
+        """Ask for :data:`RCVBUF_BYTES` of receive buffer on a UDP link; the size granted (None: not UDP)."""
+        sock = getattr(self.link.transport, "sock", None)
+        if not isinstance(sock, socket.socket) or sock.type != socket.SOCK_DGRAM:
+            return None
+        try:
+            if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < RCVBUF_BYTES:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+            return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+        except OSError:  # a platform that refuses: keep its default
+            return None
 
     # --- receive -----------------------------------------------------------------------------
 
@@ -135,7 +158,7 @@ class GroundStation:
         for msg, item in codec.decode_accepted(self.link.accept_frames(data), self.decode_rejects, self.counters):
             raw = bytes(msg.get_msgbuf())
             sysid = int(msg.get_srcSystem())
-            stats = self.uavs.setdefault(sysid, UavLinkStats(sysid))
+            stats = self.uavs.get(sysid) or self.uavs.setdefault(sysid, UavLinkStats(sysid))  # built once
             stats.note(now, len(raw))
             if isinstance(item, codec.NodeStatus):
                 stats.status = item
@@ -164,6 +187,11 @@ class GroundStation:
             self.counters["duplicate_parts"] += 1
             return
         parts.append(part)
+        count = parts[0].header.part_count
+        if len(parts) == count:  # this (sysid, seq) frame just became complete
+            slot.complete[h.sender_sysid] = slot.complete.get(h.sender_sysid, 0) + 1
+        elif len(parts) == count + 1:  # ... or stopped being so (parts disagreeing on part_count)
+            slot.complete[h.sender_sysid] -= 1
         slot.rows.append(MessageRow.from_decoded(now, raw, part))
         self.counters["fused_parts"] += 1
 
@@ -174,10 +202,20 @@ class GroundStation:
             return True
         if self.last_frame is None:  # who is out there is not known yet: wait the deadline
             return False
-        # early when every UAV of the previous instant that is still heard has sent all its parts
-        expected = {s for s in self.last_frame.uavs if self.clock_us() - self.uavs[s].last_rx_us < 3e6}
-        complete = {sysid for (sysid, _), parts in slot.parts.items() if len(parts) == parts[0].header.part_count}
-        return bool(expected) and expected <= complete
+        # early when every UAV of the previous instant that is still heard has sent all its parts (one clock
+        # reading per check, and the slot keeps its complete senders: O(UAVs) per check, not O(UAVs x parts))
+        now = self.clock_us()
+        frame, b = slot.blocker  # the expected UAV found incomplete last time usually still is: O(1) per check
+        if frame is self.last_frame and now - self.uavs[b].last_rx_us < 3e6 and not slot.complete.get(b):
+            return False
+        any_expected = False
+        for s in self.last_frame.uavs:
+            if now - self.uavs[s].last_rx_us < 3e6:
+                if not slot.complete.get(s):
+                    slot.blocker = (self.last_frame, s)
+                    return False
+                any_expected = True
+        return any_expected
 
     def close_due(self, force: bool = False) -> list[AggregatedFrame]:
         """Aggregate, store and publish every slot whose deadline passed (all of them with ``force``)."""
@@ -209,17 +247,21 @@ class GroundStation:
                 self.counters["incomplete_frames"] += 1
         agg = self.aggregator.aggregate(slot.t_us, frames)
         if self.store is not None:
-            objs = [ObjectRow(o.track_id, *(float(v) for v in o.box_world), float(o.score), tuple(o.seen_by),
-                              float(o.velocity_xy_m_s[0]), float(o.velocity_xy_m_s[1])) for o in agg.objects]
+            objs = [ObjectRow(o.track_id, *o.box_world.tolist(), float(o.score), tuple(o.seen_by),
+                              *o.velocity_xy_m_s.tolist()) for o in agg.objects]
             self.store.commit_frame(slot.rows, slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
                                     self.statuses)
             self.statuses = []
         self.last_t_us = slot.t_us
         self.last_frame = agg
         self.history.append(agg)
+        trails = self.trails
         for o in agg.objects:
-            self.trails.setdefault(o.track_id, deque(maxlen=TRAIL_POINTS)).append(
-                (round(float(o.box_world[0]), 2), round(float(o.box_world[1]), 2)))
+            x, y = o.box_world[:2].tolist()
+            trail = trails.get(o.track_id)
+            if trail is None:
+                trail = trails[o.track_id] = deque(maxlen=TRAIL_POINTS)
+            trail.append((round(x, 2), round(y, 2)))
         live_ids = {o.track_id for o in agg.objects}
         for tid in [t for t in self.trails if t not in live_ids]:
             del self.trails[tid]

@@ -128,7 +128,14 @@ class SchemaVersionError(StoreError):
 
 # --- rows -----------------------------------------------------------------------------------------------------------
 
+def _plain_int(value: Any, lo: int = 0, hi: int = _INT64_MAX) -> bool:
+    """A plain in-range int: what :func:`_int` would return unchanged (the fast path of the row checks)."""
+    return type(value) is int and lo <= value <= hi
+
+
 def _int(value: Any, name: str, lo: int = 0, hi: int = _INT64_MAX) -> int:
+    if type(value) is int and lo <= value <= hi:  # fast path: the same value the checks below return
+        return value
     if isinstance(value, bool) or not isinstance(value, Integral):
         raise StoreError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
     v = int(value)
@@ -142,6 +149,8 @@ def _opt_int(value: Any, name: str) -> int | None:
 
 
 def _float(value: Any, name: str, lo: float = -math.inf) -> float:
+    if type(value) is float and math.isfinite(value) and value >= lo:  # fast path, same result
+        return value
     if isinstance(value, bool) or not isinstance(value, Real):
         raise StoreError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
     v = float(value)
@@ -151,6 +160,8 @@ def _float(value: Any, name: str, lo: float = -math.inf) -> float:
 
 
 def _sysids(values: Any, name: str) -> tuple[int, ...]:
+    if type(values) is tuple and all(type(v) is int and 0 <= v <= 255 for v in values):  # fast path
+        return values
     if isinstance(values, str | bytes) or not hasattr(values, "__iter__"):
         raise StoreError(f"{name} must be a sequence of sysids, got {type(values).__name__}")
     return tuple(_int(v, f"{name} entry", 0, 255) for v in values)
@@ -196,6 +207,14 @@ class MessageRow:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
+        if (type(self.raw) is bytes and self.raw and type(self.msg_type) is str and 0 < len(self.msg_type) <= 64
+                and _plain_int(self.t_rx_us) and _plain_int(self.sender_sysid, 0, 255) and _plain_int(self.n_records)
+                and all(v is None or _plain_int(v) for v in (self.t_capture_us, self.frame_seq, self.part_index,
+                                                              self.part_count, self.wire_bytes))):
+            # fast path (every row the station makes): plain valid values, which the checks below keep as they are
+            if self.wire_bytes is None:
+                set_(self, "wire_bytes", len(self.raw))
+            return
         set_(self, "t_rx_us", _int(self.t_rx_us, "message t_rx_us"))
         set_(self, "sender_sysid", _int(self.sender_sysid, "message sender_sysid", 0, 255))
         if not isinstance(self.msg_type, str) or not 0 < len(self.msg_type) <= 64:
@@ -242,6 +261,16 @@ class ObjectRow:
     vy: float = 0.0
 
     def __post_init__(self) -> None:
+        x, y, z, l, w, h, yaw, score, vx, vy = (self.x, self.y, self.z, self.l, self.w, self.h, self.yaw,
+                                                self.score, self.vx, self.vy)
+        if (type(x) is float and type(y) is float and type(z) is float and type(l) is float and type(w) is float
+                and type(h) is float and type(yaw) is float and type(score) is float and type(vx) is float
+                and type(vy) is float and math.isfinite(x + y + z + l + w + h + yaw + score + vx + vy)
+                and l >= 0.0 and w >= 0.0 and h >= 0.0 and _plain_int(self.track_id, -_INT64_MAX)
+                and type(self.seen_by) is tuple and all(type(v) is int and 0 <= v <= 255 for v in self.seen_by)):
+            # fast path (every row the station makes): plain valid values, which the checks below keep as they
+            # are (a finite sum means every term is finite)
+            return
         set_ = object.__setattr__
         set_(self, "track_id", _int(self.track_id, "object track_id", -_INT64_MAX, _INT64_MAX))
         for name in ("x", "y", "z", "yaw", "score", "vx", "vy"):
@@ -397,8 +426,10 @@ class GcsStore:
             dup = sorted({k for k in tracks if tracks.count(k) > 1})
             raise StoreError(f"frame at t_us={t} has duplicate track ids {dup[:10]}")
         status_json = [_to_json(s.fields, f"status fields of sysid {s.sysid}") for s in statuses]
+        seen_json: dict[tuple[int, ...], str] = {}  # json.dumps of each distinct seen_by, once per frame
         obj_rows = [(o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
-                     json.dumps(list(o.seen_by)), o.vx, o.vy) for o in objects]
+                     seen_json.get(o.seen_by) or seen_json.setdefault(o.seen_by, json.dumps(list(o.seen_by))),
+                     o.vx, o.vy) for o in objects]
         with self._lock:
             conn = self._connection()
             try:

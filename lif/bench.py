@@ -3,8 +3,12 @@
     lif bench edge [--models DIR] [--weights DIR] [--dataset DIR --split val] [--frames 30] [--warmup 3]
                    [--threads 2] [--backends ort-fp32,ort-int8,torch] [--json FILE]
 
+    lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--json FILE]
+
 ``edge``: one UAV's full LIF frame (perceive, request, answer selection, fusion) per runtime backend:
 latency per stage, Hz, peak memory and achieved GFLOP/s (see :mod:`edge.bench`).
+``gcs``: the ground station on one core against N simulated UAVs sending signed fused results over loopback:
+ingest rate, arrival-to-commit p50/p99, CPU, kernel drops, where it falls behind (see :mod:`gcs.bench`).
 """
 
 from __future__ import annotations
@@ -20,8 +24,12 @@ from edge.bench import ORT_FILES as _ORT_FILES
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    """Add the ``lif bench`` sub-subcommands (``edge``; later ``bandwidth``, ``robust``, ``gcs``)."""
+    """Add the ``lif bench`` sub-subcommands (``edge``, ``gcs``, ``bandwidth``, ``robust``)."""
+    from export.bench_comm_cli import register_bandwidth, register_robust  # torch loads only when they run
+
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND")
+    register_bandwidth(sub)
+    register_robust(sub)
     p = sub.add_parser("edge", help="the edge runtime: one UAV frame per backend (ms, Hz, RSS, GFLOP/s)",
                        description="One UAV's full LIF frame (5 cameras, both stages, decoding) per runtime "
                                    "backend, each in its own process: latency per stage, Hz, peak memory, "
@@ -40,6 +48,23 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help=f"comma-separated, from {', '.join(_BACKENDS)} (default all)")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=edge_main)
+    g = sub.add_parser("gcs", help="the ground station on one core against N simulated UAVs (msgs/s, p99, CPU)",
+                       description="N simulated UAVs at --rate-hz send signed fused results (2 LIF_FUSED_BOXES "
+                                   "parts per frame + 1 LIF_NODE_STATUS/s) over loopback to a ground station "
+                                   "pinned to one core: ingest rate, arrival-to-commit p50/p99, station CPU, "
+                                   "kernel drops and whether it falls behind, per UAV count.")
+    g.add_argument("--uavs", default="10,50,100,200", help="comma-separated UAV counts (default 10,50,100,200)")
+    g.add_argument("--rate-hz", type=float, default=10.0, help="frames per second per UAV (default 10)")
+    g.add_argument("--duration", type=float, default=10.0, help="measured seconds per UAV count (default 10)")
+    g.add_argument("--warmup", type=float, default=2.0, help="unmeasured seconds first (default 2)")
+    g.add_argument("--boxes", type=int, default=30, help="boxes per UAV frame (default 30: 2 packets)")
+    g.add_argument("--spread-ms", type=float, default=10.0,
+                   help="UAVs send each aligned instant U(0, spread) ms after it (default 10)")
+    g.add_argument("--frame-wait-ms", type=int, default=600, help="the station's deadline per instant (default 600, "
+                   "as lif gcs run)")
+    g.add_argument("--profile", default=None, help="run the station under cProfile; write station_N.prof/.txt here")
+    g.add_argument("--json", default=None, help="also write the results to this JSON file")
+    g.set_defaults(func=gcs_main)
 
 
 def _check_paths(args: argparse.Namespace, backends: list[str]) -> None:
@@ -99,3 +124,27 @@ def edge_main(args: argparse.Namespace) -> int:
         out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     failed = [b for b, r in doc["backends"].items() if r.get("error") not in (None, TORCH_MISSING)]
     return 1 if failed else 0
+
+
+def gcs_main(args: argparse.Namespace) -> int:
+    """``lif bench gcs``: run :func:`gcs.bench.run_bench`, print its table, write its JSON."""
+    from gcs.bench import format_table, run_bench
+    from lif.cli import CliError
+
+    try:
+        uavs = [int(n) for n in args.uavs.split(",") if n.strip()]
+    except ValueError:
+        raise CliError(f"--uavs: expected comma-separated integers, got {args.uavs!r}") from None
+    if not uavs or any(not 1 <= n <= 254 for n in uavs):
+        raise CliError(f"--uavs: counts must be in 1..254 (MAVLink sysids; the station is 255), got {args.uavs!r}")
+    try:
+        doc = run_bench(uavs, args.rate_hz, args.duration, args.warmup, args.boxes, args.spread_ms,
+                        args.frame_wait_ms, args.profile)
+    except (ValueError, RuntimeError) as exc:
+        raise CliError(str(exc)) from None
+    print(format_table(doc))
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return 0

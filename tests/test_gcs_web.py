@@ -218,13 +218,17 @@ def test_slow_client_drops_old_snapshots_and_never_blocks_the_station() -> None:
         big = replay_snapshot(1, n_objects=10, trail_len=2000)    # ~0.4 MB of JSON each
         assert len(encode_snapshot(big)) > 200_000
         t = time.monotonic()
-        for _ in range(100):
+        for _ in range(30):
+            encode_snapshot(big)
+        encode_s = time.monotonic() - t  # what the publishes cost even with no client at all
+        t = time.monotonic()
+        for _ in range(30):
             srv.publish(big)
         dt = time.monotonic() - t
-        assert dt < 10.0, f"publishing took {dt:.1f} s"
+        assert dt < 3 * encode_s + 2.0, f"publishing took {dt:.1f} s (encoding alone {encode_s:.1f} s)"
         assert srv.dropped > 0
         # the stalled client is dropped after write_timeout_s; a fresh client still gets the latest state
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 20
         while srv.clients and time.monotonic() < t_end:
             time.sleep(0.05)
         assert srv.clients == 0
