@@ -10,7 +10,7 @@ Flow for one instant::
 
 * :func:`merge_views` drops boxes under ``min_score`` and clusters all UAVs' boxes as
   :func:`lifcore.merge.weighted_merge` does (greedy distance gating around the best box, score-weighted
-  fusion; here by an equivalent O(n log n) version, thousands of boxes per instant at 100 UAVs);
+  fusion, in about O(n log n): thousands of boxes per instant at 100 UAVs);
   each merged object records the sysids of the UAVs whose boxes formed it.
 * :class:`Tracker` keeps identities across instants: constant-velocity prediction of every live track,
   greedy association by increasing predicted distance inside a gate, an exponential velocity filter,
@@ -38,7 +38,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from lifcore.boxes import BOX_DIM, YAW, as_boxes
+from lifcore.boxes import BOX_DIM, as_boxes
+from lifcore.merge import close_pairs, weighted_merge
 
 F64 = NDArray[np.float64]
 
@@ -246,174 +247,11 @@ class AggregatedFrame:
 
 # --- merging --------------------------------------------------------------------------------------------------
 
-def _close_pairs(xy: F64, radius: NDArray[np.float64] | float, centres: F64 | None = None
-                 ) -> tuple[NDArray[np.int64], NDArray[np.int64], F64]:
-    """Every (a, b, dist) with ``dist = hypot(xy[b] - c[a]) <= radius[a]`` (c = ``centres``, default ``xy``).
-
-    ``dist`` is computed exactly as the per-row loops compute it (``np.hypot`` of the coordinate differences),
-    so a pair is found here iff the loop would find it; each pair once. Candidates: points in horizontal strips
-    of height ``h`` (twice the median radius) sorted by strip then x; a centre whose radius is below ``h``
-    looks at its own strip and the two beside it, within ``radius`` in x (a few candidates each). The rare
-    centres with a bigger radius (a track's gate after a long gap) look at every point within ``radius`` in
-    x. Small margins keep rounding in these windows from losing a pair.
-    """
-    c = xy if centres is None else centres
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c),))
-    empty = np.zeros(0, dtype=np.int64)
-    if len(xy) == 0 or len(c) == 0:
-        return empty, empty, np.zeros(0)
-    h = 2.0 * float(np.median(r))
-    in_grid = r * (1 + 1e-6) + 1e-9 < h  # |dy| <= r < h: the point is in the centre's strip or the next one
-    a_parts, b_parts = [], []
-
-    def windows(keys_sorted: F64, order: NDArray[np.int64], q: NDArray[np.int64], base: F64, rq: F64,
-                margin: float) -> None:
-        lo = np.searchsorted(keys_sorted, base - rq - margin, side="left")
-        hi = np.searchsorted(keys_sorted, base + rq + margin, side="right")
-        counts = np.maximum(hi - lo, 0)
-        total = int(counts.sum())
-        if not total:
-            return
-        starts = np.repeat(lo - (np.cumsum(counts) - counts), counts)
-        a_parts.append(np.repeat(q, counts))
-        b_parts.append(order[np.arange(total) + starts])
-
-    if np.any(in_grid):
-        y0 = min(float(xy[:, 1].min()), float(c[:, 1].min()))
-        x0 = min(float(xy[:, 0].min()), float(c[:, 0].min())) - h
-        width = max(float(xy[:, 0].max()), float(c[:, 0].max())) - x0 + 2.0 * h + 1.0  # > x span + 2 radii
-        key = np.floor((xy[:, 1] - y0) / h) * width + (xy[:, 0] - x0)
-        order = np.argsort(key, kind="stable")
-        skey = key[order]
-        margin = 1e-6 + 1e-12 * float(np.abs(skey).max())
-        q = np.flatnonzero(in_grid)
-        strip_q = np.floor((c[q, 1] - y0) / h)
-        for ds in (-1.0, 0.0, 1.0):
-            windows(skey, order, q, (strip_q + ds) * width + (c[q, 0] - x0), r[q], margin)
-    if not np.all(in_grid):
-        order = np.argsort(xy[:, 0], kind="stable")
-        skey = xy[order, 0]
-        q = np.flatnonzero(~in_grid)
-        windows(skey, order, q, c[q, 0], r[q], 1e-6 + 1e-12 * float(np.abs(skey).max()))
-    if not a_parts:
-        return empty, empty, np.zeros(0)
-    a = np.concatenate(a_parts)
-    b = np.concatenate(b_parts)
-    d = np.hypot(xy[b, 0] - c[a, 0], xy[b, 1] - c[a, 1])
-    keep = d <= r[a]
-    return a[keep], b[keep], d[keep]
-
-
-def _components(n: int, a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Connected-component label (its smallest index) of each of ``n`` nodes joined by edges a-b."""
-    labels = np.arange(n)
-    while True:  # label propagation with pointer jumping; ends when no label changes (at most n rounds)
-        new = labels.copy()
-        np.minimum.at(new, a, labels[b])
-        np.minimum.at(new, b, labels[a])
-        new = new[new]
-        if np.array_equal(new, labels):
-            return labels
-        labels = new
-
-
-def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> list[NDArray[np.int64]]:
-    """:func:`lifcore.merge._greedy_clusters`, the same clusters in the same order, in ~O(n log n).
-
-    The greedy pass (best free box first takes every free box within ``radius_m``) only ever looks at boxes
-    joined by a chain of within-radius pairs, so it runs separately in each connected component of that
-    graph, in the global score order: a component of one or two boxes is one cluster; bigger ones run the
-    original loop on their few boxes (ascending index, so ties break as in the global ``argsort``). The
-    clusters are then put back in the order of their seeds in the global pass.
-    """
-    n = len(boxes)
-    order = np.argsort(-scores, kind="stable")
-    rank = np.empty(n, dtype=np.int64)
-    rank[order] = np.arange(n)
-    xy = boxes[:, :2]
-    a, b, _ = _close_pairs(xy, radius_m)
-    off = a != b
-    labels = _components(n, a[off], b[off])
-    sizes = np.bincount(labels, minlength=n)
-    seeds: list[int] = []
-    clusters: list[NDArray[np.int64]] = []
-    node_size = sizes[labels]
-    singles = np.flatnonzero(node_size == 1)
-    seeds += singles.tolist()
-    clusters += list(singles[:, None])
-    # a component of two boxes is one cluster (the two are within radius): the better first, ties by index
-    pairs = np.flatnonzero(node_size == 2)
-    if len(pairs):
-        pairs = pairs[np.argsort(labels[pairs], kind="stable")].reshape(-1, 2)  # ascending index in each
-        swap = scores[pairs[:, 1]] > scores[pairs[:, 0]]
-        pairs[swap] = pairs[swap][:, ::-1]
-        seeds += pairs[:, 0].tolist()
-        clusters += list(pairs)
-    multi = np.flatnonzero(node_size > 2)
-    if len(multi):
-        by_label = multi[np.argsort(labels[multi], kind="stable")]  # ascending index within each component
-        cuts = np.flatnonzero(np.diff(labels[by_label])) + 1
-        for idx in np.split(by_label, cuts):
-            sub_xy, sub_s = xy[idx], scores[idx]
-            free = np.ones(len(idx), dtype=bool)
-            for i in np.argsort(-sub_s, kind="stable"):
-                if not free[i]:
-                    continue
-                d = np.hypot(*(sub_xy - sub_xy[i]).T)
-                members = np.flatnonzero(free & (d <= radius_m))
-                members = members[np.argsort(-sub_s[members], kind="stable")]
-                free[members] = False
-                seeds.append(int(idx[i]))
-                clusters.append(idx[members])
-    perm = np.argsort(rank[np.asarray(seeds, dtype=np.int64)], kind="stable")
-    return [clusters[k] for k in perm.tolist()]
-
-
-def _weighted_merge(boxes: F64, scores: F64, radius_m: float) -> tuple[F64, F64, list[NDArray[np.int64]]]:
-    """:func:`lifcore.merge.weighted_merge` (validated inputs), bit for bit, for thousands of boxes per instant.
-
-    Clusters from :func:`_greedy_clusters`; clusters of one and of two boxes (nearly all of them at the ground
-    station) are fused in one vectorised step with the same floating-point operations as the per-cluster loop
-    (a one- or two-term sum does not depend on the summation order), bigger ones by that loop.
-    """
-    clusters = _greedy_clusters(boxes, scores, radius_m)
-    m = len(clusters)
-    out = np.zeros((m, BOX_DIM))
-    out_s = np.zeros(m)
-    sizes = np.fromiter((len(c) for c in clusters), dtype=np.int64, count=m)
-    for size in (1, 2):
-        ks = np.flatnonzero(sizes == size)
-        if not len(ks):
-            continue
-        idx = np.stack([clusters[k] for k in ks.tolist()])  # (K, size)
-        w = np.maximum(scores[idx], 1e-6)
-        tot = w[:, 0] if size == 1 else w[:, 0] + w[:, 1]
-        w = w / tot[:, None]
-        part = boxes[idx, :YAW] * w[:, :, None]
-        sin = w * np.sin(boxes[idx, YAW])
-        cos = w * np.cos(boxes[idx, YAW])
-        if size == 1:
-            out[ks, :YAW], ys, yc = part[:, 0], sin[:, 0], cos[:, 0]
-        else:
-            out[ks, :YAW], ys, yc = part[:, 0] + part[:, 1], sin[:, 0] + sin[:, 1], cos[:, 0] + cos[:, 1]
-        out[ks, YAW] = np.arctan2(ys, yc)
-        out_s[ks] = scores[idx].max(axis=1)
-    for k in np.flatnonzero(sizes > 2).tolist():
-        members = clusters[k]
-        w = np.maximum(scores[members], 1e-6)
-        w = w / w.sum()
-        out[k, :YAW] = (boxes[members, :YAW] * w[:, None]).sum(axis=0)
-        out[k, YAW] = np.arctan2((w * np.sin(boxes[members, YAW])).sum(), (w * np.cos(boxes[members, YAW])).sum())
-        out_s[k] = scores[members].max()
-    return out, out_s, clusters
-
-
 def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.3) -> list[MergedBox]:
     """Merge the UAVs' boxes of one instant into objects: [(box_world (7,), score, seen_by)], best first.
 
-    Boxes with score < ``min_score`` are dropped; the rest are merged as :func:`lifcore.merge.weighted_merge`
-    merges them with ``radius_m`` (centre distance, metres) -- by :func:`_weighted_merge`, which gives the same
-    clusters, order and values in about O(n log n) instead of O(n x clusters). ``seen_by`` lists the distinct
+    Boxes with score < ``min_score`` are dropped; the rest are merged by :func:`lifcore.merge.weighted_merge`
+    with ``radius_m`` (centre distance, metres). ``seen_by`` lists the distinct
     sysids of a cluster's members, ascending. The caller groups frames of the same instant.
     """
     out, out_s, seen = _merge_arrays(frames, radius_m, min_score)
@@ -440,7 +278,7 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
     boxes, scores, sysids = boxes[keep], scores[keep], sysids[keep]
     if len(boxes) == 0:
         return empty
-    out, out_s, members = _weighted_merge(boxes, scores, radius_m)
+    out, out_s, members = weighted_merge(boxes, scores, radius_m)
     sys_list = sysids.tolist()
     seen: list[tuple[int, ...]] = []
     for m in members:
@@ -671,7 +509,7 @@ class Tracker:
             speed = np.where(lv.hits > 1, self.speed_allowance_m_s, self.new_track_speed_m_s)
             gate = self.gate_m + speed * dt_s
             pred = lv.box[:, :2] + lv.vel * dt_s[:, None]  # each track's constant-velocity prediction at t_us
-            ti, di, dist = _close_pairs(det_xy, gate, pred)
+            ti, di, dist = close_pairs(det_xy, gate, pred)
             order = np.lexsort((di, lv.ids[ti], dist))
             assigned: dict[int, int] = {}
             for t, d in zip(ti[order].tolist(), di[order].tolist(), strict=True):

@@ -48,3 +48,31 @@ def test_merge_partitions_inputs_and_kept_boxes_are_apart(rows, radius):
         for j in range(i + 1, len(kept)):
             assert np.hypot(*(kept[i] - kept[j])) > radius
     assert np.allclose(out_s, s[keep]) if len(b) else len(out) == 0
+
+
+def _loop_clusters(b, s, radius_m):
+    """The plain greedy loop the fast clustering must equal (seed = best free box, then its free neighbours)."""
+    order = np.argsort(-s, kind="stable")
+    free = np.ones(len(b), dtype=bool)
+    out = []
+    for i in order:
+        if free[i]:
+            d = np.hypot(*(b[:, :2] - b[i, :2]).T)
+            members = np.flatnonzero(free & (d <= radius_m))
+            members = members[np.argsort(-s[members], kind="stable")]
+            free[members] = False
+            out.append(members)
+    return out
+
+
+def test_fast_clusters_equal_the_plain_greedy_loop():
+    from lifcore.merge import _greedy_clusters
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        n = int(rng.integers(0, 80))
+        b = np.zeros((n, 7))
+        b[:, :2] = rng.uniform(-15, 15, (n, 2))
+        s = rng.choice([0.3, 0.5, 0.9], n) if n and rng.random() < 0.3 else rng.uniform(0, 1, n)
+        got, want = _greedy_clusters(b, s, 2.0), _loop_clusters(b, s, 2.0)
+        assert [c.tolist() for c in got] == [c.tolist() for c in want]
