@@ -34,7 +34,6 @@ import argparse
 import importlib.metadata
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -478,19 +477,11 @@ def _version(dist: str) -> str | None:
 
 
 def machine_info() -> dict[str, Any]:
-    """CPU model, core counts and library versions (torch's read from its metadata, not imported)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable, "platform": platform.platform(),
-            "python": platform.python_version(), "numpy": np.__version__, "onnxruntime": _version("onnxruntime"),
-            "torch": _version("torch"), "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    """:func:`lifcore.machine.machine_info` plus the runtime versions (torch's read from its metadata, not imported)
+    and the thread environment."""
+    from lifcore.machine import machine_info as base
+
+    return {**base(), "onnxruntime": _version("onnxruntime"), "torch": _version("torch"),
             "env": {k: os.environ[k] for k in THREAD_ENV if k in os.environ}}
 
 

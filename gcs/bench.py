@@ -65,7 +65,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import socket
 import subprocess
@@ -198,21 +197,12 @@ def _pct(values: Sequence[float] | np.ndarray, q: float) -> float | None:
 
 
 def machine_info() -> dict[str, Any]:
-    """CPU model, core counts, Python/numpy/SQLite versions and the load average at the start."""
+    """:func:`lifcore.machine.machine_info` plus the SQLite version."""
     import sqlite3
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable, "platform": platform.platform(),
-            "python": platform.python_version(), "numpy": np.__version__, "sqlite": sqlite3.sqlite_version,
-            "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+    from lifcore.machine import machine_info as base
+
+    return {**base(), "sqlite": sqlite3.sqlite_version}
 
 
 # --- the station worker -----------------------------------------------------------------------------------------

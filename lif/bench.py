@@ -119,11 +119,14 @@ def edge_main(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     print(format_table(doc))
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        _write_json(Path(args.json), doc)
     failed = [b for b, r in doc["backends"].items() if r.get("error") not in (None, TORCH_MISSING)]
     return 1 if failed else 0
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
 
 
 def gcs_main(args: argparse.Namespace) -> int:
@@ -144,7 +147,5 @@ def gcs_main(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     print(format_table(doc))
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        _write_json(Path(args.json), doc)
     return 0
