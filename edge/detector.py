@@ -131,8 +131,10 @@ class LifDetector:
     modules (the benchmark's eager baseline): everything else is this one implementation.
     """
 
-    def __init__(self, meta: dict[str, Any], encoder: Runner, fusion: Runner | None, name: str) -> None:
+    def __init__(self, meta: dict[str, Any], encoder: Runner, fusion: Runner | None, name: str,
+                 bobev_layout: str = "offset") -> None:
         self.meta = meta
+        self.bobev_layout = bobev_layout  # the fusion model's BoBEV input (its metadata's bobev_layout)
         self.grid = grid_from_metadata(meta)
         self.width_px, self.height_px = int(meta["image_width_px"]), int(meta["image_height_px"])
         self.n_cameras = int(meta["n_cameras"])
@@ -172,7 +174,7 @@ class LifDetector:
             return late_fused(perception, peers, t0)
         origin = perception.origin_xy_world_m
         vpe, bobev = received_rasters(peers.boxes_world, peers.box_scores, peers.centres_xy_world_m,
-                                      peers.centre_confidences, origin, self.grid)
+                                      peers.centre_confidences, origin, self.grid, self.bobev_layout)
         lat = {"rasterise": _ms(t0)}
         t0 = time.perf_counter()
         heat, reg = self.fusion({"bev_feat": perception.bev_feat, "vpe_map": vpe[None], "bobev": bobev[None]})
@@ -223,7 +225,8 @@ class LifOnnxDetector(LifDetector):
             fus_run = onnx_runner(fus_sess)
         self.fusion_meta = fmeta
         variant = fmeta["variant"] if fmeta else "late"
-        super().__init__(meta, onnx_runner(enc_sess), fus_run, name or f"lif-{variant}-{meta['precision']}")
+        super().__init__(meta, onnx_runner(enc_sess), fus_run, name or f"lif-{variant}-{meta['precision']}",
+                         bobev_layout=fmeta.get("bobev_layout", "offset") if fmeta else "offset")
 
 
 # what a box-only detector returns for one frame: boxes (N, 7) world, scores (N,),

@@ -336,3 +336,45 @@ def answer_messages(results: FrameResults, selection: Selection, origin_xy_world
     return codec.encode_frame(boxes_bev, np.asarray(results.box_scores, dtype=np.float64)[bi], centres_bev,
                               np.asarray(results.centre_scores, dtype=np.float64)[ci], o, int(t_capture_us),
                               int(frame_seq))
+
+
+def decoded_request(heatmap: ArrayLike, grid: BevGrid, origin_xy_world_m: ArrayLike, cfg: ExchangeConfig,
+                    t_capture_us: int = 1, frame_seq: int = 0) -> tuple[codec.UncertaintyRequest, int]:
+    """A UAV's request as its peers decode it (:func:`build_request` through the codec) and its signed wire bytes.
+
+    With :func:`decoded_answer`, the exchange without radios: the node's own build -> select -> encode ->
+    decode steps, so that training and the benchmarks see what a node receives (selected, quantised).
+    """
+    msg, _ = build_request(heatmap, grid, origin_xy_world_m, t_capture_us, frame_seq, cfg)
+    request = codec.decode_message(msg)
+    if not isinstance(request, codec.UncertaintyRequest):  # our own encoder's output: a bug, not bad input
+        raise RuntimeError("an encoded uncertainty request did not decode")
+    return request, message_wire_bytes([msg])
+
+
+def decoded_answer(results: FrameResults, origin_xy_world_m: ArrayLike, requests: Sequence[codec.UncertaintyRequest],
+                   grid: BevGrid, cfg: ExchangeConfig, request_bytes: int = 0, t_capture_us: int = 1,
+                   frame_seq: int = 0) -> tuple[F64, F64, F64, F64, Selection]:
+    """A UAV's broadcast answer to the ``requests`` it heard, as its peers decode it.
+
+    The UAV (its ``results`` and BEV origin) ranks with its own U (from ``results.heatmap``) and
+    spends what ``cfg.budget_bytes`` leaves after its own request (``request_bytes``); the messages of
+    :func:`answer_messages` go through the codec's decoders. Returns the received (boxes_world (N, 7),
+    scores (N,), centres_xy_world (K, 2), confidences (K,)) and the :class:`Selection`.
+    """
+    sel = select_answer(results, uncertainty(results.heatmap, cfg.phi), grid, origin_xy_world_m, requests, cfg,
+                        budget_left(cfg, request_bytes))
+    boxes, scores, centres, confs = [], [], [], []
+    for msg in answer_messages(results, sel, origin_xy_world_m, t_capture_us, frame_seq):
+        part = codec.decode_message(msg)
+        if isinstance(part, codec.BoxesPart):
+            boxes.append(part.boxes_world)
+            scores.append(part.scores)
+        elif isinstance(part, codec.CentersPart):
+            centres.append(part.centers_world_xy_m)
+            confs.append(part.confidences)
+
+    def cat(xs: list[F64], shape: tuple[int, ...]) -> F64:
+        return np.concatenate(xs) if xs else np.zeros(shape)
+
+    return cat(boxes, (0, 7)), cat(scores, (0,)), cat(centres, (0, 2)), cat(confs, (0,)), sel

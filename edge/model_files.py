@@ -14,7 +14,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-LIF_FORMAT_VERSION = "2"  # 2: the encoder samples a camera atlas (sample_grid in slots, sample_count)
+# 2: the encoder samples a camera atlas (sample_grid in slots, sample_count)
+# 3: 9 regression channels (yaw axis + direction bin), the fusion's BoBEV layout in its metadata
+LIF_FORMAT_VERSION = "3"
 ENCODER_FILE = "encoder.onnx"
 MANIFEST_FILE = "manifest.json"
 

@@ -44,8 +44,9 @@ from edge.exchange import (
     message_wire_bytes,
     select_answer,
 )
+from edge.model_files import read_metadata
 from edge.results import FrameResults, decode_boxes_world
-from export.bench_methods import warp_to_ego
+from export.baselines import warp_to_ego
 from export.config import load_config
 from export.models import LifEncoder
 from export.stage2 import CacheEntry, build_cache, perturb_pose
@@ -75,6 +76,7 @@ class Setup:
     fusion: dict[str, Any]  # variant -> onnxruntime session
     head: Any  # the stage-1 CenterHead (torch), for the Intermediate baseline
     velocity: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # GT xy, v
+    bobev_layout: dict[str, str] = field(default_factory=dict)  # variant -> its fusion model's BoBEV layout
 
     @property
     def frames(self) -> list[tuple[str, int]]:
@@ -117,8 +119,9 @@ def prepare(weights: Path, onnx_dir: Path, cache_dir: Path | None, scenes: int |
     cache = build_cache(enc, cfg, "val", examples=examples)
     del examples
     fusion = {v: ort_session(onnx_dir / f"fusion_{v}.onnx") for v in ("full", "bobev")}
+    layouts = {v: read_metadata(onnx_dir / f"fusion_{v}.onnx").get("bobev_layout", "paper") for v in fusion}
     return Setup(cache, grid_of(cfg.data), 1 + max(k[2] for k in cache), fusion, enc.head,
-                 gt_velocities(cfg, split_scenes(cfg.data, "val")))
+                 gt_velocities(cfg, split_scenes(cfg.data, "val")), layouts)
 
 
 @dataclass(frozen=True)
@@ -223,8 +226,9 @@ def run_lif_like(setup: Setup, method: str, cond: Condition, seed: int = 0,
             if method == "Late fusion":
                 preds[k] = protocol_view(*late_fusion(e.results.boxes_world, e.results.box_scores, b, s), e.origin_xy)
                 continue
-            vpe, bobev = received_rasters(b, s, c, w, e.origin_xy, setup.grid)
-            sess = setup.fusion["full" if method == "LIF full" else "bobev"]
+            variant = "full" if method == "LIF full" else "bobev"
+            vpe, bobev = received_rasters(b, s, c, w, e.origin_xy, setup.grid, setup.bobev_layout.get(variant, "paper"))
+            sess = setup.fusion[variant]
             heat, reg = sess.run(None, {"bev_feat": e.bev_feat[None].astype(np.float32), "vpe_map": vpe[None],
                                         "bobev": bobev[None]})
             preds[k] = protocol_view(*decode_boxes_world(heat[0, 0], reg[0], setup.grid, e.origin_xy), e.origin_xy)

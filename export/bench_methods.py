@@ -6,20 +6,24 @@
 Prints the paper's Table I: mAP, NDS, mATE, mASE, mAOE, AP per threshold and the
 bytes one peer sends per frame, for
 
-==========================  ================================================================
-No fusion                   the ego's stage-1 head
-Late fusion                 ego boxes + peers' boxes, circle NMS (2 m) in the world frame
-Early fusion                all 25 cameras into the ego's BEV (the stage-1 network, which
-                            averages every camera that sees a cell), bytes = 5 JPEGs
-Intermediate (max)          peers' F warped into the ego grid, per-cell max with the ego's F,
-                            the stage-1 head on top; bytes = F as float16
-VPE only / LIF base / full  the stage-2 fusion variants (``lif train --variants``)
-==========================  ================================================================
+============================  ================================================================
+No fusion                     the ego's stage-1 head
+Late fusion                   ego boxes + the boxes the peers' answers carry, circle NMS (2 m)
+Early fusion (trained)        all 25 cameras into the ego's BEV, the BEV part trained on them
+                              (export.baselines); bytes = 5 JPEGs
+Intermediate (max, trained)   peers' F warped into the ego grid, per-cell max, a trained block
+                              and head (export.baselines); bytes = F as float16
+VPE only / LIF base / full    the stage-2 fusion variants (``lif train --variants``), LIF full
+                              also with the paper's 5-channel BoBEV
+============================  ================================================================
 
-Late fusion, LIF base and LIF full count real signed MAVLink 2 frames of what the peer
-sends (boxes with score >= 0.2, plus projected 2D centres for VPE and LIF full);
-``log2 paper`` is the LIF paper's volume, log2(12 K + 32 K̂) for K centres and K̂ boxes
-as float32 (H·W·C·4 bytes for Intermediate, the JPEG bytes for Early), averaged per frame.
+What the peers send is what the node's exchange sends (export.stage2.received: requests,
+uncertainty-driven answers, the codec), so every row that shares results gets the same,
+quantised, selected items; bytes are real signed MAVLink 2 frames of one peer's answer per
+frame, counted for the parts a method uses (boxes for Late fusion and LIF base, centres for
+VPE only, both for LIF full); ``log2 paper`` is the LIF paper's volume, log2(12 K + 32 K̂)
+for K centres and K̂ boxes as float32 (H·W·C·4 bytes for Intermediate, the JPEG bytes for
+Early), averaged per frame.
 """
 
 from __future__ import annotations
@@ -32,105 +36,24 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from edge.preprocess import slot_geometry
 from edge.results import decode_boxes_world
-from export.config import TrainConfig, load_config
+from export.baselines import EARLY_CKPT, INTERMEDIATE_CKPT, IntermediateFusion, early_fusion, peer_features
+from export.config import load_config
 from export.models import LifEncoder, LifFusion
-from export.stage2 import FUSION_VARIANTS, CacheEntry, build_cache, peer_messages
+from export.stage2 import FUSION_VARIANTS, build_cache, received
 from export.train import cached_examples, grid_of
-from lifcore.bev_grid import BevGrid
-from lifcore.bev_sampling import bev_sampling_grid
-from lifcore.boxes import translate_boxes
-from lifcore.camera import Camera
+from lifcore.mavlink.sizes import frame_wire_bytes
 from lifcore.merge import late_fusion
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
 
-SHARE_MIN_SCORE = 0.2
 JPEG_QUALITY = 90
-METHOD_ROWS = ("No fusion", "Late fusion", "Early fusion", "Intermediate (max)", "VPE only", "LIF base", "LIF full")
-VARIANT_ROWS = {"vpe": "VPE only", "bobev": "LIF base", "full": "LIF full"}
+LATE, EARLY, INTER = "Late fusion", "Early fusion (trained)", "Intermediate (max, trained)"
+METHOD_ROWS = ("No fusion", LATE, EARLY, INTER, *(v.row for v in FUSION_VARIANTS.values()))
 COLUMNS = ("mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "AP@4.0", "bytes_per_agent_frame",
            "paper_log2_bytes")
 
 Key = tuple[str, int, int]
-
-
-def signed_wire_bytes(msgs: list, key: bytes = b"\x01" * 32) -> int:
-    """Bytes of messages packed as signed MAVLink 2 frames (what the radio carries)."""
-    from lifcore.mavlink.bindings import new_mavlink
-
-    mav = new_mavlink(1, 191)
-    mav.signing.secret_key, mav.signing.link_id, mav.signing.sign_outgoing = key, 0, True
-    mav.signing.timestamp = 1
-    return sum(len(m.pack(mav)) for m in msgs)
-
-
-def shared_counts(entry: CacheEntry) -> tuple[int, int]:
-    """(2D centres, 3D boxes) a peer shares in one frame (score >= SHARE_MIN_SCORE)."""
-    r = entry.results
-    return int((r.centre_scores >= SHARE_MIN_SCORE).sum()), int((r.box_scores >= SHARE_MIN_SCORE).sum())
-
-
-def peer_frame_bytes(entry: CacheEntry, with_boxes: bool, with_centres: bool) -> int:
-    """Signed MAVLink bytes of one peer frame carrying its boxes and/or projected 2D centres."""
-    from lifcore.mavlink.codec import encode_frame
-
-    r = entry.results
-    kb, kc = r.box_scores >= SHARE_MIN_SCORE, r.centre_scores >= SHARE_MIN_SCORE
-    if not with_boxes:
-        kb = np.zeros_like(kb)
-    if not with_centres:
-        kc = np.zeros_like(kc)
-    origin = np.array([*entry.origin_xy, 0.0])
-    boxes_bev = translate_boxes(r.boxes_world[kb], -origin)
-    boxes_bev[:, :2] = np.clip(boxes_bev[:, :2], -163.8, 163.8)
-    pts = np.clip(r.centres_xy_world[kc] - entry.origin_xy, -163.8, 163.8)
-    return signed_wire_bytes(encode_frame(boxes_bev, r.box_scores[kb], pts, r.centre_scores[kc], entry.origin_xy,
-                                          0, 0))
-
-
-def warp_to_ego(feat: torch.Tensor, peer_origin_xy: np.ndarray, ego_origin_xy: np.ndarray,
-                grid: BevGrid) -> torch.Tensor:
-    """A peer's BEV features (C, H, W) resampled onto the ego's grid (zeros outside the peer's).
-
-    Both BEV frames have the world's axes, so the warp is the translation between origins.
-    """
-    d = (np.asarray(ego_origin_xy, dtype=np.float64) - np.asarray(peer_origin_xy, dtype=np.float64))[:2]
-    H, W = grid.shape
-    # ego cell centre -> peer grid, in grid_sample's normalised coordinates (align_corners=False)
-    xs = (np.arange(W) + 0.5 + d[0] / grid.cell_m) / W * 2.0 - 1.0
-    ys = (np.arange(H) + 0.5 + d[1] / grid.cell_m) / H * 2.0 - 1.0
-    g = np.stack(np.meshgrid(xs, ys, indexing="xy"), axis=-1).astype(np.float32)  # (H, W, 2)
-    return torch.nn.functional.grid_sample(feat[None], torch.from_numpy(g)[None], mode="bilinear",
-                                           padding_mode="zeros", align_corners=False)[0]
-
-
-@torch.no_grad()
-def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
-                 progress: bool = True) -> dict[Key, tuple[np.ndarray, np.ndarray]]:
-    """Every ego's boxes (world frame) from all cameras of its keyframe in one BEV."""
-    from sim_link.uav3d.layout import scene_name
-
-    grid = grid_of(cfg.data)
-    w, h = cfg.model.image_width_px, cfg.model.image_height_px
-    frames: dict[tuple[int, int], list[dict]] = {}
-    for ex in examples:
-        frames.setdefault((int(ex["key"][0]), int(ex["key"][1])), []).append(ex)
-    out: dict[Key, tuple[np.ndarray, np.ndarray]] = {}
-    encoder.eval()
-    for (scene, frame), exs in tqdm(sorted(frames.items()), desc="early fusion", unit="frame", disable=not progress):
-        exs = sorted(exs, key=lambda e: int(e["key"][2]))
-        images = torch.from_numpy(np.concatenate([e["images"] for e in exs])).float() / 255.0
-        f4, _, _ = encoder.image_features(images)
-        cams = [Camera(K, T, w, h) for e in exs for K, T in zip(e["cam_K"], e["cam_world_from_cam"], strict=True)]
-        for e in exs:
-            slot_grid, count = slot_geometry(*bev_sampling_grid(cams, grid, e["origin_xy"]), h)
-            _, heat, reg = encoder.bev_from_features(f4[None], torch.from_numpy(slot_grid)[None],
-                                                     torch.from_numpy(count)[None])
-            out[(scene_name(scene), frame, int(e["key"][2]))] = decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(),
-                                                                                  grid, e["origin_xy"])
-    return out
 
 
 def jpeg_bytes_per_frame(examples: list[dict], n: int = 50) -> float:
@@ -144,68 +67,76 @@ def jpeg_bytes_per_frame(examples: list[dict], n: int = 50) -> float:
     return float(np.mean(sizes))
 
 
+def _load(path: Path, model: torch.nn.Module) -> torch.nn.Module:
+    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
+    return model.eval()
+
+
+def _paper_log2(n_bytes: np.ndarray) -> float:
+    return float(np.mean(np.log2(n_bytes + 1e-9).clip(0)))
+
+
 @torch.no_grad()
 def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir: Path | None = None,
         progress: bool = True) -> tuple[dict[str, dict[str, float]], dict]:
-    """(table {method: metrics}, predictions {method: {key: (boxes, scores)}} with the GT under "GT")."""
+    """(table {method: metrics}, predictions {method: {key: (boxes, scores)}} with the GT under "GT").
+
+    Every row that shares results (Late fusion, the LIF variants) receives what the node's exchange
+    delivers (:func:`export.stage2.received`: requests, uncertainty-driven selection, the codec); bytes are
+    the signed MAVLink frames of what each peer sends per frame, counted for the parts a method uses.
+    """
     cfg = load_config(config or weights / "config.toml")
     grid = grid_of(cfg.data)
-    enc = LifEncoder(cfg.model).eval()
-    enc.load_state_dict(torch.load(weights / "stage1.pt", map_location="cpu", weights_only=False)["model"])
-    fusions: dict[str, LifFusion] = {}
-    for v, (name, use_vpe, use_bobev) in FUSION_VARIANTS.items():
-        if (weights / f"{name}.pt").exists():
-            m = LifFusion(cfg.model, use_vpe, use_bobev).eval()
-            m.load_state_dict(torch.load(weights / f"{name}.pt", map_location="cpu", weights_only=False)["model"])
-            fusions[VARIANT_ROWS[v]] = m
+    enc = _load(weights / "stage1.pt", LifEncoder(cfg.model))
+    fusions = {v.row: (_load(weights / f"{v.checkpoint}.pt", LifFusion(cfg.model, v.use_vpe, v.use_bobev,
+                                                                       v.bobev_layout)), v)
+               for v in FUSION_VARIANTS.values() if (weights / f"{v.checkpoint}.pt").exists()}
+    early_enc = _load(weights / EARLY_CKPT, LifEncoder(cfg.model)) if (weights / EARLY_CKPT).exists() else None
+    inter = (_load(weights / INTERMEDIATE_CKPT, IntermediateFusion(cfg.model))
+             if (weights / INTERMEDIATE_CKPT).exists() else None)
     examples = cached_examples(cfg, split, cache_dir, progress=progress)
     cache = build_cache(enc, cfg, split, progress=progress, examples=examples)
-    early = early_fusion(enc, examples, cfg, progress)
+    early = early_fusion(early_enc, examples, cfg, progress) if early_enc is not None else {}
     jpeg = jpeg_bytes_per_frame(examples)
     del examples
     n_uavs = 1 + max(k[2] for k in cache)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(0)  # unused: no augmentation
     gts: dict[Key, np.ndarray] = {}
     preds: dict[str, dict[Key, tuple[np.ndarray, np.ndarray]]] = {m: {} for m in METHOD_ROWS}
-    nbytes: dict[str, list[int]] = {"Late fusion": [], "VPE only": [], "LIF full": []}
-    counts = []  # (K centres, K̂ boxes) per peer frame, for the paper's log2(12 K + 32 K̂)
-    feats = {k: torch.from_numpy(e.bev_feat.astype(np.float32)) for k, e in cache.items()}
+    sent: list[tuple[int, int, int]] = []  # per (ego, peer) answer: (centres, boxes, signed wire bytes)
     for key, e in tqdm(sorted(cache.items()), desc="methods", unit="ego-frame", disable=not progress):
         gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
         r = e.results
         preds["No fusion"][key] = protocol_view(r.boxes_world, r.box_scores, e.origin_xy)
-        pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
-        preds["Late fusion"][key] = protocol_view(*late_fusion(r.boxes_world, r.box_scores, pb, ps), e.origin_xy)
-        preds["Early fusion"][key] = protocol_view(*early[key], e.origin_xy)
-        fused = feats[key]
-        for j in range(n_uavs):
-            pk = (key[0], key[1], j)
-            if j != key[2] and pk in cache:
-                fused = torch.maximum(fused, warp_to_ego(feats[pk], cache[pk].origin_xy, e.origin_xy, grid))
-        heat, reg = enc.head(fused[None])
-        preds["Intermediate (max)"][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
-                                                                            e.origin_xy), e.origin_xy)
-        if fusions:
-            vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid)
-            args = (feats[key][None], torch.from_numpy(vpe)[None], torch.from_numpy(bobev)[None])
-            for row, m in fusions.items():
-                heat, reg = m(*args)
-                preds[row][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
-                                                                    e.origin_xy), e.origin_xy)
-        nbytes["Late fusion"].append(peer_frame_bytes(e, True, False))
-        nbytes["VPE only"].append(peer_frame_bytes(e, False, True))
-        nbytes["LIF full"].append(peer_frame_bytes(e, True, True))
-        counts.append(shared_counts(e))
+        pb, ps, pp, pc, sels = received(cache, key, n_uavs, grid, None, rng)
+        sent += [(len(q.centre_indices), len(q.box_indices), q.wire_bytes) for q in sels]
+        preds[LATE][key] = protocol_view(*late_fusion(r.boxes_world, r.box_scores, pb, ps), e.origin_xy)
+        if key in early:
+            preds[EARLY][key] = protocol_view(*early[key], e.origin_xy)
+        feat = torch.from_numpy(e.bev_feat.astype(np.float32))[None]
+        if inter is not None:
+            heat, reg = inter(feat, peer_features(cache, key, n_uavs, grid, None, rng)[None])
+            preds[INTER][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
+                                                                 e.origin_xy), e.origin_xy)
+        rasters: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for row, (m, v) in fusions.items():
+            if v.bobev_layout not in rasters:
+                rasters[v.bobev_layout] = received_rasters(pb, ps, pp, pc, e.origin_xy, grid, v.bobev_layout)
+            vpe, bobev = rasters[v.bobev_layout]
+            heat, reg = m(feat, torch.from_numpy(vpe)[None], torch.from_numpy(bobev)[None])
+            preds[row][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
+                                                                e.origin_xy), e.origin_xy)
+    k2d, k3d, wire = (np.array(c, dtype=np.float64) for c in zip(*sent, strict=True))
+    boxes_only = np.array([frame_wire_bytes(0, int(n)) for n in k3d], dtype=np.float64)
+    centres_only = np.array([frame_wire_bytes(int(n), 0) for n in k2d], dtype=np.float64)
     C, (H, W) = cfg.model.bev_channels, grid.shape
-    bytes_per = {"No fusion": 0.0, "Late fusion": float(np.mean(nbytes["Late fusion"])), "Early fusion": jpeg,
-                 "Intermediate (max)": float(C * H * W * 2), "VPE only": float(np.mean(nbytes["VPE only"])),
-                 "LIF base": float(np.mean(nbytes["Late fusion"])), "LIF full": float(np.mean(nbytes["LIF full"]))}
-    k2d, k3d = (np.array(c, dtype=np.float64) for c in zip(*counts, strict=True))
-    paper = {"No fusion": 0.0, "Late fusion": float(np.mean(np.log2(32 * k3d + 1e-9).clip(0))),
-             "Early fusion": float(np.log2(jpeg)), "Intermediate (max)": float(np.log2(C * H * W * 4)),
-             "VPE only": float(np.mean(np.log2(12 * k2d + 1e-9).clip(0))),
-             "LIF base": float(np.mean(np.log2(32 * k3d + 1e-9).clip(0))),
-             "LIF full": float(np.mean(np.log2(12 * k2d + 32 * k3d + 1e-9).clip(0)))}
+    bytes_per = {"No fusion": 0.0, LATE: float(boxes_only.mean()), EARLY: jpeg, INTER: float(C * H * W * 2)}
+    paper = {"No fusion": 0.0, LATE: _paper_log2(32 * k3d), EARLY: float(np.log2(jpeg)),
+             INTER: float(np.log2(C * H * W * 4))}
+    for v in FUSION_VARIANTS.values():
+        bytes_per[v.row] = float((wire if v.use_vpe and v.use_bobev else centres_only if v.use_vpe
+                                  else boxes_only).mean())
+        paper[v.row] = _paper_log2(12 * k2d * v.use_vpe + 32 * k3d * v.use_bobev)
     table: dict[str, dict[str, float]] = {}
     for method, by_key in preds.items():
         if not by_key:

@@ -18,10 +18,10 @@ import torch
 from tqdm import tqdm
 
 from edge.results import decode_boxes_world
-from export.bench_methods import COLUMNS, SHARE_MIN_SCORE, format_table
+from export.bench_methods import COLUMNS, format_table
 from export.config import load_config
 from export.models import LifEncoder, LifFusion
-from export.stage2 import build_cache, peer_messages
+from export.stage2 import build_cache, received
 from export.train import cached_examples, grid_of
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
@@ -53,7 +53,7 @@ def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | Non
     enc = LifEncoder(cfg.model).eval()
     enc.load_state_dict(torch.load(weights / "stage1.pt", map_location="cpu", weights_only=False)["model"])
     st = torch.load(weights / "stage2.pt", map_location="cpu", weights_only=False)
-    fusion = LifFusion(cfg.model, st["use_vpe"], st["use_bobev"]).eval()
+    fusion = LifFusion(cfg.model, st["use_vpe"], st["use_bobev"], st["bobev_layout"]).eval()
     fusion.load_state_dict(st["model"])
     backends = {"torch": (enc, fusion),
                 "onnxruntime FP32": (OrtModel(onnx_dir / "encoder.onnx"), OrtModel(onnx_dir / "fusion_full.onnx"))}
@@ -70,8 +70,8 @@ def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | Non
         for key, e in tqdm(sorted(cache.items()), desc=f"fusion ({name})", unit="ego-frame"):
             gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
             no[key] = protocol_view(e.results.boxes_world, e.results.box_scores, e.origin_xy)
-            pb, ps, pp, pc = peer_messages(cache, key, n_uavs, None, rng, SHARE_MIN_SCORE, SHARE_MIN_SCORE)
-            vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid)
+            pb, ps, pp, pc, _ = received(cache, key, n_uavs, grid, None, rng)
+            vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid, fusion.bobev_layout)
             heat, reg = f_model(torch.from_numpy(e.bev_feat.astype(np.float32))[None], torch.from_numpy(vpe)[None],
                                 torch.from_numpy(bobev)[None])
             lif[key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid, e.origin_xy),

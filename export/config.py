@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from export.augment import Stage1Augment
 from export.models import ModelConfig
 
 
@@ -61,6 +62,14 @@ class FusionAugment:
 
 
 @dataclass(frozen=True)
+class BaselineConfig:
+    """The trained bounds of the results table (export.baselines); 0 steps = not trained."""
+
+    early_steps: int = 400  # keyframes (25 cameras each, every UAV as the ego)
+    intermediate_steps: int = 600  # batches of stage2.batch_size ego frames
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything ``lif train`` needs."""
 
@@ -71,7 +80,9 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     stage1: StageConfig = field(default_factory=StageConfig)
     stage2: StageConfig = field(default_factory=StageConfig)
+    stage1_augment: Stage1Augment = field(default_factory=Stage1Augment)
     augment: FusionAugment = field(default_factory=FusionAugment)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
 
 
 def _build(cls: type, values: dict[str, Any], where: str) -> Any:

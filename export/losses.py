@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
+
+from lifcore.box_coding import DIR_CHANNEL
 
 
 def focal_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
@@ -37,12 +40,25 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> t
     return (torch.abs(pred - target) * m).sum() / m.sum().clamp(min=1.0)
 
 
+# the direction bin's cross-entropy weight (SECOND uses 0.2 beside a 2.0 box loss; ours is ~1)
+DIR_WEIGHT = 0.2
+
+
+def masked_bce(logit: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of (B, K) logits against {0, 1} targets, averaged over the valid rows."""
+    bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    return (bce * mask).sum() / mask.sum().clamp(min=1.0)
+
+
 def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The four terms of stage 1 (BEV heat, BEV reg, 2D heat, 2D reg) and their sum ``total``."""
+    """The terms of stage 1 (BEV heat, BEV reg, BEV direction bin, 2D heat, 2D reg) and their sum ``total``."""
+    pred = gather_cells(out["reg"], batch["bev_cells"])
+    box_ch = [c for c in range(pred.shape[-1]) if c != DIR_CHANNEL]
     losses = {
         "bev_heat": focal_loss(out["heatmap"], batch["heatmap"]),
-        "bev_reg": REG_WEIGHT
-        * masked_l1(gather_cells(out["reg"], batch["bev_cells"]), batch["bev_reg"], batch["bev_mask"]),
+        "bev_reg": REG_WEIGHT * masked_l1(pred[..., box_ch], batch["bev_reg"][..., box_ch], batch["bev_mask"]),
+        "bev_dir": DIR_WEIGHT * masked_bce(pred[..., DIR_CHANNEL], batch["bev_reg"][..., DIR_CHANNEL],
+                                           batch["bev_mask"]),
     }
     if "det2d_heat" in out:
         h2, r2 = out["det2d_heat"].flatten(0, 1), out["det2d_reg"].flatten(0, 1)

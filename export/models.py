@@ -11,15 +11,15 @@ messages after stage 1):
     sample_count  (B, D, H, W)       cameras seeing each (height, cell)
     -> bev_feat   (B, C, H, W)       F
        heatmap    (B, 1, H, W)       single-agent S, after the sigmoid
-       reg        (B, 8, H, W)       lifcore.box_coding.REG_CHANNELS
+       reg        (B, 9, H, W)       lifcore.box_coding.REG_CHANNELS
        det2d_heat (B, N, 1, Hi/8, Wi/8)  2D centre heatmap per camera, after the sigmoid
        det2d_reg  (B, N, 4, Hi/8, Wi/8)  dx, dy (stride-8 cells), log w, log h (pixels)
 
 ``LifFusion`` — F plus what peers sent -> fused head::
 
     bev_feat (B, C, H, W), vpe_map (B, 1, H, W) (lifcore.raster.rasterize_vpe),
-    bobev (B, 5, H, W) (lifcore.raster.rasterize_boxes)
-    -> heatmap (B, 1, H, W), reg (B, 8, H, W)
+    bobev (B, Cb, H, W) (lifcore.raster.rasterize_boxes; Cb = 10 for the "offset" layout, 5 for "paper")
+    -> heatmap (B, 1, H, W), reg (B, 9, H, W)
 
 F' = F + vpe_map ⊙ Q (Q ∈ R^C learned: VPE); H = concat(F', BoBEV) -> CenterHead.
 With vpe_map = 0 and bobev = 0 the fusion network is the single-agent detector.
@@ -43,6 +43,7 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
 from lifcore.box_coding import N_REG
+from lifcore.raster import bobev_channels
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,6 @@ class ModelConfig:
     bev_channels: int = 64
     bev_mid_channels: int = 96
     head_channels: int = 32
-    bobev_channels: int = 5
 
 
 def conv_bn(c_in: int, c_out: int, k: int = 3, s: int = 1) -> nn.Sequential:
@@ -67,16 +67,19 @@ def conv_bn(c_in: int, c_out: int, k: int = 3, s: int = 1) -> nn.Sequential:
 class ImageBackbone(nn.Module):
     """Image features at two strides: 8 for the 2D head, 4 for the view transform.
 
-    A 4x4 patchify stem, one layer at stride 4, wide 3x3 layers at stride 8 (thin layers
-    at high resolution are memory-bound on CPUs: DESIGN §8), and a cheap top-down merge
-    back to stride 4: at 400 px a car is ~8 px long, so a stride-8 cell holds a whole car
-    and its BEV position (1.6 m cells, ~2.3 m per stride-4 cell at 100 m) needs the finer map.
+    Two overlapping 3x3 stride-2 convs (3 -> 24 -> C/2) and one more 3x3 layer at stride 4,
+    wide 3x3 layers at stride 8 (thin layers at high resolution are memory-bound on CPUs:
+    DESIGN §8), and a top-down merge back to stride 4 with a bilinear upsample. At 400 px a
+    car is ~8 px long, so a stride-8 cell holds a whole car and its BEV position (1.6 m
+    cells, ~2.3 m per stride-4 cell at 100 m) needs the finer map. Why not the earlier 4x4
+    patchify stem and nearest upsamples: their projected 2D centres missed by ~2 px even
+    near the UAV, and the view transform's bilinear taps read blocky maps (issue 13).
     """
 
-    def __init__(self, c: int) -> None:
+    def __init__(self, c: int, stem_channels: int = 24) -> None:
         super().__init__()
         c4 = max(8, c // 2)
-        self.stem = nn.Sequential(nn.Conv2d(3, c4, 4, 4, bias=False), nn.BatchNorm2d(c4), nn.ReLU(inplace=True))
+        self.stem = nn.Sequential(conv_bn(3, stem_channels, 3, 2), conv_bn(stem_channels, c4, 3, 2))
         self.s4 = conv_bn(c4, c4)
         self.down = conv_bn(c4, c, 3, 2)
         self.body = nn.Sequential(conv_bn(c, c), conv_bn(c, c))
@@ -87,7 +90,8 @@ class ImageBackbone(nn.Module):
         x4 = self.s4(self.stem(x))
         x8 = self.down(x4)
         x8 = x8 + self.body(x8)
-        f4 = torch.relu(self.lat4(x4) + F.interpolate(x8, scale_factor=2.0, mode="nearest"))
+        up = F.interpolate(x8, size=x4.shape[-2:], mode="bilinear", align_corners=False)
+        f4 = torch.relu(self.lat4(x4) + up)
         return x8, f4
 
 
@@ -132,7 +136,7 @@ class BevBlock(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.interpolate(self.up(self.down(x)), scale_factor=2.0, mode="nearest")
+        y = F.interpolate(self.up(self.down(x)), size=x.shape[-2:], mode="bilinear", align_corners=False)
         return self.act(self.skip(x) + y)
 
 
@@ -196,20 +200,29 @@ class LifEncoder(nn.Module):
 
 
 class FusionBlock(nn.Module):
-    """Residual update of F from concat(F', BoBEV): a down-up stage whose output layers start
-    at zero, so an untrained fusion network is exactly the single-agent head it starts from."""
+    """Residual update of F from concat(F', BoBEV): a down-up stage plus a full-resolution 3x3 path
+    (depthwise 3x3, then a 1x1 over it and the input), whose output layers start at zero, so an
+    untrained fusion network is exactly the single-agent head it starts from.
+
+    Why the full-resolution path: a peer's box is pinned by sub-cell values (its centre offset,
+    its anti-aliased footprint) that a stride-2 stage blurs; the 3x3 path lets the head read a
+    cell's neighbours at full resolution for ~0.3 GFLOP (a dense 3x3 would cost ~1.4 GFLOP).
+    """
 
     def __init__(self, c_in: int, c_out: int, mid: int) -> None:
         super().__init__()
         self.down = nn.Sequential(conv_bn(c_in, mid, 3, 2), conv_bn(mid, mid))
         self.up = nn.Conv2d(mid, c_out, 1)
-        self.skip = nn.Conv2d(c_in, c_out, 1)
+        self.local = nn.Sequential(nn.Conv2d(c_in, c_in, 3, 1, 1, groups=c_in, bias=False), nn.BatchNorm2d(c_in),
+                                   nn.ReLU(inplace=True))
+        self.skip = nn.Conv2d(2 * c_in, c_out, 1)  # over concat(x, local(x)): a linear and a 3x3 path
         for m in (self.up, self.skip):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.skip(x) + F.interpolate(self.up(self.down(x)), scale_factor=2.0, mode="nearest")
+        y = F.interpolate(self.up(self.down(x)), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return self.skip(torch.cat([x, self.local(x)], dim=1)) + y
 
 
 class LifFusion(nn.Module):
@@ -222,13 +235,15 @@ class LifFusion(nn.Module):
     is ignored so one export serves every variant.
     """
 
-    def __init__(self, cfg: ModelConfig | None = None, use_vpe: bool = True, use_bobev: bool = True) -> None:
+    def __init__(self, cfg: ModelConfig | None = None, use_vpe: bool = True, use_bobev: bool = True,
+                 bobev_layout: str = "offset") -> None:
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
-        self.use_vpe, self.use_bobev = use_vpe, use_bobev
+        self.use_vpe, self.use_bobev, self.bobev_layout = use_vpe, use_bobev, bobev_layout
+        self.bobev_channels = bobev_channels(bobev_layout)
         self.q = nn.Parameter(torch.zeros(1, cfg.bev_channels, 1, 1))  # VPE's learned vector Q
         nn.init.normal_(self.q, std=0.1)
-        self.block = FusionBlock(cfg.bev_channels + cfg.bobev_channels, cfg.bev_channels, cfg.bev_mid_channels)
+        self.block = FusionBlock(cfg.bev_channels + self.bobev_channels, cfg.bev_channels, cfg.bev_mid_channels)
         self.head = CenterHead(cfg.bev_channels, cfg.head_channels)
 
     def init_from_encoder(self, encoder: LifEncoder) -> None:

@@ -7,9 +7,9 @@ The models are those of :mod:`export.models` at batch 1 (one UAV's 5 cameras), w
 fixed shapes and these names::
 
     encoder.onnx   images (1, N, 3, Hi, Wi), sample_grid (1, S*D*H, W, 2) (S dynamic), sample_count (1, D, H, W)
-                   -> bev_feat (1, C, H, W), heatmap (1, 1, H, W), reg (1, 8, H, W),
+                   -> bev_feat (1, C, H, W), heatmap (1, 1, H, W), reg (1, 9, H, W),
                       det2d_heat (1, N, 1, Hi/8, Wi/8), det2d_reg (1, N, 4, Hi/8, Wi/8)
-    fusion_*.onnx  bev_feat (1, C, H, W), vpe_map (1, 1, H, W), bobev (1, 5, H, W) -> heatmap, reg
+    fusion_*.onnx  bev_feat (1, C, H, W), vpe_map (1, 1, H, W), bobev (1, Cb, H, W) -> heatmap, reg
 
 Every fusion variant keeps all three inputs, even the one it ignores (the exporter drops an
 unused input; we put it back), so the edge feeds every variant the same way.
@@ -17,8 +17,8 @@ unused input; we put it back), so the edge feeds every variant the same way.
 Metadata (``metadata_props``, read back by :func:`read_metadata`): ``lif_version`` is plain
 text (the format version, :data:`LIF_FORMAT_VERSION`); every other key holds JSON::
 
-    role            "encoder" | "fusion"          variant       "full" | "vpe" | "bobev" (fusion)
-    precision       "fp32" | "int8"               use_vpe, use_bobev   the fusion flags (fusion)
+    role            "encoder" | "fusion"          variant       "full" | "vpe" | "bobev" | "paper" (fusion)
+    precision       "fp32" | "int8"               use_vpe, use_bobev, bobev_layout   the fusion's inputs
     bev_grid        {x_min_m, x_max_m, y_min_m, y_max_m, cell_m, rows, cols}
     image_width_px, image_height_px, n_cameras, feature_stride, sample_heights_m
     classes         ["car"]                       reg_channels  lifcore.box_coding.REG_CHANNELS
@@ -118,16 +118,16 @@ def load_run(folder: str | Path) -> RunWeights:
     encoder.load_state_dict(state(folder / "stage1.pt")["model"])
     fusions: dict[str, LifFusion] = {}
     sources = [folder / "config.toml", folder / "stage1.pt"]
-    for variant, (name, use_vpe, use_bobev) in FUSION_VARIANTS.items():
-        path = folder / f"{name}.pt"
+    for variant, v in FUSION_VARIANTS.items():
+        path = folder / f"{v.checkpoint}.pt"
         if not path.is_file():
             continue
         ck = state(path)
-        flags = (bool(ck.get("use_vpe", use_vpe)), bool(ck.get("use_bobev", use_bobev)))
-        if flags != (use_vpe, use_bobev):
-            raise ValueError(f"{path} has use_vpe, use_bobev = {flags}; the {variant} variant is "
-                             f"{(use_vpe, use_bobev)}")
-        m = LifFusion(cfg.model, use_vpe, use_bobev)
+        flags = (bool(ck.get("use_vpe")), bool(ck.get("use_bobev")), ck.get("bobev_layout"))
+        if flags != (v.use_vpe, v.use_bobev, v.bobev_layout):
+            raise ValueError(f"{path} has use_vpe, use_bobev, bobev_layout = {flags}; the {variant} variant is "
+                             f"{(v.use_vpe, v.use_bobev, v.bobev_layout)} (retrain it with this version)")
+        m = LifFusion(cfg.model, v.use_vpe, v.use_bobev, v.bobev_layout)
         m.load_state_dict(ck["model"])
         fusions[variant] = m.eval()
         sources.append(path)
@@ -138,7 +138,8 @@ def load_run(folder: str | Path) -> RunWeights:
 
 
 def model_metadata(cfg: TrainConfig, role: str, variant: str | None = None, use_vpe: bool | None = None,
-                   use_bobev: bool | None = None, precision: str = "fp32") -> dict[str, Any]:
+                   use_bobev: bool | None = None, precision: str = "fp32",
+                   bobev_layout: str | None = None) -> dict[str, Any]:
     """The metadata of one exported model, as Python values (see the module docstring)."""
     from edge.results import FEATURE_STRIDE, Thresholds
     from export.config import config_to_dict
@@ -168,7 +169,7 @@ def model_metadata(cfg: TrainConfig, role: str, variant: str | None = None, use_
         "train_config": config_to_dict(cfg),
     }
     if role == "fusion":
-        meta.update(variant=variant, use_vpe=bool(use_vpe), use_bobev=bool(use_bobev))
+        meta.update(variant=variant, use_vpe=bool(use_vpe), use_bobev=bool(use_bobev), bobev_layout=bobev_layout)
     return meta
 
 
@@ -183,9 +184,10 @@ def set_metadata(model: onnx.ModelProto, meta: dict[str, Any]) -> None:
 # --- export --------------------------------------------------------------------------------
 
 
-def example_feeds(cfg: TrainConfig) -> tuple[Feeds, Feeds]:
+def example_feeds(cfg: TrainConfig, bobev_layout: str = "offset") -> tuple[Feeds, Feeds]:
     """Zero inputs of the right shapes for the encoder and the fusion models (tracing only)."""
     from export.train import grid_of
+    from lifcore.raster import bobev_channels
 
     m, (H, W) = cfg.model, grid_of(cfg.data).shape
     n, d = m.n_cameras, m.n_heights
@@ -194,7 +196,7 @@ def example_feeds(cfg: TrainConfig) -> tuple[Feeds, Feeds]:
            "sample_count": np.ones((1, d, H, W), np.float32)}
     fus = {"bev_feat": np.zeros((1, m.bev_channels, H, W), np.float32),
            "vpe_map": np.zeros((1, 1, H, W), np.float32),
-           "bobev": np.zeros((1, m.bobev_channels, H, W), np.float32)}
+           "bobev": np.zeros((1, bobev_channels(bobev_layout), H, W), np.float32)}
     return enc, fus
 
 
@@ -282,10 +284,11 @@ def export_encoder(encoder: LifEncoder, cfg: TrainConfig, path: Path, opset: int
 
 def export_fusion(fusion: LifFusion, cfg: TrainConfig, variant: str, path: Path, opset: int = DEFAULT_OPSET) -> Path:
     """Write one fusion variant with all three inputs and its metadata; the checker must pass."""
-    _, feeds = example_feeds(cfg)
+    _, feeds = example_feeds(cfg, fusion.bobev_layout)
     model = _torch_export(fusion, feeds, FUSION_OUTPUTS, path, opset)
     _restore_inputs(model, feeds)
-    meta = model_metadata(cfg, "fusion", variant, fusion.use_vpe, fusion.use_bobev)
+    meta = model_metadata(cfg, "fusion", variant, fusion.use_vpe, fusion.use_bobev,
+                          bobev_layout=fusion.bobev_layout)
     return _save_checked(model, path, meta)
 
 
@@ -296,14 +299,14 @@ def export_fusion(fusion: LifFusion, cfg: TrainConfig, variant: str, path: Path,
 class FrameInputs:
     """Network inputs of one keyframe, every UAV in turn as the ego (batch 1, float32).
 
-    ``fusion`` holds two cases per ego: what its peers' decoded results rasterise to (as in
-    stage 2, :func:`export.stage2.peer_messages`), then the frame's ground truth as if sent
+    ``fusion`` holds, per BoBEV layout, two cases per ego: what it receives through the exchange
+    (as in stage 2, :func:`export.stage2.received`), then the frame's ground truth as if sent
     by perfect peers, so the VPE and BoBEV inputs are never all zero even for a barely
     trained model.
     """
 
     encoder: list[Feeds]
-    fusion: list[Feeds]
+    fusion: dict[str, list[Feeds]]
 
 
 def real_samples(cfg: TrainConfig, n_samples: int) -> Iterator[Sample]:
@@ -331,9 +334,9 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
     from edge.preprocess import slot_geometry
     from edge.results import single_agent_results
     from export.data import uav_example
-    from export.stage2 import CacheEntry, peer_messages
+    from export.stage2 import CacheEntry, received
     from export.train import grid_of
-    from lifcore.raster import received_rasters
+    from lifcore.raster import BOBEV_LAYOUTS, received_rasters
 
     grid = grid_of(cfg.data)
     wh = (cfg.model.image_width_px, cfg.model.image_height_px)
@@ -353,15 +356,16 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
         res = single_agent_results(heat, reg, h2, r2, cams, grid, origin)
         key = (sample.scene_name, sample.frame_index, u)
         cache[key] = CacheEntry(key, origin, f, res, {}, sample.boxes_world)
-    fus_feeds: list[Feeds] = []
+    fus_feeds: dict[str, list[Feeds]] = {layout: [] for layout in BOBEV_LAYOUTS}
     rng = np.random.default_rng(0)  # unused without augmentation
     n_boxes = len(sample.boxes_world)
     for key, e in cache.items():
-        b, s, p, c = peer_messages(cache, key, len(sample.uavs), None, rng)
+        b, s, p, c, _ = received(cache, key, len(sample.uavs), grid, None, rng)
         gt = sample.boxes_world
         for msg in ((b, s, p, c), (gt, np.ones(n_boxes), gt[:, :2], np.ones(n_boxes))):
-            vpe, bobev = received_rasters(*msg, e.origin_xy, grid)
-            fus_feeds.append({"bev_feat": e.bev_feat[None].astype(np.float32),
+            for layout, feeds in fus_feeds.items():
+                vpe, bobev = received_rasters(*msg, e.origin_xy, grid, layout)
+                feeds.append({"bev_feat": e.bev_feat[None].astype(np.float32),
                               "vpe_map": vpe[None].astype(np.float32), "bobev": bobev[None].astype(np.float32)})
     return FrameInputs(enc_feeds, fus_feeds)
 
@@ -646,10 +650,14 @@ def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET,
         if not frames:
             raise ValueError("no keyframes to check or calibrate on: check data.source / data.dataset_dir")
         enc_cases = [f for fr in frames for f in fr.encoder]
-        fus_cases = [f for fr in frames for f in fr.fusion]
+    layout = {fusion_file(v): m.bobev_layout for v, m in run.fusions.items()}
+
+    def fus_cases(name: str) -> list[Feeds]:
+        return [f for fr in frames for f in fr.fusion[layout[name]]]
+
     if check:
         for name, m in models.items():
-            cases = frames[0].encoder if name == ENCODER_FILE else frames[0].fusion
+            cases = frames[0].encoder if name == ENCODER_FILE else frames[0].fusion[layout[name]]
             p = compare(name, m, session(out / name), cases, grid, atol)
             report.parity.append(p)
             if not p.ok():
@@ -657,12 +665,12 @@ def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET,
     if int8:
         for name in models:
             is_enc = name == ENCODER_FILE
-            calib = enc_cases[:calib_frames] if is_enc else fus_cases[: 2 * calib_frames]
+            calib = enc_cases[:calib_frames] if is_enc else fus_cases(name)[: 2 * calib_frames]
             q = out / int8_file(name)
             try:
                 quantize_int8(out / name, q, calib, read_metadata(out / name))
                 p = compare(int8_file(name), session(out / name), session(q),
-                            frames[0].encoder if is_enc else frames[0].fusion, grid)
+                            frames[0].encoder if is_enc else frames[0].fusion[layout[name]], grid)
             except Exception as exc:  # any failure of the quantizer: keep FP32 (but not for the encoder)
                 if is_enc:
                     raise

@@ -16,12 +16,13 @@ from pathlib import Path
 
 import torch
 
-KEEP = ("stage", "step", "model", "config", "seconds", "use_vpe", "use_bobev")
+KEEP = ("stage", "step", "model", "config", "seconds", "use_vpe", "use_bobev", "bobev_layout")
+CHECKPOINTS = ("stage*.pt", "early.pt", "intermediate.pt")
 
 
 def ship(run: Path, out: Path) -> list[Path]:
     """Write the slim checkpoints of ``run`` into ``out``; returns the files written."""
-    ckpts = sorted(run.glob("stage*.pt"))
+    ckpts = sorted(p for pattern in CHECKPOINTS for p in run.glob(pattern))
     if not (run / "stage1.pt").exists() or not (run / "config.toml").exists():
         raise FileNotFoundError(f"{run} has no stage1.pt / config.toml: train it with lif train first")
     out.mkdir(parents=True, exist_ok=True)
@@ -47,7 +48,8 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
     from export.train import split_scenes
 
     cfg = load_config(weights / "config.toml")
-    ck = {p.stem: torch.load(p, map_location="cpu", weights_only=False) for p in sorted(weights.glob("stage*.pt"))}
+    ck = {p.stem: torch.load(p, map_location="cpu", weights_only=False)
+          for p in sorted(q for pattern in CHECKPOINTS for q in weights.glob(pattern))}
     timing = json.loads((weights / "timing.json").read_text()) if (weights / "timing.json").exists() else {}
     d = cfg.data
     lines = [
@@ -63,7 +65,10 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
     ]
     what = {"stage1": "LifEncoder: backbone, 2D head, view transform, BEV encoder, single-agent head",
             "stage2": "LifFusion, LIF full (VPE + BoBEV)", "stage2_vpe": "LifFusion, VPE only",
-            "stage2_bobev": "LifFusion, LIF base (BoBEV only)"}
+            "stage2_bobev": "LifFusion, LIF base (BoBEV only)",
+            "stage2_paper": "LifFusion, LIF full with the paper's 5-channel BoBEV (ablation)",
+            "early": "LifEncoder, BEV part retrained on 25 cameras (Early fusion baseline)",
+            "intermediate": "IntermediateFusion (max-merged peer F, trained block and head)"}
     for name, st in ck.items():
         n = sum(v.numel() for v in st["model"].values() if v.dtype.is_floating_point)
         lines.append(f"| `{name}.pt` | {what.get(name, name)} | {n:,} | {st['step']} | {st.get('seconds', 0):.0f} |")
@@ -83,12 +88,15 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
         f"{cfg.stage1.batch_size}, AdamW lr {cfg.stage1.lr}, cosine. Stage 2 (each variant): {cfg.stage2.steps} steps "
         f"x batch {cfg.stage2.batch_size} on the cached stage-1 outputs of every train UAV, peer dropout "
         f"{cfg.augment.peer_dropout}, pose noise {cfg.augment.pose_noise_m} m / {cfg.augment.pose_noise_deg} deg, "
-        f"latency (previous frame) {cfg.augment.latency_prob}.",
+        f"latency (previous frame) {cfg.augment.latency_prob}; its inputs are what the node's exchange delivers "
+        "(requests, uncertainty-driven selection, the codec's quantisation). Stage-1 augmentation: "
+        f"{cfg.stage1_augment}. Baselines: Early fusion {cfg.baselines.early_steps} keyframes, Intermediate "
+        f"{cfg.baselines.intermediate_steps} steps (`export/baselines.py`).",
     ]
     if timing:
-        total = sum(timing.values())
-        lines += ["", f"Wall time on the 2-core CPU (`timing.json`): {total / 60:.1f} min in all — "
-                  + ", ".join(f"{k.removesuffix('_s')} {v / 60:.1f} min" for k, v in timing.items()) + "."]
+        phases = {k: v for k, v in timing.items() if k != "total_s"}
+        lines += ["", f"Wall time on the 2-core CPU (`timing.json`): {sum(phases.values()) / 60:.1f} min in all — "
+                  + ", ".join(f"{k.removesuffix('_s')} {v / 60:.1f} min" for k, v in phases.items()) + "."]
     lines += ["", "## Metrics (val, UAV3D protocol, mean over egos)", "",
               "| method | " + " | ".join(COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for m, row in table.items():

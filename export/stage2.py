@@ -2,14 +2,17 @@
 
 Cache entry per (scene, frame, UAV): the ego's BEV features F (float16), its decoded
 boxes and projected 2D centres in the world frame (:class:`edge.results.FrameResults`),
-and its targets. A training example for ego u rasterises what the other UAVs of the
-same keyframe would send (:func:`lifcore.raster.received_rasters`), after
-augmentation: a peer drops out, its pose is off (a rigid 2D error about its own
-position), or its message is one frame old.
+and its targets. A training example for ego u rasterises (:func:`lifcore.raster.received_rasters`)
+what the other UAVs of the same keyframe send it through the node's own exchange
+(:func:`stage2.received`: every UAV's uncertainty request, each peer's selection, the codec's
+quantisation), after augmentation: a peer drops out, its pose is off (a rigid 2D
+error about its own position), or its message is one frame old. The fused head's targets are
+every car in the ego's range (what the peers add is the point); stage 1's are the cars it sees.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import time
 from dataclasses import dataclass
@@ -18,11 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from edge.exchange import ExchangeConfig, Selection, decoded_answer, decoded_request
 from edge.results import FrameResults, single_agent_results
 from export.config import FusionAugment, TrainConfig, config_to_dict
 from export.losses import detection_losses
 from export.models import LifEncoder, LifFusion
 from export.train import _device, _lr_at, build_examples, collate, grid_of, resume, save_checkpoint
+from lifcore.bev_grid import BevGrid
 from lifcore.boxes import YAW
 from lifcore.raster import received_rasters
 from lifcore.rotations import wrap_angle
@@ -96,12 +101,12 @@ def _cat(parts: list[np.ndarray], empty_shape: tuple[int, ...]) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(empty_shape)
 
 
-def peer_messages(cache: dict, key: tuple[str, int, int], n_uavs: int, aug: FusionAugment | None,
-                  rng: np.random.Generator, min_box_score: float = 0.2, min_centre_score: float = 0.2
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What the other UAVs of ``key``'s keyframe send: (boxes_world, scores, centres_xy_world, confs)."""
+def peer_results(cache: dict, key: tuple[str, int, int], n_uavs: int, aug: FusionAugment | None,
+                 rng: np.random.Generator) -> list[tuple[int, FrameResults, np.ndarray, int]]:
+    """The other UAVs of ``key``'s keyframe as (uav, their results, their BEV origin, the frame sent), after
+    augmentation: a peer drops out, its message is one frame old, or its pose is off (one rigid error)."""
     scene, frame, ego = key
-    boxes, scores, pts, confs = [], [], [], []
+    out = []
     for j in range(n_uavs):
         if j == ego:
             continue
@@ -112,48 +117,89 @@ def peer_messages(cache: dict, key: tuple[str, int, int], n_uavs: int, aug: Fusi
         if e is None:
             continue
         r = e.results
-        kb, kc = r.box_scores >= min_box_score, r.centre_scores >= min_centre_score
-        b, p = r.boxes_world[kb], r.centres_xy_world[kc]
         if aug is not None and (aug.pose_noise_m > 0 or aug.pose_noise_deg > 0):
-            b, p = perturb_pose(b, p, e.origin_xy, rng, aug.pose_noise_m, aug.pose_noise_deg)
+            b, p = perturb_pose(r.boxes_world, r.centres_xy_world, e.origin_xy, rng, aug.pose_noise_m,
+                                aug.pose_noise_deg)
+            r = dataclasses.replace(r, boxes_world=b, centres_xy_world=p)
+        out.append((j, r, e.origin_xy, f))
+    return out
+
+
+def received(cache: dict, key: tuple[str, int, int], n_uavs: int, grid: BevGrid, aug: FusionAugment | None,
+             rng: np.random.Generator, xcfg: ExchangeConfig | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[Selection]]:
+    """What the ego of ``key`` receives from its peers through the node's exchange, as in a lockstep swarm:
+    every UAV of the keyframe broadcasts its request, each peer answers every request it heard
+    (:func:`edge.exchange.decoded_answer`). Returns (boxes_world, scores, centres_xy_world, confidences,
+    each peer's selection), selected by the requests and quantised by the codec."""
+    xcfg = xcfg or ExchangeConfig()
+    requests: dict[tuple[str, int], list] = {}  # (scene, frame) -> [(uav, request, bytes)]
+
+    def requests_at(scene: str, frame: int) -> list:
+        if (scene, frame) not in requests:
+            requests[(scene, frame)] = [(j, *decoded_request(cache[(scene, frame, j)].results.heatmap, grid,
+                                                            cache[(scene, frame, j)].origin_xy, xcfg))
+                                        for j in range(n_uavs) if (scene, frame, j) in cache]
+        return requests[(scene, frame)]
+
+    boxes, scores, pts, confs, sels = [], [], [], [], []
+    for j, results, origin, frame in peer_results(cache, key, n_uavs, aug, rng):
+        heard = requests_at(key[0], frame)
+        own = [nb for u, _, nb in heard if u == j]
+        b, s, p, c, sel = decoded_answer(results, origin, [r for u, r, _ in heard if u != j], grid, xcfg,
+                                         own[0] if own else 0)
         boxes.append(b)
-        scores.append(r.box_scores[kb])
+        scores.append(s)
         pts.append(p)
-        confs.append(r.centre_scores[kc])
-    return _cat(boxes, (0, 7)), _cat(scores, (0,)), _cat(pts, (0, 2)), _cat(confs, (0,))
+        confs.append(c)
+        sels.append(sel)
+    return _cat(boxes, (0, 7)), _cat(scores, (0,)), _cat(pts, (0, 2)), _cat(confs, (0,)), sels
 
 
 def fusion_inputs(cache: dict, key: tuple, n_uavs: int, cfg: TrainConfig, aug: FusionAugment | None,
-                  rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """One stage-2 example: the ego's F, the received rasters and the ego's targets."""
+                  rng: np.random.Generator, bobev_layout: str) -> dict[str, np.ndarray]:
+    """One stage-2 example: the ego's F, the received rasters and the ego's targets (every car in range)."""
     e = cache[key]
-    b, s, p, c = peer_messages(cache, key, n_uavs, aug, rng)
-    vpe, bobev = received_rasters(b, s, p, c, e.origin_xy, grid_of(cfg.data))
+    grid = grid_of(cfg.data)
+    b, s, p, c, _ = received(cache, key, n_uavs, grid, aug, rng)
+    vpe, bobev = received_rasters(b, s, p, c, e.origin_xy, grid, bobev_layout)
     return {"bev_feat": e.bev_feat.astype(np.float32), "vpe_map": vpe, "bobev": bobev, **e.targets}
 
 
-# (checkpoint name, use_vpe, use_bobev) of the fusion variants ``lif train`` trains
-FUSION_VARIANTS: dict[str, tuple[str, bool, bool]] = {
-    "full": ("stage2", True, True),
-    "vpe": ("stage2_vpe", True, False),
-    "bobev": ("stage2_bobev", False, True),
+@dataclass(frozen=True)
+class FusionVariant:
+    """One fusion network ``lif train`` trains: its checkpoint, inputs, BoBEV layout and table row."""
+
+    checkpoint: str
+    use_vpe: bool
+    use_bobev: bool
+    bobev_layout: str
+    row: str
+
+
+FUSION_VARIANTS: dict[str, FusionVariant] = {
+    "full": FusionVariant("stage2", True, True, "offset", "LIF full (ours, 10-ch BoBEV)"),
+    "vpe": FusionVariant("stage2_vpe", True, False, "offset", "VPE only"),
+    "bobev": FusionVariant("stage2_bobev", False, True, "offset", "LIF base (ours, 10-ch BoBEV)"),
+    "paper": FusionVariant("stage2_paper", True, True, "paper", "LIF full (paper's 5-ch BoBEV)"),
 }
 
 
-def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, use_vpe: bool = True, use_bobev: bool = True,
-                 name: str = "stage2", cache: dict | None = None, progress: bool = True,
-                 examples: list[dict] | None = None) -> Path:
-    """Train a fusion head (LIF full by default; the flags give the ablations)."""
+def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: FusionVariant | None = None,
+                 cache: dict | None = None, progress: bool = True, examples: list[dict] | None = None) -> Path:
+    """Train a fusion head (LIF full by default; the other variants give the ablations)."""
     from tqdm import tqdm
 
     device = _device()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     pyrng = random.Random(cfg.seed)
+    v = variant or FUSION_VARIANTS["full"]
+    name = v.checkpoint
     ckpt = out_dir / f"{name}.pt"
     enc = LifEncoder(cfg.model).to(device)
     enc.load_state_dict(torch.load(stage1_ckpt, map_location=device, weights_only=False)["model"])
-    model = LifFusion(cfg.model, use_vpe=use_vpe, use_bobev=use_bobev).to(device)
+    model = LifFusion(cfg.model, v.use_vpe, v.use_bobev, v.bobev_layout).to(device)
     model.init_from_encoder(enc)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.stage2.lr, weight_decay=cfg.stage2.weight_decay)
     start = int(resume(ckpt, model, opt, device).get("step", 0))
@@ -170,7 +216,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, use_vpe: bo
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg.stage2)
-        exs = [fusion_inputs(cache, k, n_uavs, cfg, cfg.augment, rng)
+        exs = [fusion_inputs(cache, k, n_uavs, cfg, cfg.augment, rng, v.bobev_layout)
                for k in pyrng.sample(keys, min(cfg.stage2.batch_size, len(keys)))]
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
         heat, reg = model(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
@@ -184,7 +230,8 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, use_vpe: bo
             bar.set_postfix(loss=f"{losses['total'].item():.3f}", ex_s=f"{rate:.1f}")
         if (step + 1) % cfg.stage2.checkpoint_every == 0 or step + 1 == cfg.stage2.steps:
             save_checkpoint(ckpt, {"stage": 2, "step": step + 1, "model": model.state_dict(),
-                                   "opt": opt.state_dict(), "use_vpe": use_vpe, "use_bobev": use_bobev,
+                                   "opt": opt.state_dict(), "use_vpe": v.use_vpe, "use_bobev": v.use_bobev,
+                                   "bobev_layout": v.bobev_layout,
                                    "config": config_to_dict(cfg), "seconds": time.perf_counter() - t0})
     return ckpt
 

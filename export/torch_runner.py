@@ -79,4 +79,4 @@ def torch_detector(weights: str | Path, model_dir: str | Path, threads: int = 2,
                          "of one run: export the models from these weights")
     set_threads(threads)
     return LifDetector(meta, TorchRunner(run.encoder, ENCODER_INPUTS), TorchRunner(run.fusions[variant], FUSION_INPUTS),
-                       name or f"lif-{variant}-torch")
+                       name or f"lif-{variant}-torch", bobev_layout=run.fusions[variant].bobev_layout)

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from edge.preprocess import slot_geometry
+from export.augment import augmented_example
 from export.config import DataConfig, StageConfig, TrainConfig, config_to_dict
 from export.data import uav_example
 from export.losses import detection_losses
@@ -32,6 +33,7 @@ from sim_link.uav3d.records import Sample
 BATCH_KEYS_FLOAT = ("images", "heatmap", "bev_reg", "bev_mask", "det2d_heat",
                     "det2d_reg", "det2d_mask")
 BATCH_KEYS_INT = ("bev_cells", "det2d_cells")
+EXAMPLE_FORMAT = 2  # bump when an example's arrays change (2: 9 regression channels, gt_seen)
 
 
 def grid_of(cfg: DataConfig) -> BevGrid:
@@ -91,6 +93,9 @@ def _scene_examples(job: tuple[TrainConfig, str, int]) -> list[dict[str, np.ndar
             ex["cam_world_from_cam"] = np.stack([c.world_from_cam for c in cams])
             ex["origin_xy"] = view.ground_point_world[:2].copy()
             ex["gt_boxes_world"] = sample.boxes_world.copy()
+            # the cars this UAV's cameras show (stage 1's clean targets, export.augment)
+            ex["gt_seen"] = (sample.visible[:, u, :].any(axis=1) if sample.visible is not None
+                             else np.ones(len(sample.boxes_world), bool))
             out.append(ex)
     return out
 
@@ -137,8 +142,8 @@ def cached_examples(cfg: TrainConfig, split: str, cache_dir: Path | None,
     d = config_to_dict(cfg.data)
     for k in ("workers", "scenes", "eval_scenes") + (("eval_frames",) if split == "train" else ("n_frames",)):
         d.pop(k)  # the scene list below says which scenes; workers do not change the files
-    key = json.dumps([d, cfg.model.image_width_px, cfg.model.image_height_px, split_scenes(cfg.data, split)],
-                     sort_keys=True)
+    key = json.dumps([EXAMPLE_FORMAT, d, cfg.model.image_width_px, cfg.model.image_height_px,
+                      split_scenes(cfg.data, split)], sort_keys=True)
     path = Path(cache_dir) / f"examples_{split}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())
@@ -221,6 +226,8 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
     ckpt = out_dir / "stage1.pt"
     torch.manual_seed(cfg.seed + rank)
     rng = random.Random(cfg.seed + rank)
+    np_rng = np.random.default_rng(cfg.seed + rank)
+    grid = grid_of(cfg.data)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
 
@@ -230,6 +237,8 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
     start = int(state.get("step", 0))
     if state:
         rng.setstate(state["py_rng"])
+        if "np_rng" in state:
+            np_rng.bit_generator.state = state["np_rng"]
     if start >= cfg.stage1.steps:
         return ckpt
     if examples is None:  # callers that train stage 2 next pass their own list to reuse it
@@ -242,7 +251,8 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
     for step in bar:
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg.stage1)
-        batch = collate(rng.sample(examples, min(cfg.stage1.batch_size, len(examples))), device)
+        picked = rng.sample(examples, min(cfg.stage1.batch_size, len(examples)))
+        batch = collate([augmented_example(e, cfg.stage1_augment, grid, np_rng) for e in picked], device)
         _, heat, reg, h2, r2 = net(batch["images"], batch["sample_grid"], batch["sample_count"])
         losses = detection_losses({"heatmap": heat, "reg": reg, "det2d_heat": h2, "det2d_reg": r2}, batch)
         opt.zero_grad(set_to_none=True)
@@ -252,10 +262,11 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
         if step % cfg.stage1.log_every == 0:
             rate = (step + 1 - start) * cfg.stage1.batch_size * world / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{losses['total'].item():.3f}", bev=f"{losses['bev_heat'].item():.3f}",
-                            ex_s=f"{rate:.1f}")
+                            dir=f"{losses['bev_dir'].item():.3f}", ex_s=f"{rate:.1f}")
         last = step + 1 == cfg.stage1.steps
         if rank == 0 and ((step + 1) % cfg.stage1.checkpoint_every == 0 or last):
             save_checkpoint(ckpt, {"stage": 1, "step": step + 1, "model": model.state_dict(),
                                    "opt": opt.state_dict(), "py_rng": rng.getstate(),
+                                   "np_rng": np_rng.bit_generator.state,
                                    "config": config_to_dict(cfg), "seconds": time.perf_counter() - t0})
     return ckpt

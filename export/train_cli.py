@@ -22,8 +22,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="TOML config (default: the shipped preset)")
     parser.add_argument("--out", type=Path, required=True, help="run folder for checkpoints")
     parser.add_argument("--stage", choices=("1", "2", "all"), default="all")
-    parser.add_argument("--variants", default="full,vpe,bobev",
-                        help="fusion variants of stage 2: full (LIF full), vpe (VPE only), bobev (LIF base)")
+    parser.add_argument("--variants", default="full,vpe,bobev,paper",
+                        help="fusion variants of stage 2: full (LIF full), vpe (VPE only), bobev (LIF base), "
+                             "paper (LIF full with the paper's 5-channel BoBEV)")
     parser.add_argument("--cache", type=Path, help="keep the rendered training examples here (~1.3 GB)")
     parser.set_defaults(func=_cmd_train)
 
@@ -42,6 +43,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import json
     import time
 
+    from export.baselines import EARLY_CKPT, INTERMEDIATE_CKPT, train_early, train_intermediate
     from export.config import load_config
     from export.models import LifEncoder
     from export.stage2 import FUSION_VARIANTS, build_cache, train_stage2
@@ -62,8 +64,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.stage == "2" and not ckpt1.exists():
         raise CliError(f"stage 2 needs the stage-1 checkpoint {ckpt1}: run --stage 1 first")
     todo2 = [v for v in variants if args.stage in ("2", "all")
-             and not _finished(args.out / f"{FUSION_VARIANTS[v][0]}.pt", cfg.stage2.steps)]
-    need = (args.stage in ("1", "all") and not _finished(ckpt1, cfg.stage1.steps)) or bool(todo2)
+             and not _finished(args.out / f"{FUSION_VARIANTS[v].checkpoint}.pt", cfg.stage2.steps)]
+    b = cfg.baselines
+    todo_early = args.stage in ("2", "all") and b.early_steps > 0 and not _finished(args.out / EARLY_CKPT,
+                                                                                     b.early_steps)
+    todo_inter = args.stage in ("2", "all") and b.intermediate_steps > 0 and not _finished(
+        args.out / INTERMEDIATE_CKPT, b.intermediate_steps)
+    need = (args.stage in ("1", "all") and not _finished(ckpt1, cfg.stage1.steps)) or bool(todo2) or todo_early \
+        or todo_inter
     timing_path = args.out / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
 
@@ -82,7 +90,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if not done_before:
             lap("stage1_s", t)
         print(f"stage 1: {ckpt1}")
-    if todo2:
+    if todo_early:
+        t = time.perf_counter()
+        print(f"early fusion: {train_early(cfg, args.out, ckpt1, examples, b.early_steps)}")
+        lap("early_s", t)
+    if todo2 or todo_inter:
         t = time.perf_counter()
         enc = LifEncoder(cfg.model)
         enc.load_state_dict(torch.load(ckpt1, map_location="cpu", weights_only=False)["model"])
@@ -91,7 +103,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         lap("stage2_cache_s", t)
         for v in todo2:
             t = time.perf_counter()
-            name, use_vpe, use_bobev = FUSION_VARIANTS[v]
-            print(f"stage 2 ({v}): {train_stage2(cfg, args.out, ckpt1, use_vpe, use_bobev, name, cache=cache)}")
+            print(f"stage 2 ({v}): {train_stage2(cfg, args.out, ckpt1, FUSION_VARIANTS[v], cache=cache)}")
             lap(f"stage2_{v}_s", t)
+        if todo_inter:
+            t = time.perf_counter()
+            print(f"intermediate: {train_intermediate(cfg, args.out, ckpt1, cache, b.intermediate_steps)}")
+            lap("intermediate_s", t)
+    timing["total_s"] = sum(v for k, v in timing.items() if k != "total_s")
+    timing_path.write_text(json.dumps(timing, indent=2))
     return 0

@@ -9,10 +9,17 @@ heatmap     1         Gaussian peak at the centre cell (CenterNet radius)
 offset      2         sub-cell centre (dx, dy) in cells, in [0, 1): x = x_min + (col + dx) cell_m
 z           1         geometric centre height, metres
 log size    3         log(l), log(w), log(h), metres
-yaw         2         sin(yaw), cos(yaw)
+yaw axis    2         sin(2 yaw), cos(2 yaw): the heading's axis, the same after a 180° turn
+direction   1         logit of "the heading points into the half-plane of DIR_NORMAL_RAD"
 ==========  ========  ====================================================
 
-Regression channels are ordered as :data:`REG_CHANNELS` (8 in all). Decoding keeps
+Regression channels are ordered as :data:`REG_CHANNELS` (9 in all). Why the yaw is split:
+seen from 65 m a car is nearly symmetric front to back (its windscreen is 2-3 px at
+400 px), and a regressed (sin, cos) of an ambiguous car averages to a random angle. The
+axis is learnt without that ambiguity, and a separate direction bin (SECOND's trick) says
+which end is the front: a wrong bin costs π, a right one leaves only the axis error. The
+bin's border is the diagonal at DIR_NORMAL_RAD ± 90° (−45° and 135°), away from the
+road grid's headings (0°, ±90°, 180°), so a car on a road never sits on the border. Decoding keeps
 local maxima of the heatmap (3x3, like CenterNet's max-pool NMS), the top ``k`` by
 score above a threshold, and rebuilds boxes in the BEV frame.
 """
@@ -28,8 +35,31 @@ from lifcore.boxes import BOX_DIM, YAW, H, L, W, Z, as_boxes
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
-REG_CHANNELS: tuple[str, ...] = ("dx", "dy", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
+REG_CHANNELS: tuple[str, ...] = ("dx", "dy", "z", "log_l", "log_w", "log_h", "sin_2yaw", "cos_2yaw", "dir")
 N_REG = len(REG_CHANNELS)
+DIR_CHANNEL = REG_CHANNELS.index("dir")  # a logit (classification), not an L1 target
+DIR_NORMAL_RAD = np.pi / 4  # direction bin 1: the heading's component along this direction is >= 0
+
+
+def yaw_axis_dir(yaw_rad: F64) -> tuple[F64, F64, F64]:
+    """Yaw -> (sin 2 yaw, cos 2 yaw, direction bin in {0, 1}); inverse of :func:`yaw_from_axis_dir`."""
+    y = np.asarray(yaw_rad, dtype=np.float64)
+    d = (np.cos(y - DIR_NORMAL_RAD) >= 0).astype(np.float64)
+    return np.sin(2 * y), np.cos(2 * y), d
+
+
+def yaw_from_axis_dir(sin_2yaw: F64, cos_2yaw: F64, dir_logit: F64) -> F64:
+    """The heading from its axis and direction logit (> 0: bin 1), in [-π, π).
+
+    The rule is strict so that the 0/1 training targets themselves decode to their own bin (perfect
+    targets decode to the boxes they came from); a trained logit of exactly 0 is a coin toss anyway.
+    """
+    axis = 0.5 * np.arctan2(np.asarray(sin_2yaw, np.float64), np.asarray(cos_2yaw, np.float64))
+    # the axis's representative in bin 1 ([DIR_NORMAL − 90°, DIR_NORMAL + 90°)), then flipped for bin 0
+    lo = DIR_NORMAL_RAD - np.pi / 2
+    a1 = np.mod(axis - lo, np.pi) + lo
+    yaw = np.where(np.asarray(dir_logit) > 0, a1, a1 + np.pi)
+    return np.mod(yaw + np.pi, 2 * np.pi) - np.pi
 
 
 def gaussian_radius_cells(length_cells: float, width_cells: float, min_overlap: float = 0.1) -> float:
@@ -73,7 +103,7 @@ def encode_targets(
     """Training targets for boxes in the BEV frame.
 
     Returns ``heatmap`` (H, W) float32 in [0, 1], ``centre_cells`` (M, 2) int (row, col)
-    of the boxes inside the grid, and ``reg`` (M, 8) float32 regression targets at those
+    of the boxes inside the grid, and ``reg`` (M, 9) float32 regression targets at those
     cells. Boxes outside the grid are dropped; two boxes in one cell both keep their
     rows (the loss sees both; the peak is shared).
     """
@@ -90,8 +120,7 @@ def encode_targets(
     reg[:, 1] = rc_f[:, 0] - rc[:, 0]
     reg[:, 2] = b[:, Z]
     reg[:, 3:6] = np.log(b[:, [L, W, H]])
-    reg[:, 6] = np.sin(b[:, YAW])
-    reg[:, 7] = np.cos(b[:, YAW])
+    reg[:, 6], reg[:, 7], reg[:, DIR_CHANNEL] = yaw_axis_dir(b[:, YAW])
     return heat, rc, reg
 
 
@@ -110,7 +139,7 @@ def decode(
 ) -> tuple[F64, F64]:
     """Head outputs -> boxes (M, 7) in the BEV frame and scores (M,), best first.
 
-    ``heatmap`` is (H, W) after the sigmoid; ``reg`` is (8, H, W) in REG_CHANNELS order.
+    ``heatmap`` is (H, W) after the sigmoid; ``reg`` is (9, H, W) in REG_CHANNELS order.
     """
     hm = np.asarray(heatmap, dtype=np.float32)
     rg = np.asarray(reg, dtype=np.float32)
@@ -122,7 +151,7 @@ def decode(
     out[:, :2] = grid.cell_to_xy(np.stack([rows + v[1], cols + v[0]], axis=-1))
     out[:, Z] = v[2]
     out[:, L : H + 1] = np.exp(np.clip(v[3:6].T, -5.0, 5.0))
-    out[:, YAW] = np.arctan2(v[6], v[7])
+    out[:, YAW] = yaw_from_axis_dir(v[6], v[7], v[DIR_CHANNEL])
     return out, scores
 
 

@@ -11,8 +11,9 @@ its confidence there), so the map keeps the sub-cell position the head must regr
 a cell takes the **maximum** of the splats that reach it (a duplicate report must not
 count twice).
 
-**BoBEV** (:func:`rasterize_boxes`): received 3D boxes -> (5, H, W) channels
-(w, h, l, θ, s), each normalised to about [0, 1] or [-1, 1]:
+**BoBEV** (:func:`rasterize_boxes`): received 3D boxes -> (C, H, W) channels in one of two
+layouts (:data:`BOBEV_LAYOUTS`). ``"paper"`` is the LIF paper's 5 channels (w, h, l, θ, s),
+each normalised to about [0, 1] or [-1, 1]:
 
 =======  ==========================  =====================================
 channel  value                       why
@@ -31,6 +32,22 @@ cells at its ends carry where inside the cells it lies — the precision Late fu
 keeps by sending the box itself. Its centre cell is always written (a small box is
 never lost between sub-samples). Where boxes overlap, the larger ``s`` owns the cell
 and its w, h, l, θ.
+
+``"offset"`` (ours, 10 channels) keeps what the paper's layout loses, so that the fused head
+can keep a peer's box instead of re-detecting it from a blurred footprint:
+
+==========  ===========================  ==============================================
+channel     value                        why
+==========  ===========================  ==============================================
+dx, dy      (box centre − cell centre)   every covered cell points at its box's centre,
+            / cell / 2                   so the centre cell is read to the codec's 2 cm
+w, h, l     w / 5, h / 5, l / 10         as the paper
+sin, cos    sin θ, cos θ                 no jump at ±π (θ/π jumps from 1 to −1)
+s           score × coverage             the owner's value, as the paper
+sum         Σ score × coverage           evidence adds up when several peers report
+                                         one car, instead of the larger one overwriting
+count       boxes covering the cell / 4  how many reports (peers) agree here
+==========  ===========================  ==============================================
 """
 
 from __future__ import annotations
@@ -47,6 +64,18 @@ F64 = NDArray[np.float64]
 
 BOBEV_CHANNELS: tuple[str, ...] = ("w", "h", "l", "theta", "score")
 BOBEV_SCALE = np.array([5.0, 5.0, 10.0, np.pi, 1.0])
+BOBEV_LAYOUTS: dict[str, tuple[str, ...]] = {
+    "paper": BOBEV_CHANNELS,
+    "offset": ("dx", "dy", "w", "h", "l", "sin", "cos", "score", "score_sum", "count"),
+}
+COUNT_SCALE = 4.0  # count channel = boxes covering the cell / 4 (5 UAVs: at most 4 peers per car)
+
+
+def bobev_channels(layout: str) -> int:
+    """Number of BoBEV channels of a layout; ValueError naming the layouts for an unknown one."""
+    if layout not in BOBEV_LAYOUTS:
+        raise ValueError(f"unknown BoBEV layout {layout!r}; choose from {', '.join(BOBEV_LAYOUTS)}")
+    return len(BOBEV_LAYOUTS[layout])
 
 
 def rasterize_vpe(points_xy_bev_m: ArrayLike, confidences: ArrayLike, grid: BevGrid) -> F32:
@@ -132,17 +161,19 @@ def _covered_cells(b: F64, sc: F64, grid: BevGrid) -> tuple[NDArray[np.int64], N
     return np.concatenate(cells), np.concatenate(boxes), np.concatenate(values)
 
 
-def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid) -> F32:
-    """(N, 7) BEV boxes with (N,) scores -> (5, H, W) float32 BoBEV raster (channels above).
+def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layout: str = "paper") -> F32:
+    """(N, 7) BEV boxes with (N,) scores -> (C, H, W) float32 BoBEV raster of ``layout`` (channels above).
 
     All boxes are rasterised at once; where several reach a cell, the largest ``s`` owns it, and
-    of equal ones the first box (the order the boxes were given in).
+    of equal ones the first box (the order the boxes were given in). The ``"offset"`` layout's
+    ``sum`` and ``count`` add over every box that reaches the cell.
     """
+    n_ch = bobev_channels(layout)
     b = as_boxes(boxes_bev)
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if len(b) != len(s):
         raise ValueError(f"{len(b)} boxes but {len(s)} scores")
-    out = np.zeros((len(BOBEV_CHANNELS), *grid.shape), dtype=np.float32)
+    out = np.zeros((n_ch, *grid.shape), dtype=np.float32)
     keep = np.flatnonzero(np.all(np.isfinite(b), axis=1))
     if len(keep) == 0:
         return out
@@ -151,15 +182,30 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid) -> F
     cell, i, value = _covered_cells(b, sc, grid)
     written = value > 0
     cell, i, value = cell[written], i[written], value[written]
+    flat = out.reshape(n_ch, -1)
+    if layout == "offset":  # evidence over every box reaching a cell, before the owner is chosen
+        np.add.at(flat[8], cell, value)
+        np.add.at(flat[9], cell, np.float32(1.0 / COUNT_SCALE))
     order = np.lexsort((i, -value, cell))  # per cell: the largest value, then the first box
     cell, i, value = cell[order], i[order], value[order]
     first = np.ones(len(cell), dtype=bool)
     first[1:] = cell[1:] != cell[:-1]
     cell, i, value = cell[first], i[first], value[first]
-    attrs = (np.stack([b[:, W], b[:, H], b[:, L], wrap_angle(b[:, YAW])], axis=0) / BOBEV_SCALE[:4, None])
-    flat = out.reshape(len(BOBEV_CHANNELS), -1)
-    flat[:4, cell] = attrs[:, i].astype(np.float32)
-    flat[4, cell] = value
+    if layout == "paper":
+        attrs = (np.stack([b[:, W], b[:, H], b[:, L], wrap_angle(b[:, YAW])], axis=0) / BOBEV_SCALE[:4, None])
+        flat[:4, cell] = attrs[:, i].astype(np.float32)
+        flat[4, cell] = value
+        return out
+    rows, cols = np.divmod(cell, grid.width)
+    centre_xy = grid.cell_to_xy(np.stack([rows + 0.5, cols + 0.5], axis=-1))
+    flat[0, cell] = ((b[i, X] - centre_xy[:, 0]) / (2.0 * grid.cell_m)).astype(np.float32)
+    flat[1, cell] = ((b[i, Y] - centre_xy[:, 1]) / (2.0 * grid.cell_m)).astype(np.float32)
+    flat[2, cell] = (b[i, W] / 5.0).astype(np.float32)
+    flat[3, cell] = (b[i, H] / 5.0).astype(np.float32)
+    flat[4, cell] = (b[i, L] / 10.0).astype(np.float32)
+    flat[5, cell] = np.sin(b[i, YAW]).astype(np.float32)
+    flat[6, cell] = np.cos(b[i, YAW]).astype(np.float32)
+    flat[7, cell] = value
     return out
 
 
@@ -185,8 +231,9 @@ def received_rasters(
     centre_confidences: ArrayLike,
     ego_origin_xy_world_m: ArrayLike,
     grid: BevGrid,
+    bobev_layout: str = "paper",
 ) -> tuple[F32, F32]:
-    """Everything an ego received in one frame -> (VPE map (1, H, W), BoBEV (5, H, W)).
+    """Everything an ego received in one frame -> (VPE map (1, H, W), BoBEV (C, H, W) of ``bobev_layout``).
 
     Peers' boxes and projected 2D centres arrive in the world frame; the ego's BEV
     frame has the world's axes with its origin at the ego's ground point, so the
@@ -198,4 +245,4 @@ def received_rasters(
     b[:, :3] -= origin
     pts = np.asarray(centres_xy_world_m, dtype=np.float64).reshape(-1, 2) - origin[:2]
     vpe = rasterize_vpe(pts, centre_confidences, grid)[None]
-    return vpe, rasterize_boxes(b, box_scores, grid)
+    return vpe, rasterize_boxes(b, box_scores, grid, bobev_layout)

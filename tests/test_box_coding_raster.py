@@ -229,3 +229,40 @@ def test_vectorised_box_raster_equals_the_loop_bit_for_bit(grid):
             b[3, :2] = b[2, :2] + 0.3
             s[2] = np.nan
         np.testing.assert_array_equal(raster.rasterize_boxes(b, s, grid), _reference_rasterize_boxes(b, s, grid))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-np.pi, np.pi, exclude_max=True))
+def test_yaw_axis_and_direction_bin_round_trip(yaw):
+    s2, c2, d = bc.yaw_axis_dir(np.array([yaw]))
+    back = bc.yaw_from_axis_dir(s2, c2, np.where(d > 0.5, 2.0, -2.0))  # a confident logit per bin
+    assert np.cos(back[0] - yaw) > 1 - 1e-9
+    # the other bin is the same axis turned by 180 degrees
+    flipped = bc.yaw_from_axis_dir(s2, c2, np.where(d > 0.5, -2.0, 2.0))
+    assert np.cos(flipped[0] - yaw) < -1 + 1e-9
+
+
+def test_road_headings_sit_far_from_the_direction_bins_border():
+    """Cars on the road grid head 0, ±90, 180 degrees: each is 45 degrees from the bin's border."""
+    for yaw in (0.0, np.pi / 2, np.pi - 1e-12, -np.pi / 2):
+        assert abs(np.cos(yaw - bc.DIR_NORMAL_RAD)) == pytest.approx(np.sqrt(0.5))
+
+
+def test_bobev_offset_layout_points_every_cell_at_its_box_and_adds_evidence():
+    box = np.array([[0.3 + 1.6, 0.5, 0.8, 4.8, 1.6, 1.5, 0.4]])
+    r = raster.rasterize_boxes(box, [0.8], GRID, layout="offset")
+    assert r.shape == (10, *GRID.shape)
+    cells = np.argwhere(r[7] > 0)
+    for row, col in cells:  # every covered cell points at the box centre
+        cx, cy = GRID.cell_to_xy(np.array([row + 0.5, col + 0.5]))
+        assert r[0, row, col] * 2 * GRID.cell_m + cx == pytest.approx(box[0, 0], abs=1e-5)
+        assert r[1, row, col] * 2 * GRID.cell_m + cy == pytest.approx(box[0, 1], abs=1e-5)
+        assert (r[5, row, col], r[6, row, col]) == pytest.approx((np.sin(0.4), np.cos(0.4)), abs=1e-6)
+    np.testing.assert_allclose(r[7], r[8])  # one box: the sum is its own value
+    twice = raster.rasterize_boxes(np.concatenate([box, box + [0.1, 0, 0, 0, 0, 0, 0]]), [0.8, 0.6], GRID,
+                                   layout="offset")
+    c = tuple(cells[0])
+    assert twice[9][c] == pytest.approx(2 / raster.COUNT_SCALE)  # two reports of one car add up
+    assert twice[8][c] > twice[7][c]
+    with pytest.raises(ValueError, match="unknown BoBEV layout"):
+        raster.rasterize_boxes(box, [0.8], GRID, layout="nope")

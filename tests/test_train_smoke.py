@@ -85,10 +85,14 @@ def test_lif_train_tiny_config_runs_both_stages_and_resumes(tiny_run):
     load_config("export/configs/default.toml")
     s1 = torch.load(tmp_path / "stage1.pt", weights_only=False)
     s2 = torch.load(tmp_path / "stage2.pt", weights_only=False)
-    assert s1["step"] == 3 and s2["step"] == 3 and (s2["use_vpe"], s2["use_bobev"]) == (True, True)
-    for name, flags in (("stage2_vpe", (True, False)), ("stage2_bobev", (False, True))):  # the ablations
+    assert s1["step"] == 3 and s2["step"] == 3
+    assert (s2["use_vpe"], s2["use_bobev"], s2["bobev_layout"]) == (True, True, "offset")
+    for name, flags in (("stage2_vpe", (True, False, "offset")), ("stage2_bobev", (False, True, "offset")),
+                        ("stage2_paper", (True, True, "paper"))):  # the ablations
         st = torch.load(tmp_path / f"{name}.pt", weights_only=False)
-        assert st["step"] == 3 and (st["use_vpe"], st["use_bobev"]) == flags
+        assert st["step"] == 3 and (st["use_vpe"], st["use_bobev"], st["bobev_layout"]) == flags
+    for name in ("early", "intermediate"):  # the trained bounds
+        assert torch.load(tmp_path / f"{name}.pt", weights_only=False)["step"] == 2
     assert (tmp_path / "config.toml").read_text() == open(cfg_path).read()
     # a finished run resumes to "nothing to do" and keeps its weights
     assert main(["train", "--config", cfg_path, "--out", str(tmp_path)]) == 0
@@ -139,8 +143,9 @@ def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, ca
     for row in table.values():
         assert all(np.isfinite(v) for v in row.values()) and 0.0 <= row["mAP"] <= 1.0
     b = {k: v["bytes_per_agent_frame"] for k, v in table.items()}
-    assert b["No fusion"] == 0 and b["Intermediate (max)"] == 16 * 64 * 64 * 2  # tiny: C=16, 64x64 at 3.2 m
-    assert b["LIF full"] >= b["Late fusion"] == b["LIF base"] > 0 and b["Early fusion"] > 1000
+    full, base = "LIF full (ours, 10-ch BoBEV)", "LIF base (ours, 10-ch BoBEV)"
+    assert b["No fusion"] == 0 and b["Intermediate (max, trained)"] == 16 * 64 * 64 * 2  # tiny: C=16, 64x64, 3.2 m
+    assert b[full] >= b["Late fusion"] == b[base] > 0 and b["Early fusion (trained)"] > 1000
     assert fig.stat().st_size > 0 and len(list(pred.glob("*.json"))) == len(METHOD_ROWS)
     out = capsys.readouterr().out
-    assert "LIF full" in out and "bytes/frame" in out and "| LIF full | " in out
+    assert "LIF full" in out and "bytes/frame" in out and f"| {full} | " in out

@@ -1,0 +1,86 @@
+"""Stage-1 augmentation: a BEV symmetry moves the sampling geometry and the targets together; clean targets."""
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from export.augment import Stage1Augment, augmented_example, jitter_images, transform_boxes_bev, transform_cells
+from lifcore.bev_grid import BevGrid
+from lifcore.box_coding import encode_targets
+
+GRID = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
+SYMMETRIES = list(itertools.product((False, True), repeat=3))
+
+
+@pytest.mark.parametrize("sym", SYMMETRIES)
+def test_a_symmetry_moves_cells_and_boxes_alike(sym):
+    """Whatever sat in a box's cell before the symmetry sits in the transformed box's cell after it."""
+    rng = np.random.default_rng(1)
+    centres = GRID.cell_to_xy(rng.integers(0, 64, (20, 2)) + 0.5)
+    boxes = np.column_stack([centres, np.full(20, 0.8), np.full(20, 4.6), np.full(20, 1.9), np.full(20, 1.5),
+                             rng.uniform(-np.pi, np.pi, 20)])
+    values = rng.random(GRID.shape)  # any per-cell content (the sampling grid's pixels, say)
+    moved = transform_cells(values, *sym)
+    rc, _ = GRID.xy_to_cell(boxes[:, :2])
+    rc2, inside = GRID.xy_to_cell(transform_boxes_bev(boxes, *sym)[:, :2])
+    assert inside.all()
+    np.testing.assert_array_equal(moved[rc2[:, 0], rc2[:, 1]], values[rc[:, 0], rc[:, 1]])
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-np.pi, np.pi, exclude_max=True), st.sampled_from(SYMMETRIES))
+def test_a_symmetry_turns_the_heading_with_the_grid(yaw, sym):
+    """A heading is a direction: the transformed yaw is the image of the heading vector."""
+    b = np.array([[10.0, -5.0, 0.8, 4.6, 1.9, 1.5, yaw]])
+    tip = b[0, :2] + 2.0 * np.array([np.cos(yaw), np.sin(yaw)])
+    tb = transform_boxes_bev(b, *sym)
+    ttip = transform_boxes_bev(np.array([[*tip, 0.8, 4.6, 1.9, 1.5, 0.0]]), *sym)[0, :2]
+    d = ttip - tb[0, :2]
+    assert np.allclose(d / np.linalg.norm(d), [np.cos(tb[0, 6]), np.sin(tb[0, 6])], atol=1e-9)
+
+
+def _example(n_cars=6):
+    rng = np.random.default_rng(0)
+    boxes = np.column_stack([rng.uniform(-40, 40, (n_cars, 2)) + [100.0, 50.0], np.full(n_cars, 0.8),
+                             np.full(n_cars, 4.6), np.full(n_cars, 1.9), np.full(n_cars, 1.5),
+                             rng.uniform(-3, 3, n_cars)])
+    seen = np.arange(n_cars) % 2 == 0
+    heat, cells, reg = encode_targets(boxes - [100.0, 50.0, 0, 0, 0, 0, 0], GRID)
+    return {"gt_boxes_world": boxes, "origin_xy": np.array([100.0, 50.0]), "gt_seen": seen,
+            "sample_grid": rng.random((5, 2 * 64, 64, 2)).astype(np.float32),
+            "sample_valid": (rng.random((5, 2, 64, 64)) > 0.5).astype(np.float32),
+            "images": rng.integers(0, 256, (5, 3, 8, 12), dtype=np.uint8), "bev_mask": np.zeros(32, np.float32),
+            "heatmap": heat[None]}
+
+
+def test_clean_targets_keep_only_the_cars_an_ego_camera_shows():
+    ex = _example()
+    out = augmented_example(ex, None, GRID, np.random.default_rng(0))
+    assert out["bev_mask"].sum() == ex["gt_seen"].sum() == 3
+    off = augmented_example(ex, Stage1Augment(bev_symmetries=False, brightness=0, contrast=0, colour=0,
+                                              visible_targets_only=False), GRID, np.random.default_rng(0))
+    assert off["bev_mask"].sum() == 6
+    np.testing.assert_array_equal(off["heatmap"], ex["heatmap"])  # no augmentation: the stored targets
+
+
+def test_augmented_grid_and_targets_stay_consistent():
+    """After a random symmetry, the sampling-grid slot a target's cell reads is the one its car's cell read."""
+    ex = _example()
+    aug = Stage1Augment(brightness=0, contrast=0, colour=0, visible_targets_only=False)
+    for seed in range(8):
+        out = augmented_example(ex, aug, GRID, np.random.default_rng(seed))
+        assert out["sample_grid"].shape == ex["sample_grid"].shape
+        # the multiset of grid values is preserved (a permutation of cells)
+        np.testing.assert_array_equal(np.sort(out["sample_grid"].ravel()), np.sort(ex["sample_grid"].ravel()))
+        assert out["bev_mask"].sum() == 6
+
+
+def test_photometric_jitter_stays_uint8_and_changes_each_camera():
+    imgs = np.full((5, 3, 4, 4), 128, np.uint8)
+    imgs[:, :, :2] = 60
+    out = jitter_images(imgs, Stage1Augment(), np.random.default_rng(0))
+    assert out.dtype == np.uint8 and out.shape == imgs.shape
+    assert len({out[i].tobytes() for i in range(5)}) == 5
