@@ -61,6 +61,7 @@ def _describe(meta: dict[str, Any]) -> str:
 
 def check_models(cfg: EdgeConfig) -> list[str]:
     """The model files exist, are LIF exports of this format, have the right roles and agree on grid and image size."""
+    from lifcore.box_coding import REG_CHANNELS
     from sim_link.uav3d.records import CAMERA_NAMES
 
     enc_path = cfg.models.encoder_path
@@ -68,6 +69,9 @@ def check_models(cfg: EdgeConfig) -> list[str]:
     if enc.get("n_cameras") != len(CAMERA_NAMES):
         raise StartupError("encoder model", f"{enc_path} was exported for {enc.get('n_cameras')} cameras; the node "
                            f"has {len(CAMERA_NAMES)}", REEXPORT_FIX)
+    if enc.get("reg_channels") != list(REG_CHANNELS):
+        raise StartupError("encoder model", f"{enc_path} has head channels {enc.get('reg_channels')}; this node "
+                           f"decodes {list(REG_CHANNELS)}", REEXPORT_FIX)
     out = [f"encoder {enc_path} ({_describe(enc)})"]
     fus_path = cfg.models.fusion_path
     if fus_path is None:

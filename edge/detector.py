@@ -34,6 +34,7 @@ from edge.results import FrameResults, Thresholds, decode_boxes_world, single_ag
 from lifcore.bev_grid import BevGrid
 from lifcore.camera import Camera
 from lifcore.merge import late_fusion
+from lifcore.box_coding import REG_CHANNELS
 from lifcore.raster import rasterize_boxes, received_rasters
 
 F64 = NDArray[np.float64]
@@ -197,6 +198,9 @@ def load_models(model_dir: str | Path, encoder: str = "encoder.onnx", fusion: st
     meta = read_metadata(enc_path)
     if meta.get("role") != "encoder":
         raise ModelFileError(f"{enc_path} is a {meta.get('role')!r} model, not an encoder")
+    if meta.get("reg_channels") != list(REG_CHANNELS):  # the box coding this node decodes with
+        raise ModelFileError(f"{enc_path} has head channels {meta.get('reg_channels')}; this node decodes "
+                             f"{list(REG_CHANNELS)} (re-export it with this version's `lif export`)")
     if not fusion:
         return meta, None
     fus_path = d / fusion

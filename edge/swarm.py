@@ -37,10 +37,10 @@ DEFAULT_MODELS = Path(__file__).resolve().parent / "models" / "default"
 SWARM_KEY = bytes(range(32))  # in-memory links only; a real swarm loads its key file
 HETEROGENEOUS = "full,full-int8,bobev,vpe-int8,boxes-int8"
 
-# detector specs: "<variant>[-int8]" with variant full | vpe | bobev (LIF fusion), late (the
+# detector specs: "<variant>[-int8]" with variant full | vpe | bobev | paper (LIF fusion), late (the
 # encoder's boxes, late-fused), boxes (the encoder behind the box-only adapter: a stand-in for a
 # third-party 3D detector)
-VARIANTS = ("full", "vpe", "bobev", "late", "boxes")
+VARIANTS = ("full", "vpe", "bobev", "paper", "late", "boxes")
 
 
 def make_detector(spec: str, model_dir: str | Path = DEFAULT_MODELS, threads: int = 2) -> Detector:

@@ -6,7 +6,10 @@ of x, of y, or a transpose) is the same as flying over a mirrored or turned town
 targets follow by the same map, and the images are untouched. The 8 elements of the
 square's symmetry group are ``(transpose, flip_x, flip_y)``, applied in that order; the
 grid is symmetric about the UAV ([−102.4, 102.4) on both axes), so a flipped cell centre
-is exactly the mirrored point.
+is exactly the mirrored point. By default only the 4 rotations are drawn (an even number of
+the three reflections): a mirrored town drives on the left, and the side of the road a car
+is on is the strongest cue to which way it heads (its windscreen is 2-3 px) — with all 8,
+the direction bin stayed at chance for the first 600 steps of the shipped run.
 
 =========  =========================  ====================
 op         cell (row, col) takes      box (x, y, yaw)
@@ -41,11 +44,22 @@ from lifcore.rotations import wrap_angle
 class Stage1Augment:
     """Stage-1 augmentation settings (``[stage1_augment]`` in a training config)."""
 
-    bev_symmetries: bool = True  # a random element of the 8 flips / 90° turns per example
+    bev_symmetries: bool = True  # a random BEV symmetry per example (below)
+    bev_reflections: bool = False  # draw from all 8 symmetries (True) or the 4 rotations (False): see the module
     brightness: float = 0.25  # per-camera gain in [1 − b, 1 + b]
     contrast: float = 0.25  # per-camera contrast about the mean in [1 − c, 1 + c]
     colour: float = 0.08  # per-channel gain in [1 − c, 1 + c] (white balance)
     visible_targets_only: bool = True  # the clean targets above
+
+
+ROTATIONS = ((False, False, False), (True, True, False), (False, True, True), (True, False, True))  # 0, 90, 180, 270°
+
+
+def random_symmetry(rng: np.random.Generator, reflections: bool) -> tuple[bool, bool, bool]:
+    """A uniformly drawn (transpose, flip_x, flip_y): any of the 8, or one of the 4 rotations."""
+    if reflections:
+        return tuple(bool(v) for v in rng.integers(0, 2, 3))  # type: ignore[return-value]
+    return ROTATIONS[int(rng.integers(0, 4))]
 
 
 def transform_boxes_bev(boxes_bev: NDArray[np.float64], transpose: bool, flip_x: bool,
@@ -112,7 +126,7 @@ def augmented_example(ex: dict[str, np.ndarray], aug: Stage1Augment | None, grid
     boxes[:, :2] -= ex["origin_xy"][:2]
     boxes = boxes[grid.contains(boxes[:, :2])]
     if aug is not None and aug.bev_symmetries:
-        t, fx, fy = (bool(v) for v in rng.integers(0, 2, 3))
+        t, fx, fy = random_symmetry(rng, aug.bev_reflections)
         boxes = transform_boxes_bev(boxes, t, fx, fy)
         n, dh, w, _ = ex["sample_grid"].shape
         d = ex["sample_valid"].shape[1]

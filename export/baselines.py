@@ -28,7 +28,7 @@ from torch import nn
 
 from edge.preprocess import slot_geometry
 from edge.results import decode_boxes_world
-from export.augment import stage1_targets, transform_boxes_bev, transform_cells
+from export.augment import random_symmetry, stage1_targets, transform_boxes_bev, transform_cells
 from export.config import StageConfig, TrainConfig, config_to_dict
 from export.losses import detection_losses
 from export.models import CenterHead, FusionBlock, LifEncoder, ModelConfig
@@ -109,7 +109,7 @@ def train_early(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, examples: li
         cams = keyframe_cameras(exs, cfg)
         grids, counts, targets = [], [], []
         for e in exs:
-            sym = tuple(bool(v) for v in rng.integers(0, 2, 3))
+            sym = random_symmetry(rng, cfg.stage1_augment.bev_reflections)
             sg, sc = early_geometry(cams, e["origin_xy"], grid, cfg.model.image_height_px, sym)
             grids.append(sg)
             counts.append(sc)

@@ -67,6 +67,7 @@ class BaselineConfig:
 
     early_steps: int = 400  # keyframes (25 cameras each, every UAV as the ego)
     intermediate_steps: int = 600  # batches of stage2.batch_size ego frames
+    ablation_steps: int = 0  # stage-2 steps of the ablation variants (vpe, bobev, paper); 0 = stage2.steps
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,12 @@ class TrainConfig:
     stage1_augment: Stage1Augment = field(default_factory=Stage1Augment)
     augment: FusionAugment = field(default_factory=FusionAugment)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
+
+    def stage2_steps(self, variant: str) -> int:
+        """Steps of one fusion variant: LIF full gets ``stage2.steps``, the ablations ``baselines.ablation_steps``."""
+        if variant == "full" or self.baselines.ablation_steps <= 0:
+            return self.stage2.steps
+        return self.baselines.ablation_steps
 
 
 def _build(cls: type, values: dict[str, Any], where: str) -> Any:

@@ -185,7 +185,7 @@ FUSION_VARIANTS: dict[str, FusionVariant] = {
 }
 
 
-def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: FusionVariant | None = None,
+def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: str = "full",
                  cache: dict | None = None, progress: bool = True, examples: list[dict] | None = None) -> Path:
     """Train a fusion head (LIF full by default; the other variants give the ablations)."""
     from tqdm import tqdm
@@ -194,8 +194,10 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: Fu
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     pyrng = random.Random(cfg.seed)
-    v = variant or FUSION_VARIANTS["full"]
+    v = FUSION_VARIANTS[variant]
     name = v.checkpoint
+    steps = cfg.stage2_steps(variant)
+    stage = dataclasses.replace(cfg.stage2, steps=steps)
     ckpt = out_dir / f"{name}.pt"
     enc = LifEncoder(cfg.model).to(device)
     enc.load_state_dict(torch.load(stage1_ckpt, map_location=device, weights_only=False)["model"])
@@ -203,7 +205,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: Fu
     model.init_from_encoder(enc)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.stage2.lr, weight_decay=cfg.stage2.weight_decay)
     start = int(resume(ckpt, model, opt, device).get("step", 0))
-    if start >= cfg.stage2.steps:
+    if start >= steps:
         return ckpt
     if cache is None:
         cache = build_cache(enc, cfg, "train", progress, examples=examples)
@@ -211,11 +213,11 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: Fu
     n_uavs = 1 + max(k[2] for k in keys)
     model.train()
     t0 = time.perf_counter()
-    bar = tqdm(range(start, cfg.stage2.steps), desc=f"stage 2 ({name})", unit="step", initial=start,
-               total=cfg.stage2.steps, disable=not progress)
+    bar = tqdm(range(start, steps), desc=f"stage 2 ({name})", unit="step", initial=start,
+               total=steps, disable=not progress)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = _lr_at(step, cfg.stage2)
+            g["lr"] = _lr_at(step, stage)
         exs = [fusion_inputs(cache, k, n_uavs, cfg, cfg.augment, rng, v.bobev_layout)
                for k in pyrng.sample(keys, min(cfg.stage2.batch_size, len(keys)))]
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
@@ -228,7 +230,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: Fu
         if step % cfg.stage2.log_every == 0:
             rate = (step + 1 - start) * cfg.stage2.batch_size / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{losses['total'].item():.3f}", ex_s=f"{rate:.1f}")
-        if (step + 1) % cfg.stage2.checkpoint_every == 0 or step + 1 == cfg.stage2.steps:
+        if (step + 1) % cfg.stage2.checkpoint_every == 0 or step + 1 == steps:
             save_checkpoint(ckpt, {"stage": 2, "step": step + 1, "model": model.state_dict(),
                                    "opt": opt.state_dict(), "use_vpe": v.use_vpe, "use_bobev": v.use_bobev,
                                    "bobev_layout": v.bobev_layout,

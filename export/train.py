@@ -5,8 +5,9 @@ Stage 1 trains :class:`~export.models.LifEncoder` (BEV head + 2D head) on every
 stage-1 results (as the LIF authors do) and trains :class:`~export.models.LifFusion`
 on the peers' *real* predictions with peer dropout, pose noise and latency.
 
-CPU by default, CUDA when present; ``torchrun --nproc_per_node=K -m export.train …``
-runs data-parallel (DDP), each rank on its share of the examples.
+CPU by default, CUDA when present; ``torchrun --nproc_per_node=K -m lif.cli train …``
+trains stage 1 data-parallel (DDP: every rank draws its own batches, gradients are averaged;
+gloo on CPU, NCCL on GPUs), then rank 0 trains stage 2 and the baselines.
 """
 
 from __future__ import annotations
@@ -268,5 +269,6 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
             save_checkpoint(ckpt, {"stage": 1, "step": step + 1, "model": model.state_dict(),
                                    "opt": opt.state_dict(), "py_rng": rng.getstate(),
                                    "np_rng": np_rng.bit_generator.state,
-                                   "config": config_to_dict(cfg), "seconds": time.perf_counter() - t0})
+                                   "config": config_to_dict(cfg), "seconds": time.perf_counter() - t0,
+                                   "world_size": world})
     return ckpt

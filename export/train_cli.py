@@ -11,6 +11,7 @@ Wall time per phase goes to ``OUT/timing.json``.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from lif.cli import CliError
@@ -58,13 +59,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
     bad = sorted(set(variants) - set(FUSION_VARIANTS))
     if bad:
         raise CliError(f"unknown fusion variant(s) {', '.join(bad)}; choose from {', '.join(FUSION_VARIANTS)}")
+    # under torchrun every rank trains stage 1 (data-parallel); rank 0 alone writes files and trains the rest
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "config.toml").write_text(args.config.read_text(encoding="utf-8"), encoding="utf-8")
+    if rank == 0:
+        (args.out / "config.toml").write_text(args.config.read_text(encoding="utf-8"), encoding="utf-8")
     ckpt1 = args.out / "stage1.pt"
     if args.stage == "2" and not ckpt1.exists():
         raise CliError(f"stage 2 needs the stage-1 checkpoint {ckpt1}: run --stage 1 first")
     todo2 = [v for v in variants if args.stage in ("2", "all")
-             and not _finished(args.out / f"{FUSION_VARIANTS[v].checkpoint}.pt", cfg.stage2.steps)]
+             and not _finished(args.out / f"{FUSION_VARIANTS[v].checkpoint}.pt", cfg.stage2_steps(v))]
     b = cfg.baselines
     todo_early = args.stage in ("2", "all") and b.early_steps > 0 and not _finished(args.out / EARLY_CKPT,
                                                                                      b.early_steps)
@@ -77,7 +81,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     def lap(name: str, t0: float) -> None:  # wall seconds per phase, summed over resumed runs
         timing[name] = timing.get(name, 0.0) + time.perf_counter() - t0
-        timing_path.write_text(json.dumps(timing, indent=2))
+        if rank == 0:
+            timing_path.write_text(json.dumps(timing, indent=2))
 
     t = time.perf_counter()
     examples = cached_examples(cfg, "train", args.cache) if need else None  # rendered once, both stages
@@ -90,6 +95,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if not done_before:
             lap("stage1_s", t)
         print(f"stage 1: {ckpt1}")
+    if world > 1:  # stage 2 and the baselines train on rank 0 (they are short and read one shared cache)
+        if torch.distributed.is_initialized():
+            torch.distributed.barrier()
+            torch.distributed.destroy_process_group()
+        if rank != 0:
+            return 0
     if todo_early:
         t = time.perf_counter()
         print(f"early fusion: {train_early(cfg, args.out, ckpt1, examples, b.early_steps)}")
@@ -103,12 +114,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         lap("stage2_cache_s", t)
         for v in todo2:
             t = time.perf_counter()
-            print(f"stage 2 ({v}): {train_stage2(cfg, args.out, ckpt1, FUSION_VARIANTS[v], cache=cache)}")
+            print(f"stage 2 ({v}): {train_stage2(cfg, args.out, ckpt1, v, cache=cache)}")
             lap(f"stage2_{v}_s", t)
         if todo_inter:
             t = time.perf_counter()
             print(f"intermediate: {train_intermediate(cfg, args.out, ckpt1, cache, b.intermediate_steps)}")
             lap("intermediate_s", t)
     timing["total_s"] = sum(v for k, v in timing.items() if k != "total_s")
-    timing_path.write_text(json.dumps(timing, indent=2))
+    if rank == 0:
+        timing_path.write_text(json.dumps(timing, indent=2))
     return 0

@@ -32,6 +32,7 @@ from edge.config import (
 )
 from edge.exchange import ExchangeConfig
 from edge.model_files import LIF_FORMAT_VERSION
+from lifcore.box_coding import REG_CHANNELS
 from edge.pose.source import MavlinkPoseSource
 from lifcore.mavlink.secure_link import generate_key_file
 from sim_link.synth import generate_dataset
@@ -140,9 +141,9 @@ GRID = {"x_min_m": -102.4, "x_max_m": 102.4, "y_min_m": -102.4, "y_max_m": 102.4
 
 def _meta(role: str, **changes) -> dict:
     m = {"lif_version": LIF_FORMAT_VERSION, "role": role, "precision": "fp32", "bev_grid": GRID,
-         "image_width_px": 400, "image_height_px": 224, "n_cameras": 5}
+         "image_width_px": 400, "image_height_px": 224, "n_cameras": 5, "reg_channels": list(REG_CHANNELS)}
     if role == "fusion":
-        m.update(variant="full", use_vpe=True, use_bobev=True)
+        m.update(variant="full", use_vpe=True, use_bobev=True, bobev_layout="offset")
     m.update(changes)
     return m
 
@@ -184,6 +185,7 @@ def test_check_models_accepts_a_matching_pair_and_a_box_only_node(tmp_path):
     (None, _meta("fusion", bev_grid={**GRID, "rows": 64}), "fusion model", "bev_grid", "same `lif export`"),
     (None, _meta("fusion", image_width_px=320), "fusion model", "image_width_px = 320", "same `lif export`"),
     (_meta("encoder", n_cameras=4), None, "encoder model", "4 cameras", "lif export"),
+    (_meta("encoder", reg_channels=["dx"]), None, "encoder model", "head channels ['dx']", "lif export"),
 ])
 def test_check_models_failures(tmp_path, enc, fus, what, detail, fix):
     cfg = _models(tmp_path, enc, fus)

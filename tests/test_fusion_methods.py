@@ -38,13 +38,27 @@ def test_untrained_fusion_is_exactly_the_single_agent_head():
     torch.manual_seed(0)
     cfg = ModelConfig(**SMALL)
     enc = LifEncoder(cfg).eval()
-    fusion = LifFusion(cfg, use_vpe=False, use_bobev=True).eval()
-    fusion.init_from_encoder(enc)
-    f = torch.rand(2, 16, 64, 64)
-    bobev = torch.rand(2, 5, 64, 64)
-    h_enc, r_enc = enc.head(f)
-    h_fus, r_fus = fusion(f, torch.zeros(2, 1, 64, 64), bobev)
-    assert torch.allclose(h_enc, h_fus) and torch.allclose(r_enc, r_fus)
+    for layout, n_ch in (("offset", 10), ("paper", 5)):
+        fusion = LifFusion(cfg, use_vpe=False, use_bobev=True, bobev_layout=layout).eval()
+        fusion.init_from_encoder(enc)
+        f = torch.rand(2, 16, 64, 64)
+        bobev = torch.rand(2, n_ch, 64, 64)
+        h_enc, r_enc = enc.head(f)
+        h_fus, r_fus = fusion(f, torch.zeros(2, 1, 64, 64), bobev)
+        assert torch.allclose(h_enc, h_fus) and torch.allclose(r_enc, r_fus)
+
+
+def test_untrained_intermediate_fusion_is_the_single_agent_head():
+    from export.baselines import IntermediateFusion
+    from export.models import LifEncoder, ModelConfig
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**SMALL)
+    enc = LifEncoder(cfg).eval()
+    inter = IntermediateFusion(cfg).eval()
+    inter.init_from_encoder(enc)
+    f, peers = torch.rand(2, 16, 64, 64), torch.rand(2, 16, 64, 64)
+    assert all(torch.allclose(a, b) for a, b in zip(enc.head(f), inter(f, peers), strict=True))
 
 
 def test_split_encoder_equals_forward_and_takes_any_number_of_cameras():
@@ -87,7 +101,7 @@ def test_atlas_view_transform_equals_sampling_each_camera_and_averaging():
 
 
 def test_warp_to_ego_moves_features_by_the_origin_offset():
-    from export.bench_methods import warp_to_ego
+    from export.baselines import warp_to_ego
 
     grid = BevGrid(-16.0, 16.0, -16.0, 16.0, 1.6)  # 20 x 20
     feat = torch.zeros(1, 20, 20)

@@ -84,3 +84,20 @@ def test_photometric_jitter_stays_uint8_and_changes_each_camera():
     out = jitter_images(imgs, Stage1Augment(), np.random.default_rng(0))
     assert out.dtype == np.uint8 and out.shape == imgs.shape
     assert len({out[i].tobytes() for i in range(5)}) == 5
+
+
+def test_default_draws_only_rotations_so_traffic_keeps_driving_on_the_right():
+    """A mirrored town drives on the left: the default never reflects (the lane is the heading's cue)."""
+    from export.augment import ROTATIONS, random_symmetry
+
+    rng = np.random.default_rng(0)
+    drawn = {random_symmetry(rng, reflections=False) for _ in range(200)}
+    assert drawn == set(ROTATIONS)
+    for t, fx, fy in ROTATIONS:  # each is a proper rotation: determinant +1 (an even number of reflections)
+        m = np.eye(2)[::-1] if t else np.eye(2)
+        m = np.diag([-1.0 if fx else 1.0, -1.0 if fy else 1.0]) @ m
+        assert np.linalg.det(m) == pytest.approx(1.0)
+    assert len({random_symmetry(rng, reflections=True) for _ in range(400)}) == 8
+    from export.config import load_config
+
+    assert load_config("export/configs/default.toml").stage1_augment.bev_reflections is False
