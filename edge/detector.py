@@ -32,9 +32,9 @@ from edge.model_files import ENCODER_INPUTS, FUSION_INPUTS, ModelFileError, read
 from edge.preprocess import frame_geometry, preprocess_images, slot_geometry
 from edge.results import FrameResults, Thresholds, decode_boxes_world, single_agent_results
 from lifcore.bev_grid import BevGrid
+from lifcore.box_coding import REG_CHANNELS
 from lifcore.camera import Camera
 from lifcore.merge import late_fusion
-from lifcore.box_coding import REG_CHANNELS
 from lifcore.raster import rasterize_boxes, received_rasters
 
 F64 = NDArray[np.float64]

@@ -22,7 +22,7 @@ from export.bench_methods import COLUMNS, format_table
 from export.config import load_config
 from export.models import LifEncoder, LifFusion
 from export.stage2 import build_cache, received
-from export.train import cached_examples, grid_of
+from export.train import cached_examples, grid_of, split_scenes
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
 
@@ -47,7 +47,9 @@ class OrtModel:
 
 
 @torch.no_grad()
-def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | None = None) -> dict:
+def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | None = None,
+        scenes: int | None = None) -> dict:
+    """No fusion and LIF full per backend on ``split`` (its first ``scenes`` scenes; None: the config's)."""
     cfg = load_config(weights / "config.toml")
     grid = grid_of(cfg.data)
     enc = LifEncoder(cfg.model).eval()
@@ -61,6 +63,9 @@ def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | Non
         backends["onnxruntime INT8"] = (OrtModel(onnx_dir / "encoder_int8.onnx"),
                                         OrtModel(onnx_dir / "fusion_full_int8.onnx"))
     examples = cached_examples(cfg, split, cache_dir)
+    if scenes:  # the first scenes of the split's cached examples (no new rendering)
+        keep = set(split_scenes(cfg.data, split)[:scenes])
+        examples = [e for e in examples if int(e["key"][0]) in keep]
     table = {}
     for name, (e_model, f_model) in backends.items():
         cache = build_cache(e_model, cfg, split, examples=examples)
@@ -87,8 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--onnx", type=Path, required=True, help="folder written by lif export")
     ap.add_argument("--split", default="val", choices=("val", "test", "train"))
     ap.add_argument("--cache", type=Path)
+    ap.add_argument("--scenes", type=int, help="only the split's first N scenes (default: the config's eval_scenes)")
     a = ap.parse_args(argv)
-    print(format_table(run(a.weights, a.onnx, a.split, a.cache), COLUMNS[:9]))
+    print(format_table(run(a.weights, a.onnx, a.split, a.cache, a.scenes), COLUMNS[:9]))
     return 0
 
 

@@ -90,7 +90,9 @@ class ImageBackbone(nn.Module):
         x4 = self.s4(self.stem(x))
         x8 = self.down(x4)
         x8 = x8 + self.body(x8)
-        up = F.interpolate(x8, size=x4.shape[-2:], mode="bilinear", align_corners=False)
+        # scale_factor, not size=x4.shape: the exported Resize keeps static shapes (the FLOP count and
+        # onnxruntime's shape inference need them); the stride-2 maps are exactly half (even sizes)
+        up = F.interpolate(x8, scale_factor=2.0, mode="bilinear", align_corners=False)
         f4 = torch.relu(self.lat4(x4) + up)
         return x8, f4
 
@@ -136,7 +138,7 @@ class BevBlock(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.interpolate(self.up(self.down(x)), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        y = F.interpolate(self.up(self.down(x)), scale_factor=2.0, mode="bilinear", align_corners=False)
         return self.act(self.skip(x) + y)
 
 
@@ -221,7 +223,7 @@ class FusionBlock(nn.Module):
             nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.interpolate(self.up(self.down(x)), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        y = F.interpolate(self.up(self.down(x)), scale_factor=2.0, mode="bilinear", align_corners=False)
         return self.skip(torch.cat([x, self.local(x)], dim=1)) + y
 
 

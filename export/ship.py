@@ -39,7 +39,7 @@ def ship(run: Path, out: Path) -> list[Path]:
     return written
 
 
-def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str) -> str:
+def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str, note: str = "") -> str:
     """MODEL_CARD.md text for a shipped folder: data, config, training, metrics, commands."""
     import json
 
@@ -85,14 +85,16 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
         "## Training",
         "",
         f"`config.toml` (a copy of `export/configs/{cfg.name}.toml`). Stage 1: {cfg.stage1.steps} steps x batch "
-        f"{cfg.stage1.batch_size}, AdamW lr {cfg.stage1.lr}, cosine. Stage 2 (each variant): {cfg.stage2.steps} steps "
-        f"x batch {cfg.stage2.batch_size} on the cached stage-1 outputs of every train UAV, peer dropout "
+        f"{cfg.stage1.batch_size}, AdamW lr {cfg.stage1.lr}, cosine. Stage 2: LIF full {cfg.stage2.steps} steps, the ablations "
+        f"{cfg.stage2_steps('vpe')}, x batch {cfg.stage2.batch_size} on the cached stage-1 outputs of every train UAV, peer dropout "
         f"{cfg.augment.peer_dropout}, pose noise {cfg.augment.pose_noise_m} m / {cfg.augment.pose_noise_deg} deg, "
         f"latency (previous frame) {cfg.augment.latency_prob}; its inputs are what the node's exchange delivers "
         "(requests, uncertainty-driven selection, the codec's quantisation). Stage-1 augmentation: "
         f"{cfg.stage1_augment}. Baselines: Early fusion {cfg.baselines.early_steps} keyframes, Intermediate "
         f"{cfg.baselines.intermediate_steps} steps (`export/baselines.py`).",
     ]
+    if note:
+        lines += ["", note]
     if timing:
         phases = {k: v for k, v in timing.items() if k != "total_s"}
         lines += ["", f"Wall time on the 2-core CPU (`timing.json`): {sum(phases.values()) / 60:.1f} min in all — "
@@ -117,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reproduce", default="lif train --config export/configs/default.toml --out runs/default\n"
                     "python -m export.bench_methods --weights export/weights/default --json out/table.json",
                     help="the commands the card lists")
+    ap.add_argument("--note", default="", help="what else the card must say about how this run was trained")
     a = ap.parse_args(argv)
     for p in ship(a.run, a.out):
         print(f"{p}  {p.stat().st_size / 1e6:.2f} MB")
@@ -124,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         import json
 
         card = a.out / "MODEL_CARD.md"
-        card.write_text(model_card(a.out, json.loads(a.table.read_text()), a.reproduce), encoding="utf-8")
+        card.write_text(model_card(a.out, json.loads(a.table.read_text()), a.reproduce, a.note), encoding="utf-8")
         print(card)
     return 0
 

@@ -146,8 +146,8 @@ def test_synth_split_writes_the_first_scenes_of_that_split_with_the_stream_token
     assert ds.scene_names == ["scene_0001", "scene_0003"] and layout.first_scenes_of_split("val", 4) == [1, 3, 5, 21]
     s = ds[1]
     assert s.token == layout.token(3, "sample", 3, 0)
-    preds = {"LIF full": {("scene_0003", 0, 1): (s.boxes_world[:2], np.array([0.9, 0.8]))}}
+    preds = {"LIF full (ours, 10-ch BoBEV)": {("scene_0003", 0, 1): (s.boxes_world[:2], np.array([0.9, 0.8]))}}
     (path,) = write_predictions(preds, tmp_path / "pred", seed=3)
-    assert path.name == "lif_full.json"
+    assert path.name == "lif_full_ours_10_ch_bobev.json"
     sub = json.loads(path.read_text())
     assert list(sub["results"]) == [f"{s.token}@uav1"]

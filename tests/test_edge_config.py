@@ -32,8 +32,8 @@ from edge.config import (
 )
 from edge.exchange import ExchangeConfig
 from edge.model_files import LIF_FORMAT_VERSION
-from lifcore.box_coding import REG_CHANNELS
 from edge.pose.source import MavlinkPoseSource
+from lifcore.box_coding import REG_CHANNELS
 from lifcore.mavlink.secure_link import generate_key_file
 from sim_link.synth import generate_dataset
 from tests.net_helpers import free_udp_port as _free_udp_port

@@ -15,7 +15,7 @@ torch = pytest.importorskip("torch", reason="needs the [train] extra")
 onnx = pytest.importorskip("onnx")
 
 TINY = "export/configs/tiny.toml"
-VARIANTS = ("full", "vpe", "bobev")
+VARIANTS = ("full", "vpe", "bobev", "paper")
 ATOL = 1e-4
 
 
@@ -77,28 +77,33 @@ def test_models_pass_the_checker_with_the_edge_interface_and_a_manifest(exported
         data = (exported / name).read_bytes()
         assert f["sha256"] == hashlib.sha256(data).hexdigest() and f["bytes"] == len(data)
     assert [s["file"] for s in manifest["sources"]] == ["config.toml", "stage1.pt", "stage2.pt", "stage2_vpe.pt",
-                                                        "stage2_bobev.pt"]
+                                                        "stage2_bobev.pt", "stage2_paper.pt"]
 
 
 def test_metadata_round_trips_and_says_what_the_edge_needs(exported, tiny_run):
+    from edge.model_files import LIF_FORMAT_VERSION
     from edge.results import Thresholds
     from export.config import config_to_dict, load_config
+    from lifcore.box_coding import REG_CHANNELS
     from export.onnx_export import model_metadata, read_metadata
     from lifcore.bev_sampling import DEFAULT_HEIGHTS_M
 
     cfg = load_config(tiny_run / "config.toml")
     enc = read_metadata(exported / "encoder.onnx")
     assert enc == model_metadata(cfg, "encoder")
-    assert enc["lif_version"] == "2" and enc["role"] == "encoder" and enc["precision"] == "fp32"
+    assert enc["lif_version"] == LIF_FORMAT_VERSION and enc["role"] == "encoder" and enc["precision"] == "fp32"
+    assert enc["reg_channels"] == list(REG_CHANNELS)
     assert enc["bev_grid"] == {"x_min_m": -102.4, "x_max_m": 102.4, "y_min_m": -102.4, "y_max_m": 102.4,
                                "cell_m": 3.2, "rows": 64, "cols": 64}
     assert (enc["image_width_px"], enc["image_height_px"], enc["n_cameras"]) == (200, 112, 5)
     assert tuple(enc["sample_heights_m"]) == DEFAULT_HEIGHTS_M and enc["classes"] == ["car"]
     assert enc["thresholds"] == dataclasses.asdict(Thresholds())
     assert enc["train_config"] == json.loads(json.dumps(config_to_dict(cfg)))
-    for v, flags in zip(VARIANTS, [(True, True), (True, False), (False, True)], strict=True):
+    flags_of = [(True, True, "offset"), (True, False, "offset"), (False, True, "offset"), (True, True, "paper")]
+    for v, flags in zip(VARIANTS, flags_of, strict=True):
         meta = read_metadata(exported / f"fusion_{v}.onnx")
-        assert (meta["role"], meta["variant"], meta["use_vpe"], meta["use_bobev"]) == ("fusion", v, *flags)
+        assert (meta["role"], meta["variant"], meta["use_vpe"], meta["use_bobev"], meta["bobev_layout"]) == \
+            ("fusion", v, *flags)
         q = read_metadata(exported / f"fusion_{v}_int8.onnx")
         assert q["precision"] == "int8" and {**q, "precision": "fp32"} == meta
 
@@ -141,15 +146,16 @@ def test_fusion_matches_torch_on_real_messages(exported, frame, variant):
     from export.train import grid_of
 
     run, inputs = frame
-    assert any(f["vpe_map"].any() for f in inputs.fusion) and any(f["bobev"].any() for f in inputs.fusion)
+    cases = inputs.fusion[run.fusions[variant].bobev_layout]
+    assert any(f["vpe_map"].any() for f in cases) and any(f["bobev"].any() for f in cases)
     sess = session(exported / f"fusion_{variant}.onnx")
-    p = compare(f"fusion_{variant}", run.fusions[variant], sess, inputs.fusion, grid_of(run.cfg.data))
+    p = compare(f"fusion_{variant}", run.fusions[variant], sess, cases, grid_of(run.cfg.data))
     print(p.summary())
     _assert_parity(p)
     # the input a variant ignores is still there, and still ignored
-    feeds = dict(inputs.fusion[1])
+    feeds = dict(cases[1])
     ref = sess.run(None, feeds)
-    ignored = {"full": None, "vpe": "bobev", "bobev": "vpe_map"}[variant]
+    ignored = {"full": None, "vpe": "bobev", "bobev": "vpe_map", "paper": None}[variant]
     if ignored:
         feeds[ignored] = np.random.default_rng(0).random(feeds[ignored].shape, dtype=np.float32)
         assert all(np.array_equal(a, b) for a, b in zip(ref, sess.run(None, feeds), strict=True))
@@ -180,7 +186,8 @@ def test_int8_models_run_and_stay_close_to_fp32(exported, frame):
 
     run, inputs = frame
     grid = grid_of(run.cfg.data)
-    for name, cases in [("encoder", inputs.encoder)] + [(f"fusion_{v}", inputs.fusion) for v in VARIANTS]:
+    for name, cases in [("encoder", inputs.encoder)] + [(f"fusion_{v}", inputs.fusion[run.fusions[v].bobev_layout])
+                                                         for v in VARIANTS]:
         q = onnx.load(str(exported / f"{name}_int8.onnx"))
         ops = {n.op_type for n in q.graph.node}
         assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops

@@ -48,7 +48,7 @@ def _example(n_cars=6):
                              np.full(n_cars, 4.6), np.full(n_cars, 1.9), np.full(n_cars, 1.5),
                              rng.uniform(-3, 3, n_cars)])
     seen = np.arange(n_cars) % 2 == 0
-    heat, cells, reg = encode_targets(boxes - [100.0, 50.0, 0, 0, 0, 0, 0], GRID)
+    heat, _cells, _reg = encode_targets(boxes - [100.0, 50.0, 0, 0, 0, 0, 0], GRID)
     return {"gt_boxes_world": boxes, "origin_xy": np.array([100.0, 50.0]), "gt_seen": seen,
             "sample_grid": rng.random((5, 2 * 64, 64, 2)).astype(np.float32),
             "sample_valid": (rng.random((5, 2, 64, 64)) > 0.5).astype(np.float32),

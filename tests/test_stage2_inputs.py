@@ -18,7 +18,7 @@ def test_decoded_answer_is_the_selection_after_the_codec():
     heat = np.zeros(GRID.shape, np.float32)  # the ego is unsure everywhere: it asks for every cell
     req, req_bytes = decoded_request(heat, GRID, ORIGIN + [30.0, -20.0], ExchangeConfig())
     assert isinstance(req, codec.UncertaintyRequest) and req_bytes > 0
-    b, s, c, w, sel = decoded_answer(res, ORIGIN, [req], GRID, ExchangeConfig())
+    b, s, c, _w, sel = decoded_answer(res, ORIGIN, [req], GRID, ExchangeConfig())
     bi, ci = list(sel.box_indices), list(sel.centre_indices)
     assert len(b) == len(bi) > 0 and len(c) == len(ci) > 0
     assert sel.ranking == "uncertainty" and sel.requests_used == 1
@@ -58,7 +58,7 @@ def test_stage2_inputs_come_from_every_peer_but_never_the_ego():
 
     cache = _cache()
     rng = np.random.default_rng(0)
-    b, s, c, w, sels = received(cache, ("scene_0001", 1, 0), 3, GRID, None, rng)
+    b, _s, _c, _w, sels = received(cache, ("scene_0001", 1, 0), 3, GRID, None, rng)
     assert len(sels) == 2 and len(b) == sum(len(q.box_indices) for q in sels) > 0
     ego = cache[("scene_0001", 1, 0)].results.boxes_world
     assert not np.any(np.all(np.abs(b[:, None, :2] - ego[None, :, :2]) < 1e-6, axis=-1))  # no own box
