@@ -364,17 +364,20 @@ def decoded_answer(results: FrameResults, origin_xy_world_m: ArrayLike, requests
     """
     sel = select_answer(results, uncertainty(results.heatmap, cfg.phi), grid, origin_xy_world_m, requests, cfg,
                         budget_left(cfg, request_bytes))
-    boxes, scores, centres, confs = [], [], [], []
-    for msg in answer_messages(results, sel, origin_xy_world_m, t_capture_us, frame_seq):
-        part = codec.decode_message(msg)
+    parts = [codec.decode_message(m) for m in answer_messages(results, sel, origin_xy_world_m, t_capture_us,
+                                                               frame_seq)]
+    return (*received_items(parts), sel)
+
+
+def received_items(parts: Sequence[object]) -> tuple[F64, F64, F64, F64]:
+    """Decoded parts -> (boxes_world (N, 7), scores (N,), centres_xy_world (K, 2), confidences (K,)), in order;
+    anything that is not a box or centre part (None for a part that failed to decode, a request) is skipped."""
+    boxes, scores, centres, confs = [np.zeros((0, 7))], [np.zeros(0)], [np.zeros((0, 2))], [np.zeros(0)]
+    for part in parts:
         if isinstance(part, codec.BoxesPart):
             boxes.append(part.boxes_world)
             scores.append(part.scores)
         elif isinstance(part, codec.CentersPart):
             centres.append(part.centers_world_xy_m)
             confs.append(part.confidences)
-
-    def cat(xs: list[F64], shape: tuple[int, ...]) -> F64:
-        return np.concatenate(xs) if xs else np.zeros(shape)
-
-    return cat(boxes, (0, 7)), cat(scores, (0,)), cat(centres, (0, 2)), cat(confs, (0,)), sel
+    return np.concatenate(boxes), np.concatenate(scores), np.concatenate(centres), np.concatenate(confs)

@@ -18,7 +18,6 @@ latency from the same augmentation) on the stage-1 cache. Bytes: F as float16.
 
 from __future__ import annotations
 
-import random
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from export.augment import random_symmetry, stage1_targets, transform_boxes_bev,
 from export.config import StageConfig, TrainConfig, config_to_dict
 from export.losses import detection_losses
 from export.models import CenterHead, FusionBlock, LifEncoder, ModelConfig
-from export.train import _device, _lr_at, grid_of, resume, save_checkpoint
+from export.train import _lr_at, grid_of, optimise, resume, save_checkpoint, seeded
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid, stack_slot_grids
 from lifcore.camera import Camera
@@ -77,10 +76,7 @@ def train_early(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, examples: li
     """Train Early fusion's BEV part on 25-camera keyframes (see the module docstring)."""
     from tqdm import tqdm
 
-    device = _device()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    pyrng = random.Random(cfg.seed)
+    device, rng, pyrng = seeded(cfg.seed)
     grid = grid_of(cfg.data)
     ckpt = out_dir / EARLY_CKPT
     model = LifEncoder(cfg.model).to(device)
@@ -123,10 +119,7 @@ def train_early(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, examples: li
         _, heat, reg = model.bev_from_features(feat, torch.from_numpy(stack_slot_grids(grids)).to(device),
                                                torch.from_numpy(np.stack(counts)).to(device))
         losses = detection_losses({"heatmap": heat, "reg": reg}, batch)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(params, 10.0)
-        opt.step()
+        optimise(opt, params, losses["total"])
         if step % cfg.stage2.log_every == 0:
             bar.set_postfix(loss=f"{losses['total'].item():.3f}",
                             frames_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}")
@@ -219,10 +212,7 @@ def train_intermediate(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, cache
     """Train the Intermediate fusion block and head on the stage-1 cache (see the module docstring)."""
     from tqdm import tqdm
 
-    device = _device()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    pyrng = random.Random(cfg.seed)
+    device, rng, pyrng = seeded(cfg.seed)
     grid = grid_of(cfg.data)
     ckpt = out_dir / INTERMEDIATE_CKPT
     enc = LifEncoder(cfg.model)
@@ -250,10 +240,7 @@ def train_intermediate(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, cache
                  for k in cache[picked[0]].targets}
         heat, reg = model(feats, peers)
         losses = detection_losses({"heatmap": heat, "reg": reg}, batch)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
+        optimise(opt, model.parameters(), losses["total"])
         if step % cfg.stage2.log_every == 0:
             bar.set_postfix(loss=f"{losses['total'].item():.3f}")
         if (step + 1) % cfg.stage2.checkpoint_every == 0 or step + 1 == steps:

@@ -42,6 +42,7 @@ from edge.exchange import (
     budget_left,
     build_request,
     message_wire_bytes,
+    received_items,
     select_answer,
 )
 from edge.model_files import read_metadata
@@ -209,19 +210,13 @@ def run_lif_like(setup: Setup, method: str, cond: Condition, seed: int = 0,
         t0 = fi * KEYFRAME_S
         for k in keys:  # every UAV as the ego: what survived the links, decoded
             e = setup.cache[k]
-            boxes, scores, cen, conf = [np.zeros((0, 7))], [np.zeros(0)], [np.zeros((0, 2))], [np.zeros(0)]
+            parts = []
             for j, msgs in sent.items():
                 if j == k[2]:
                     continue
                 arrived = [m for n, m in enumerate(msgs) if links[(j, k[2])].deliveries(t0 + n * 1e-3, 255)]
-                for part in _decode(arrived, j + 1):
-                    if isinstance(part, codec.BoxesPart):
-                        boxes.append(part.boxes_world)
-                        scores.append(part.scores)
-                    elif isinstance(part, codec.CentersPart):
-                        cen.append(part.centers_world_xy_m)
-                        conf.append(part.confidences)
-            b, s, c, w = (np.concatenate(x) for x in (boxes, scores, cen, conf))
+                parts += _decode(arrived, j + 1)
+            b, s, c, w = received_items(parts)
             gts[k] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
             if method == "Late fusion":
                 preds[k] = protocol_view(*late_fusion(e.results.boxes_world, e.results.box_scores, b, s), e.origin_xy)

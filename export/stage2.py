@@ -13,7 +13,6 @@ every car in the ego's range (what the peers add is the point); stage 1's are th
 from __future__ import annotations
 
 import dataclasses
-import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ from edge.results import FrameResults, single_agent_results
 from export.config import FusionAugment, TrainConfig, config_to_dict
 from export.losses import detection_losses
 from export.models import LifEncoder, LifFusion
-from export.train import _device, _lr_at, build_examples, collate, grid_of, resume, save_checkpoint
+from export.train import _lr_at, build_examples, collate, grid_of, optimise, resume, save_checkpoint, seeded
 from lifcore.bev_grid import BevGrid
 from lifcore.boxes import YAW
 from lifcore.raster import received_rasters
@@ -190,10 +189,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
     """Train a fusion head (LIF full by default; the other variants give the ablations)."""
     from tqdm import tqdm
 
-    device = _device()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    pyrng = random.Random(cfg.seed)
+    device, rng, pyrng = seeded(cfg.seed)
     v = FUSION_VARIANTS[variant]
     name = v.checkpoint
     steps = cfg.stage2_steps(variant)
@@ -223,10 +219,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
         heat, reg = model(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
         losses = detection_losses({"heatmap": heat, "reg": reg}, batch)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
+        optimise(opt, model.parameters(), losses["total"])
         if step % cfg.stage2.log_every == 0:
             rate = (step + 1 - start) * cfg.stage2.batch_size / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{losses['total'].item():.3f}", ex_s=f"{rate:.1f}")

@@ -208,6 +208,20 @@ def resume(ckpt: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, devic
     return state
 
 
+def optimise(opt: torch.optim.Optimizer, params, loss: torch.Tensor, max_grad_norm: float = 10.0) -> None:
+    """One optimiser step of every training loop: zero the gradients, backpropagate, clip, step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+    opt.step()
+
+
+def seeded(seed: int) -> tuple[torch.device, np.random.Generator, random.Random]:
+    """The device and the seeded generators of a training loop (torch's global seed set too)."""
+    torch.manual_seed(seed)
+    return _device(), np.random.default_rng(seed), random.Random(seed)
+
+
 def _lr_at(step: int, stage: StageConfig) -> float:
     warm = max(1, stage.steps // 20)
     if step < warm:
@@ -256,10 +270,7 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
         batch = collate([augmented_example(e, cfg.stage1_augment, grid, np_rng) for e in picked], device)
         _, heat, reg, h2, r2 = net(batch["images"], batch["sample_grid"], batch["sample_count"])
         losses = detection_losses({"heatmap": heat, "reg": reg, "det2d_heat": h2, "det2d_reg": r2}, batch)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
+        optimise(opt, model.parameters(), losses["total"])
         if step % cfg.stage1.log_every == 0:
             rate = (step + 1 - start) * cfg.stage1.batch_size * world / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{losses['total'].item():.3f}", bev=f"{losses['bev_heat'].item():.3f}",

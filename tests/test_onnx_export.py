@@ -84,9 +84,9 @@ def test_metadata_round_trips_and_says_what_the_edge_needs(exported, tiny_run):
     from edge.model_files import LIF_FORMAT_VERSION
     from edge.results import Thresholds
     from export.config import config_to_dict, load_config
-    from lifcore.box_coding import REG_CHANNELS
     from export.onnx_export import model_metadata, read_metadata
     from lifcore.bev_sampling import DEFAULT_HEIGHTS_M
+    from lifcore.box_coding import REG_CHANNELS
 
     cfg = load_config(tiny_run / "config.toml")
     enc = read_metadata(exported / "encoder.onnx")
