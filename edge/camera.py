@@ -32,8 +32,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifcore.camera import intrinsics, scale_intrinsics
+from lifcore.errors import LifError
 from lifcore.transforms import invert_transform
-from sim_link.uav3d.records import CAMERA_NAMES, Sample
+from lifcore.uav3d.records import CAMERA_NAMES, Sample
 
 F64 = NDArray[np.float64]
 N_CAMERAS = len(CAMERA_NAMES)
@@ -44,7 +45,7 @@ OPEN_TIMEOUT_MS = 5000  # cv2 FFmpeg/GStreamer open and read timeouts (network s
 REOPEN_AFTER_FAILURES = 5  # consecutive failed grabs of one device before it is reopened
 
 
-class CameraSourceError(RuntimeError):
+class CameraSourceError(LifError, RuntimeError):
     """A camera source cannot start: dataset, scene, UAV, device or calibration missing or invalid."""
 
 
@@ -132,8 +133,8 @@ class Rig:
 
     @classmethod
     def uav3d_default(cls) -> Rig:
-        """The UAV3D 5-camera rig (:mod:`sim_link.world.rig`): 800 x 450, HFOV 90°, side cameras 45° down."""
-        from sim_link.world import rig
+        """The UAV3D 5-camera rig (:mod:`lifcore.uav3d.rig`): 800 x 450, HFOV 90°, side cameras 45° down."""
+        from lifcore.uav3d import rig
 
         K = rig.native_intrinsics()
         w, h = rig.NATIVE_SIZE_PX
@@ -227,8 +228,8 @@ class ReplayCameraSource:
 
     def __init__(self, dataset_root: str | Path, split: str, scene: str, uav_index: int,
                  pose_source: TriggerSource | None = None) -> None:
-        from sim_link.replay.swarm import scene_aliases
-        from sim_link.uav3d.reader import Uav3dDataset, build_sample
+        from lifcore.uav3d.layout import scene_aliases
+        from lifcore.uav3d.reader import Uav3dDataset, build_sample
 
         root = Path(dataset_root)
         if not str(dataset_root):

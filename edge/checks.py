@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from edge.config import EdgeConfig
+from lifcore.errors import LifError
 
 # metadata that the encoder and the fusion model must share (edge.model_files / export.onnx_export)
 SHARED_METADATA = ("bev_grid", "image_width_px", "image_height_px", "n_cameras")
 REEXPORT_FIX = "re-export the run with `lif export` (this version) and copy the whole output folder to models.dir"
 
 
-class StartupError(RuntimeError):
+class StartupError(LifError, RuntimeError):
     """A check failed: ``what`` (short), ``detail`` (the facts), ``fix`` (what to do)."""
 
     def __init__(self, what: str, detail: str, fix: str) -> None:
@@ -62,7 +63,7 @@ def _describe(meta: dict[str, Any]) -> str:
 def check_models(cfg: EdgeConfig) -> list[str]:
     """The model files exist, are LIF exports of this format, have the right roles and agree on grid and image size."""
     from lifcore.box_coding import REG_CHANNELS
-    from sim_link.uav3d.records import CAMERA_NAMES
+    from lifcore.uav3d.records import CAMERA_NAMES
 
     enc_path = cfg.models.encoder_path
     enc = _model_meta(enc_path, "encoder model", "encoder")
@@ -162,7 +163,7 @@ def check_camera(cfg: EdgeConfig) -> list[str]:
                                "node.uav_index (`lif data info DIR` lists what a dataset holds)") from None
         return [f"camera replay {c.dataset} {c.split}/{src.scene_name} UAV {cfg.node.uav_index} "
                 f"({len(src.frame_indices)} frames)"]
-    from sim_link.uav3d.records import CAMERA_NAMES
+    from lifcore.uav3d.records import CAMERA_NAMES
 
     if len(c.devices) != len(CAMERA_NAMES):
         raise StartupError("camera", f"camera.devices lists {len(c.devices)} devices; the node needs "

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from edge.exchange import ExchangeConfig
+from lifcore.errors import LifError
 
 CAMERA_SOURCES = ("replay", "opencv")
 SPLITS = ("train", "val", "test")
@@ -44,7 +45,7 @@ def read_toml(path: str | Path, what: str, error: type[Exception]) -> dict[str, 
         raise error(f"{what} {p} cannot be read: {exc}") from None
 
 
-class ConfigError(ValueError):
+class ConfigError(LifError, ValueError):
     """An invalid edge configuration: the message names the file or override and the dotted key."""
 
 

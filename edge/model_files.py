@@ -14,6 +14,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from lifcore.errors import LifError
+
 # 2: the encoder samples a camera atlas (sample_grid in slots, sample_count)
 # 3: 9 regression channels (yaw axis + direction bin), the fusion's BoBEV layout in its metadata
 LIF_FORMAT_VERSION = "3"
@@ -26,7 +28,7 @@ FUSION_INPUTS = ("bev_feat", "vpe_map", "bobev")
 FUSION_OUTPUTS = ("heatmap", "reg")
 
 
-class ModelFileError(ValueError):
+class ModelFileError(LifError, ValueError):
     """A model file that is missing, unreadable or not a LIF export of the format this code reads."""
 
 

@@ -13,12 +13,10 @@ form of the same steps is ``lif edge run``.
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -126,7 +124,7 @@ def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: 
     """Play ``scenes`` scenes (all by default) of a UAV3D-format split through one node per UAV."""
     from tqdm import tqdm
 
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.reader import Uav3dDataset
 
     ds = Uav3dDataset(dataset, split)
     scene_names = ds.scene_names[:scenes] if scenes else ds.scene_names
@@ -219,39 +217,3 @@ def format_scores(scores: dict[str, Any]) -> str:
                 f"{s['fused']['NDS']:>11.3f}{s['bytes_to_peers_per_frame']:>18,.0f}")
     rows.append(f"{s['frames']} UAV-frames in {s['wall_s']:.0f} s")
     return "\n".join(rows)
-
-
-def register(parser: argparse.ArgumentParser) -> None:
-    """``lif edge swarm``'s options."""
-    parser.add_argument("--dataset", required=True, help="UAV3D-format dataset folder (e.g. from `lif data synth`)")
-    parser.add_argument("--split", default="val", choices=("train", "val", "test"))
-    parser.add_argument("--uavs", default=HETEROGENEOUS,
-                        help=f"one detector per UAV, comma-separated (default {HETEROGENEOUS}); "
-                             f"each <variant>[-int8], variant in {', '.join(VARIANTS)}")
-    parser.add_argument("--models", default=str(DEFAULT_MODELS), help="folder of `lif export` models")
-    parser.add_argument("--scenes", type=int, default=None, help="first N scenes only")
-    parser.add_argument("--frames", type=int, default=None, help="first N keyframes of each scene only")
-    parser.add_argument("--budget-bytes", type=int, default=0, help="per-frame bytes to peers (0 = no limit)")
-    parser.add_argument("--ranking", default="uncertainty", choices=("uncertainty", "objectness"))
-    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
-    parser.add_argument("--json", default=None, help="also write the scores to this file")
-    parser.set_defaults(func=main)
-
-
-def main(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
-
-    specs = [s.strip() for s in args.uavs.split(",") if s.strip()]
-    exchange = replace(ExchangeConfig(), budget_bytes=args.budget_bytes, ranking=args.ranking)
-    try:
-        run = run_swarm(args.dataset, args.split, specs, args.models, exchange, args.scenes, args.frames,
-                        args.threads)
-    except (FileNotFoundError, ValueError) as exc:
-        raise CliError(str(exc)) from None
-    scores = score_run(run)
-    print(format_scores(scores))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"specs": specs, "budget_bytes": args.budget_bytes,
-                                               "ranking": args.ranking, **scores}, indent=2) + "\n")
-    return 0

@@ -136,7 +136,7 @@ def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
     """Every ego's boxes (world frame) from all cameras of its keyframe in one BEV."""
     from tqdm import tqdm
 
-    from sim_link.uav3d.layout import scene_name
+    from lifcore.uav3d.layout import scene_name
 
     grid = grid_of(cfg.data)
     out: dict[Key, tuple[np.ndarray, np.ndarray]] = {}

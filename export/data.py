@@ -18,7 +18,7 @@ from lifcore.bev_grid import BevGrid
 from lifcore.box_coding import N_REG, encode_targets, encode_targets_2d
 from lifcore.boxes import box_corners
 from lifcore.camera import CAR_HEIGHT_PRIOR_M, in_image
-from sim_link.uav3d.records import Sample
+from lifcore.uav3d.records import Sample
 
 F32 = NDArray[np.float32]
 

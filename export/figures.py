@@ -45,7 +45,7 @@ def pick_keys(keys: list, n: int) -> list:
 
 
 def method_grid(preds: dict, methods: list[str], path: Path, grid: BevGrid, n_samples: int = 3) -> None:
-    """Rows = samples, columns = methods; ``preds`` as from :func:`export.bench_methods.run`
+    """Rows = samples, columns = methods; ``preds`` as from :func:`lif.bench_methods.run`
     (each method {key: (boxes_world, scores)}, ground truth under "GT", origins under "origin")."""
     import cv2
 

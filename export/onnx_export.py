@@ -53,12 +53,14 @@ from edge.model_files import (  # the format facts the edge reads; re-exported f
     read_metadata,
     sha256_of,
 )
+from lifcore.errors import LifError
 
 if TYPE_CHECKING:
     from export.config import TrainConfig
     from export.models import LifEncoder, LifFusion
+    from export.train import SampleStream
     from lifcore.bev_grid import BevGrid
-    from sim_link.uav3d.records import Sample
+    from lifcore.uav3d.records import Sample
 
 DEFAULT_OPSET = 17  # GridSample needs 16; 17 is the oldest opset we test
 PARITY_ATOL = 1e-4  # onnxruntime vs torch, on every output and every decoded box
@@ -66,7 +68,7 @@ CLASSES = ("car",)
 
 
 
-class ParityError(RuntimeError):
+class ParityError(LifError, RuntimeError):
     """An exported model disagrees with torch beyond the tolerance."""
 
 
@@ -263,7 +265,7 @@ def _compact_zero_constants(model: onnx.ModelProto, min_elements: int = 64) -> N
 
 
 def _save_checked(model: onnx.ModelProto, path: Path, meta: dict[str, Any]) -> Path:
-    from lif import __version__
+    from lifcore import __version__
 
     _compact_zero_constants(model)
     set_metadata(model, meta)
@@ -309,18 +311,19 @@ class FrameInputs:
     fusion: dict[str, list[Feeds]]
 
 
-def real_samples(cfg: TrainConfig, n_samples: int) -> Iterator[Sample]:
+def real_samples(cfg: TrainConfig, n_samples: int, stream: SampleStream | None = None) -> Iterator[Sample]:
     """Up to ``n_samples`` keyframes of the train split: one frame from each of the first train
-    scenes of the streamed synthetic world (``data.source = "stream"``), or the first ones on disk."""
-    if cfg.data.source == "stream":
-        from sim_link.synth import stream_samples
-        from sim_link.uav3d.layout import first_scenes_of_split
+    scenes of the streamed synthetic world (``data.source = "stream"``, rendered by ``stream``),
+    or the first ones on disk."""
+    import dataclasses
 
-        yield from stream_samples(cfg.data.seed, first_scenes_of_split("train", n_samples), 1,
-                                  (cfg.data.render_width_px, cfg.data.render_height_px))
-        return
     from export.train import iter_samples
+    from lifcore.uav3d.layout import first_scenes_of_split
 
+    if cfg.data.source == "stream":
+        yield from iter_samples(dataclasses.replace(cfg.data, n_frames=1), "train",
+                                first_scenes_of_split("train", n_samples), stream)
+        return
     for k, s in enumerate(iter_samples(cfg.data, "train")):
         if k >= n_samples:
             return
@@ -615,13 +618,15 @@ def write_manifest(out: Path, files: Sequence[Path], sources: Sequence[Path], op
 
 
 def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET, int8: bool = False,
-               calib_frames: int = 10, check: bool = True, atol: float = PARITY_ATOL) -> ExportReport:
+               calib_frames: int = 10, check: bool = True, atol: float = PARITY_ATOL,
+               stream: SampleStream | None = None) -> ExportReport:
     """Export a run folder to ``out`` (see the module docstring) and check what was written.
 
     ``check`` compares every FP32 model with torch on one real keyframe (every UAV as the ego)
     and raises :class:`ParityError` beyond ``atol``. ``int8`` quantizes every model, calibrated on
     ``calib_frames`` UAV frames (5 per keyframe) of the train split; a fusion model whose
-    quantization fails stays FP32 and the report says why.
+    quantization fails stays FP32 and the report says why. ``stream`` renders those keyframes when
+    the run trained on the streamed world (:data:`export.train.SampleStream`).
     """
     if opset < DEFAULT_OPSET:
         raise ValueError(f"opset {opset} is too old: GridSample needs 16 and we export at >= {DEFAULT_OPSET}")
@@ -643,7 +648,7 @@ def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET,
 
     if check or int8:
         frames: list[FrameInputs] = []
-        for sample in real_samples(cfg, calib_frames if int8 else 1):  # a keyframe holds several UAV frames
+        for sample in real_samples(cfg, calib_frames if int8 else 1, stream):  # a keyframe holds several UAV frames
             frames.append(frame_inputs(run.encoder, cfg, sample))
             if not int8 or sum(len(f.encoder) for f in frames) >= calib_frames:
                 break

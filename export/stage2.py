@@ -25,7 +25,17 @@ from edge.results import FrameResults, single_agent_results
 from export.config import FusionAugment, TrainConfig, config_to_dict
 from export.losses import detection_losses
 from export.models import LifEncoder, LifFusion
-from export.train import _lr_at, build_examples, collate, grid_of, optimise, resume, save_checkpoint, seeded
+from export.train import (
+    SampleStream,
+    _lr_at,
+    build_examples,
+    collate,
+    grid_of,
+    optimise,
+    resume,
+    save_checkpoint,
+    seeded,
+)
 from lifcore.bev_grid import BevGrid
 from lifcore.boxes import YAW
 from lifcore.raster import received_rasters
@@ -46,7 +56,7 @@ class CacheEntry:
 
 @torch.no_grad()
 def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: bool = True,
-                examples: list[dict] | None = None, batch_size: int = 4) -> dict:
+                examples: list[dict] | None = None, batch_size: int = 4, stream: SampleStream | None = None) -> dict:
     """Run the frozen encoder over a split's examples: {(scene name, frame, uav): CacheEntry}.
 
     ``examples`` are stage 1's (:func:`export.train.build_examples`); built here if not given.
@@ -54,10 +64,10 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
     from tqdm import tqdm
 
     from lifcore.camera import Camera
-    from sim_link.uav3d.layout import scene_name
+    from lifcore.uav3d.layout import scene_name
 
     if examples is None:
-        examples = build_examples(cfg, split, progress=progress)
+        examples = build_examples(cfg, split, progress=progress, stream=stream)
     is_torch = isinstance(encoder, torch.nn.Module)  # or any callable with its signature (an ONNX session)
     device = next(encoder.parameters()).device if is_torch else torch.device("cpu")
     grid = grid_of(cfg.data)
@@ -185,7 +195,8 @@ FUSION_VARIANTS: dict[str, FusionVariant] = {
 
 
 def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: str = "full",
-                 cache: dict | None = None, progress: bool = True, examples: list[dict] | None = None) -> Path:
+                 cache: dict | None = None, progress: bool = True, examples: list[dict] | None = None,
+                 stream: SampleStream | None = None) -> Path:
     """Train a fusion head (LIF full by default; the other variants give the ablations)."""
     from tqdm import tqdm
 
@@ -204,7 +215,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
     if start >= steps:
         return ckpt
     if cache is None:
-        cache = build_cache(enc, cfg, "train", progress, examples=examples)
+        cache = build_cache(enc, cfg, "train", progress, examples=examples, stream=stream)
     keys = sorted(cache)
     n_uavs = 1 + max(k[2] for k in keys)
     model.train()

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import random
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -29,12 +29,17 @@ from export.losses import detection_losses
 from export.models import LifEncoder
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import stack_slot_grids
-from sim_link.uav3d.records import Sample
+from lifcore.uav3d.records import Sample
 
 BATCH_KEYS_FLOAT = ("images", "heatmap", "bev_reg", "bev_mask", "det2d_heat",
                     "det2d_reg", "det2d_mask")
 BATCH_KEYS_INT = ("bev_cells", "det2d_cells")
 EXAMPLE_FORMAT = 2  # bump when an example's arrays change (2: 9 regression channels, gt_seen)
+
+SampleStream = Callable[..., Iterator[Sample]]
+"""What ``data.source = "stream"`` reads: ``stream(seed, scenes, n_frames, image_size, split=...)`` renders
+synthetic keyframes. The simulator has one (``sim_link.synth.stream_samples``) and the command line passes it
+in, so training never imports the simulator."""
 
 
 def grid_of(cfg: DataConfig) -> BevGrid:
@@ -42,16 +47,18 @@ def grid_of(cfg: DataConfig) -> BevGrid:
     return BevGrid(cell_m=cfg.bev_cell_m)
 
 
-def iter_samples(cfg: DataConfig, split: str, scenes: list[int] | None = None) -> Iterator[Sample]:
+def iter_samples(cfg: DataConfig, split: str, scenes: list[int] | None = None,
+                 stream: SampleStream | None = None) -> Iterator[Sample]:
     """Samples of one split from the configured source (``scenes``: stream scene numbers to use)."""
     if cfg.source == "stream":
-        from sim_link.synth import stream_samples
-
+        if stream is None:
+            raise ValueError('data.source = "stream" renders the synthetic world: pass stream= '
+                             '(sim_link.synth.stream_samples), or set data.source = "disk"')
         n_frames = cfg.n_frames if split == "train" else cfg.eval_frames
-        yield from stream_samples(cfg.seed, scenes if scenes is not None else cfg.scenes, n_frames,
+        yield from stream(cfg.seed, scenes if scenes is not None else cfg.scenes, n_frames,
                                   (cfg.render_width_px, cfg.render_height_px), split=split)
     else:
-        from sim_link.uav3d.reader import Uav3dDataset
+        from lifcore.uav3d.reader import Uav3dDataset
 
         ds = Uav3dDataset(cfg.dataset_dir, split)
         names = None if scenes is None else {f"scene_{s:04d}" for s in scenes}
@@ -67,23 +74,23 @@ def split_scenes(cfg: DataConfig, split: str) -> list[int]:
     ``eval_scenes`` numbers of their split (1, 3, 5, 21, ... for val), so the evaluation
     set does not shrink with a small training preset.
     """
-    from sim_link.uav3d import layout
+    from lifcore.uav3d import layout
 
     if cfg.source == "stream":
         if split == "train":
             return [s for s in range(cfg.scenes) if layout.split_of_scene(s) == split]
         return layout.first_scenes_of_split(split, cfg.eval_scenes)
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.reader import Uav3dDataset
 
     return [layout.scene_number_of(n) for n in Uav3dDataset(cfg.dataset_dir, split).scene_names]
 
 
-def _scene_examples(job: tuple[TrainConfig, str, int]) -> list[dict[str, np.ndarray]]:
-    cfg, split, scene = job
+def _scene_examples(job: tuple[TrainConfig, str, int, SampleStream | None]) -> list[dict[str, np.ndarray]]:
+    cfg, split, scene, stream = job
     grid = grid_of(cfg.data)
     wh = (cfg.model.image_width_px, cfg.model.image_height_px)
     out = []
-    for sample in iter_samples(cfg.data, split, [scene]):
+    for sample in iter_samples(cfg.data, split, [scene], stream):
         for u, view in enumerate(sample.uavs):
             ex = uav_example(sample, u, grid, wh)
             ex["images"] = np.round(ex["images"] * 255.0).astype(np.uint8)  # compact: exact for uint8 input
@@ -101,14 +108,14 @@ def _scene_examples(job: tuple[TrainConfig, str, int]) -> list[dict[str, np.ndar
     return out
 
 
-def build_examples(cfg: TrainConfig, split: str, rank: int = 0, world: int = 1,
-                   progress: bool = True) -> list[dict[str, np.ndarray]]:
+def build_examples(cfg: TrainConfig, split: str, rank: int = 0, world: int = 1, progress: bool = True,
+                   stream: SampleStream | None = None) -> list[dict[str, np.ndarray]]:
     """Every (sample, UAV) example of a split as compact numpy arrays, scenes prepared in parallel."""
     import multiprocessing as mp
 
     from tqdm import tqdm
 
-    jobs = [(cfg, split, s) for s in split_scenes(cfg.data, split)]
+    jobs = [(cfg, split, s, stream) for s in split_scenes(cfg.data, split)]
     out: list[dict[str, np.ndarray]] = []
     bar = tqdm(total=len(jobs), desc=f"examples ({split})", unit="scene", disable=not progress)
     if cfg.data.workers > 1 and len(jobs) > 1:
@@ -127,15 +134,15 @@ def build_examples(cfg: TrainConfig, split: str, rank: int = 0, world: int = 1,
     return out
 
 
-def cached_examples(cfg: TrainConfig, split: str, cache_dir: Path | None,
-                    progress: bool = True) -> list[dict[str, np.ndarray]]:
+def cached_examples(cfg: TrainConfig, split: str, cache_dir: Path | None, progress: bool = True,
+                    stream: SampleStream | None = None) -> list[dict[str, np.ndarray]]:
     """:func:`build_examples`, kept in ``cache_dir`` under a key of everything they depend on.
 
     Examples depend only on the data config and the network's input size, so stage 1,
     stage 2 and the benchmark of one preset can share them (1.3 MB per UAV frame).
     """
     if cache_dir is None:
-        return build_examples(cfg, split, progress=progress)
+        return build_examples(cfg, split, progress=progress, stream=stream)
     import hashlib
     import json
     import pickle
@@ -148,7 +155,7 @@ def cached_examples(cfg: TrainConfig, split: str, cache_dir: Path | None,
     path = Path(cache_dir) / f"examples_{split}_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())
-    out = build_examples(cfg, split, progress=progress)
+    out = build_examples(cfg, split, progress=progress, stream=stream)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_bytes(pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL))
@@ -231,7 +238,7 @@ def _lr_at(step: int, stage: StageConfig) -> float:
 
 
 def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = None,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, stream: SampleStream | None = None) -> Path:
     """Train the single-agent detector; returns the checkpoint path (resumes if one exists)."""
     from tqdm import tqdm
 
@@ -257,7 +264,7 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
     if start >= cfg.stage1.steps:
         return ckpt
     if examples is None:  # callers that train stage 2 next pass their own list to reuse it
-        examples = build_examples(cfg, "train", rank, world, progress=progress and rank == 0)
+        examples = build_examples(cfg, "train", rank, world, progress=progress and rank == 0, stream=stream)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     net.train()
     t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""Exports of a ground-station store: JSON lines, CSV and GeoJSON; ``lif gcs export``.
+"""Exports of a ground-station store: JSON lines, CSV and GeoJSON (``lif gcs export``, :mod:`lif.gcs_cli`).
 
     lif gcs export --db gcs.db --format geojson [--out objects.geojson] [--origin LAT,LON[,ALT]] [--since-us T]
 
@@ -15,7 +15,6 @@ Exporting an older-schema db migrates it (one transaction, see :mod:`gcs.store`)
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -28,7 +27,7 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.store import FrameRecord, GcsStore, ObjectRow, StoreError
+from gcs.store import FrameRecord, GcsStore, ObjectRow
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin, geodetic_from_enu
 
 FORMATS = ("jsonl", "csv", "geojson")
@@ -153,58 +152,3 @@ def export(db_path: str | Path, fmt: str, out_path: str | Path, origin: GeoOrigi
             if tmp.exists():
                 tmp.unlink()
     return n
-
-
-# --- CLI ------------------------------------------------------------------------------------------------------------
-
-def parse_origin(text: str) -> GeoOrigin:
-    """``LAT,LON`` or ``LAT,LON,ALT`` (degrees, degrees, metres) -> GeoOrigin; argparse type."""
-    parts = [p.strip() for p in text.split(",")]
-    try:
-        if len(parts) not in (2, 3):
-            raise ValueError("expected LAT,LON or LAT,LON,ALT")
-        return GeoOrigin(*(float(p) for p in parts))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"bad --origin {text!r}: {exc}") from exc
-
-
-def _format_of(args: argparse.Namespace) -> str:
-    if args.format:
-        return str(args.format)
-    suffix = Path(args.out).suffix.lower().lstrip(".") if args.out != "-" else ""
-    guess = {"json": "geojson", "ndjson": "jsonl"}.get(suffix, suffix)
-    if guess in FORMATS:
-        return guess
-    from lif.cli import CliError
-
-    raise CliError(f"give --format ({', '.join(FORMATS)}): it cannot be told from --out {args.out!r}")
-
-
-def _cmd_export(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
-
-    fmt = _format_of(args)
-    try:
-        n = export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us)
-    except (StoreError, ValueError, OSError) as exc:
-        raise CliError(str(exc)) from exc
-    where = "stdout" if args.out == "-" else args.out
-    print(f"lif gcs export: {n} object records from {args.db} written to {where} as {fmt}", file=sys.stderr)
-    return 0
-
-
-def register_export(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``export`` to the ``lif gcs`` subcommands (``subparsers`` from ``parser.add_subparsers()``)."""
-    p: argparse.ArgumentParser = subparsers.add_parser(
-        "export", help="export the stored aggregated objects as JSON lines, CSV or GeoJSON",
-        description="Export every aggregated object of every stored frame (one record per object per frame).")
-    p.add_argument("--db", required=True, metavar="FILE", help="the ground-station SQLite database")
-    p.add_argument("--format", choices=FORMATS, help="output format (default: from --out's extension)")
-    p.add_argument("--out", default="-", metavar="FILE", help="output file (default: stdout)")
-    p.add_argument("--origin", type=parse_origin, default=DEFAULT_ORIGIN, metavar="LAT,LON[,ALT]",
-                   help="geodetic origin of the world frame, degrees and metres (default "
-                   f"{DEFAULT_ORIGIN.lat_deg},{DEFAULT_ORIGIN.lon_deg},{DEFAULT_ORIGIN.alt_m})")
-    p.add_argument("--since-us", type=int, default=None, metavar="T",
-                   help="only frames with t_us >= T (Unix microseconds)")
-    p.set_defaults(func=_cmd_export)
-    return p

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from lifcore.errors import LifError
+
 __all__ = [
     "MIGRATIONS",
     "SCHEMA_VERSION",
@@ -118,7 +120,7 @@ MIGRATIONS: list[str] = [_V1, _V2]
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
-class StoreError(Exception):
+class StoreError(LifError):
     """The store cannot do what was asked (bad input, unreadable or foreign file, disk error)."""
 
 

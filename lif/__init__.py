@@ -1,3 +1,5 @@
-"""The ``lif`` command line."""
+"""The ``lif`` command line: the only package that combines the others."""
 
-__version__ = "0.1.0"
+from lifcore import __version__
+
+__all__ = ["__version__"]

@@ -6,9 +6,9 @@
     lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--json FILE]
 
 ``edge``: one UAV's full LIF frame (perceive, request, answer selection, fusion) per runtime backend:
-latency per stage, Hz, peak memory and achieved GFLOP/s (see :mod:`edge.bench`).
+latency per stage, Hz, peak memory and achieved GFLOP/s (see :mod:`lif.bench_edge`).
 ``gcs``: the ground station on one core against N simulated UAVs sending signed fused results over loopback:
-ingest rate, arrival-to-commit p50/p99, CPU, kernel drops, where it falls behind (see :mod:`gcs.bench`).
+ingest rate, arrival-to-commit p50/p99, CPU, kernel drops, where it falls behind (see :mod:`lif.bench_gcs`).
 """
 
 from __future__ import annotations
@@ -17,15 +17,15 @@ import argparse
 import json
 from pathlib import Path
 
-from edge.bench import BACKENDS as _BACKENDS  # numpy and the edge modules only (no torch, no onnxruntime)
-from edge.bench import DEFAULT_MODELS as _DEFAULT_MODELS
-from edge.bench import DEFAULT_WEIGHTS as _DEFAULT_WEIGHTS
-from edge.bench import ORT_FILES as _ORT_FILES
+from lif.bench_edge import BACKENDS as _BACKENDS  # numpy and the edge modules only (no torch, no onnxruntime)
+from lif.bench_edge import DEFAULT_MODELS as _DEFAULT_MODELS
+from lif.bench_edge import DEFAULT_WEIGHTS as _DEFAULT_WEIGHTS
+from lif.bench_edge import ORT_FILES as _ORT_FILES
 
 
 def register(parser: argparse.ArgumentParser) -> None:
     """Add the ``lif bench`` sub-subcommands (``edge``, ``gcs``, ``bandwidth``, ``robust``)."""
-    from export.bench_comm_cli import register_bandwidth, register_robust  # torch loads only when they run
+    from lif.bench_comm_cli import register_bandwidth, register_robust  # torch loads only when they run
 
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND")
     register_bandwidth(sub)
@@ -68,7 +68,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_paths(args: argparse.Namespace, backends: list[str]) -> None:
-    from lif.cli import CliError
+    from lif.errors import CliError
 
     unknown = [b for b in backends if b not in _BACKENDS]
     if unknown or not backends:
@@ -102,13 +102,13 @@ def _check_paths(args: argparse.Namespace, backends: list[str]) -> None:
 
 
 def edge_main(args: argparse.Namespace) -> int:
-    """``lif bench edge``: run :func:`edge.bench.run_bench`, print its table, write its JSON.
+    """``lif bench edge``: run :func:`lif.bench_edge.run_bench`, print its table, write its JSON.
 
     Exit status 1 when a requested backend failed (other than torch not being installed).
     """
-    from edge.bench import TORCH_MISSING, format_table, run_bench
     from edge.camera import CameraSourceError
-    from lif.cli import CliError
+    from lif.bench_edge import TORCH_MISSING, format_table, run_bench
+    from lif.errors import CliError
 
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     _check_paths(args, backends)
@@ -130,9 +130,9 @@ def _write_json(path: Path, doc: dict) -> None:
 
 
 def gcs_main(args: argparse.Namespace) -> int:
-    """``lif bench gcs``: run :func:`gcs.bench.run_bench`, print its table, write its JSON."""
-    from gcs.bench import format_table, run_bench
-    from lif.cli import CliError
+    """``lif bench gcs``: run :func:`lif.bench_gcs.run_bench`, print its table, write its JSON."""
+    from lif.bench_gcs import format_table, run_bench
+    from lif.errors import CliError
 
     try:
         uavs = [int(n) for n in args.uavs.split(",") if n.strip()]

@@ -13,25 +13,23 @@ import importlib
 import sys
 
 from lif import __version__
+from lif.errors import CliError  # noqa: F401 (the commands' error, re-exported)
+from lifcore.errors import LifError
 
 # (subcommand, module with register(), one-line help); a module that is not
 # there yet is listed as "not available in this build" instead of crashing --help.
 SUBCOMMANDS: list[tuple[str, str, str]] = [
-    ("data", "sim_link.data_cli", "UAV3D-format datasets: synthesise, inspect, show"),
-    ("sim", "sim_link.sim_cli", "replay a dataset as MAVLink autopilots; the radio emulator"),
+    ("data", "lif.data_cli", "UAV3D-format datasets: synthesise, inspect, show"),
+    ("sim", "lif.sim_cli", "replay a dataset as MAVLink autopilots; the radio emulator"),
     ("mavlink", "lif.mavlink_cli", "the LIF MAVLink dialect: generate bindings, payload sizes"),
-    ("train", "export.train_cli", "train the LIF models (needs the [train] extra)"),
-    ("export", "export.export_cli", "export trained models to ONNX (needs the [train] extra)"),
+    ("train", "lif.train_cli", "train the LIF models (needs the [train] extra)"),
+    ("export", "lif.export_cli", "export trained models to ONNX (needs the [train] extra)"),
     ("eval", "lif.eval_cli", "evaluate predictions with the UAV3D protocol"),
-    ("edge", "edge.cli", "run the on-drone node"),
-    ("gcs", "gcs.cli", "run the ground station"),
+    ("edge", "lif.edge_cli", "run the on-drone node"),
+    ("gcs", "lif.gcs_cli", "run the ground station"),
     ("demo", "lif.demo", "the one-command swarm demo"),
     ("bench", "lif.bench", "benchmarks that print tables"),
 ]
-
-
-class CliError(Exception):
-    """An error meant for the user: printed without a traceback, exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if args.command is None else 2
     try:
         rc = func(args)
-    except CliError as exc:
+    except LifError as exc:  # any package's user-facing error (CliError among them)
         print(f"lif {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

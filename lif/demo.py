@@ -97,7 +97,7 @@ class Supervisor:
 
 def ensure_dataset(root: Path, frames: int) -> Path:
     """The demo scene on disk (written once, then reused)."""
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.reader import Uav3dDataset
 
     try:
         ds = Uav3dDataset(root, "val")
@@ -455,7 +455,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
 
     try:
         report = run_demo(Path(args.out), Path(args.dataset), args.frames, args.speed, args.http_port)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lif.cli import CliError
+from lif.errors import CliError
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +39,7 @@ def evaluate_submission(pred: dict, dataset_root: Path, split: str) -> dict:
     """Metrics of a read submission: per ego and their mean (``mean`` has the lif eval keys)."""
     from lifcore.metrics.detection import evaluate, in_bev_range, mean_over_egos
     from lifcore.metrics.submission import parse_key
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.reader import Uav3dDataset
 
     ds = Uav3dDataset(dataset_root, split)
     index = {tok: i for i, tok in enumerate(ds.sample_tokens)}

@@ -40,7 +40,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _keygen(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
     from lifcore.mavlink.secure_link import generate_key_file
 
     try:
@@ -52,7 +52,7 @@ def _keygen(args: argparse.Namespace) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
     from lifcore.mavlink.generate import DIALECT_XML, GENERATED_DIR, GenerationError, generate_bindings
 
     try:
@@ -64,7 +64,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _sizes(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
     from lifcore.mavlink import sizes
 
     xml = args.xml or sizes.DEFAULT_XML
@@ -88,7 +88,7 @@ def _sizes(args: argparse.Namespace) -> int:
 
 
 def _fuzz(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
     from lifcore.mavlink.fuzz import format_report, run_fuzz
 
     if args.cases < 1:

@@ -1,7 +1,7 @@
 """Synthetic UAV3D data two ways: generated to disk, or streamed in memory for training.
 
 Both go through the same records (:func:`sim_link.uav3d.writer.frame_records`) and
-the same sample assembly (:func:`sim_link.uav3d.reader.build_sample`), so a streamed
+the same sample assembly (:func:`lifcore.uav3d.reader.build_sample`), so a streamed
 sample equals the one written and loaded back — boxes, cameras, poses, tokens,
 visibility, and images (PNG is lossless).
 
@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim_link.uav3d import layout
-from sim_link.uav3d.reader import TableIndex, build_sample
-from sim_link.uav3d.records import CAMERA_NAMES, Sample
+from lifcore.uav3d import layout
+from lifcore.uav3d.reader import TableIndex, build_sample
+from lifcore.uav3d.records import CAMERA_NAMES, Sample
 from sim_link.uav3d.writer import Uav3dWriter, frame_records, static_records, write_frame_images
 from sim_link.world.synth_frame import SynthFrame, SynthUav
 

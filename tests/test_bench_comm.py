@@ -9,8 +9,8 @@ import pytest
 pytest.importorskip("torch", reason="needs the [train] extra")
 
 from edge.results import FrameResults
-from export import bench_comm as bc
 from export.stage2 import CacheEntry
+from lif import bench_comm as bc
 from lifcore.bev_grid import BevGrid
 
 CAR = [4.5, 1.9, 1.6, 0.0]

@@ -3,7 +3,7 @@
 import json
 from pathlib import Path
 
-from edge.bench import STAGES
+from lif.bench_edge import STAGES
 from lif.cli import main
 
 

@@ -8,11 +8,11 @@ import pytest
 from uav3d_fakes import fake_scene_source
 
 import sim_link.synth
+from lif import data_cli
 from lif.cli import main
 from lifcore.camera import Camera, intrinsics_from_hfov
 from lifcore.rotations import FLU_FROM_OPTICAL
 from lifcore.transforms import make_transform
-from sim_link import data_cli
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,7 @@ def test_info_without_visibility_table_like_real_uav3d(dataset, tmp_path, capsys
     (copy / "v1.0-trainval" / "lif_uav_pose.json").unlink()
     info = data_cli.dataset_info(copy, progress=False)
     assert info["peer_only_fraction"] is None and info["samples"] == 4
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.reader import Uav3dDataset
 
     sample = Uav3dDataset(copy, "val")[0]
     assert sample.visible is None
@@ -134,9 +134,9 @@ def test_info_without_visibility_table_like_real_uav3d(dataset, tmp_path, capsys
 def test_synth_split_writes_the_first_scenes_of_that_split_with_the_stream_tokens(tmp_path, monkeypatch):
     """``--split val`` writes scenes 0001, 0003 (not 0000, 0001), with the sample tokens the
     benchmark's ``--pred-dir`` uses, so ``lif eval`` scores the benchmark's predictions."""
-    from export.bench_methods import write_predictions
-    from sim_link.uav3d import layout
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lif.bench_methods import write_predictions
+    from lifcore.uav3d import layout
+    from lifcore.uav3d.reader import Uav3dDataset
 
     monkeypatch.setattr(sim_link.synth, "default_scene_source", lambda: fake_scene_source)
     root = tmp_path / "val"

@@ -18,10 +18,10 @@ from edge.camera import (
     Rig,
 )
 from edge.pose.source import CAMERA_TRIGGER_QUEUE, MavlinkPoseSource
+from lifcore.uav3d import rig as uav3d_rig
+from lifcore.uav3d.reader import Uav3dDataset
+from lifcore.uav3d.records import CAMERA_NAMES
 from sim_link.synth import generate_dataset
-from sim_link.uav3d.reader import Uav3dDataset
-from sim_link.uav3d.records import CAMERA_NAMES
-from sim_link.world import rig as uav3d_rig
 from tests.net_helpers import feed as _feed
 from tests.net_helpers import free_udp_port as _free_udp_port
 

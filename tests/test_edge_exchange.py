@@ -39,7 +39,7 @@ def signed_link(sysid: int = 3) -> object:
 
 
 def signed_bytes(msgs: list) -> int:
-    """Bytes of the messages as signed MAVLink 2 frames (as export.bench_methods.signed_wire_bytes counts)."""
+    """Bytes of the messages as signed MAVLink 2 frames (as lif.bench_methods.signed_wire_bytes counts)."""
     mav = signed_link()
     return sum(len(m.pack(mav)) for m in msgs)
 

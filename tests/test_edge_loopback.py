@@ -19,10 +19,10 @@ from lifcore.mavlink import codec
 from lifcore.mavlink.bindings import new_mavlink
 from lifcore.mavlink.secure_link import SecureLink, generate_key_file, load_key
 from lifcore.mavlink.transport import UdpTransport
+from lifcore.uav3d.reader import Uav3dDataset
 from sim_link.radio.emulator import RadioEmulator
 from sim_link.replay.swarm import ReplaySwarm, tracks_from_samples
 from sim_link.synth import generate_dataset
-from sim_link.uav3d.reader import Uav3dDataset
 from tests.net_helpers import free_base_port as _free_base_port
 
 N_NODES = 3

@@ -8,8 +8,8 @@ from uav3d_fakes import fake_scene_source
 
 from lif.cli import main
 from lifcore.metrics.submission import ego_key, parse_key, read_submission, write_submission
+from lifcore.uav3d.reader import Uav3dDataset
 from sim_link.synth import generate_dataset
-from sim_link.uav3d.reader import Uav3dDataset
 
 KEYS = {"mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "AP@4.0"}
 

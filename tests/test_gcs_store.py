@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs import export as gexport
 from gcs import store as gstore
-from gcs.export import COLUMNS, export, footprint_enu, register_export
+from gcs.export import COLUMNS, export, footprint_enu
 from gcs.store import (
     SCHEMA_VERSION,
     GcsStore,
@@ -40,6 +39,7 @@ from gcs.store import (
     StatusRow,
     StoreError,
 )
+from lif.gcs_cli import parse_origin, register_export
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin, enu_from_geodetic, geodetic_from_enu
 from lifcore.mavlink import codec
 
@@ -501,7 +501,7 @@ def test_export_migrates_a_v1_file(tmp_path):
 
 
 def _cli(argv: list[str]) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
 
     parser = argparse.ArgumentParser(prog="lif gcs")
     register_export(parser.add_subparsers(dest="gcs_command"))
@@ -529,7 +529,7 @@ def test_export_cli(small_db, tmp_path, capsys):
     with pytest.raises(SystemExit):
         _cli(["export", "--db", str(small_db), "--format", "csv", "--origin", "95,0"])
     assert "bad --origin" in capsys.readouterr().err
-    assert gexport.parse_origin("1,2") == GeoOrigin(1.0, 2.0, 0.0)
+    assert parse_origin("1,2") == GeoOrigin(1.0, 2.0, 0.0)
 
 
 def test_message_rows_from_decoded_codec_results():

@@ -20,9 +20,9 @@ def test_lif_help_lists_subcommands_without_torch():
 def test_core_data_and_edge_modules_import_without_torch():
     mods = ["lifcore.camera", "lifcore.carla", "lifcore.raster", "lifcore.box_coding", "lifcore.metrics.detection",
             "lifcore.mavlink.codec", "lifcore.mavlink.secure_link", "sim_link.synth", "sim_link.world.scene",
-            "sim_link.uav3d.reader", "sim_link.replay.swarm", "sim_link.radio.emulator", "edge.pose.source",
-            "edge.preprocess", "edge.results", "sim_link.data_cli", "lif.eval_cli", "edge.model_files",
+            "lifcore.uav3d.reader", "sim_link.replay.swarm", "sim_link.radio.emulator", "edge.pose.source",
+            "edge.preprocess", "edge.results", "lif.data_cli", "lif.eval_cli", "edge.model_files",
             "edge.exchange", "edge.inbox", "edge.camera", "edge.config", "edge.checks", "edge.detector", "edge.node",
-            "edge.run", "edge.swarm", "edge.cli", "edge.bench", "lif.bench"]
+            "edge.run", "edge.swarm", "lif.edge_cli", "lif.bench_edge", "lif.bench"]
     r = _run("import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods))
     assert r.returncode == 0, r.stderr

@@ -230,8 +230,8 @@ def test_metadata_reads_without_torch(exported):
 
 
 def test_precision_bench_scores_torch_fp32_and_int8_on_the_same_split(tiny_run, exported):
-    """``export.bench_precision``: onnxruntime FP32 gives torch's numbers (same boxes), INT8 its own row."""
-    from export.bench_precision import run
+    """``lif.bench_precision``: onnxruntime FP32 gives torch's numbers (same boxes), INT8 its own row."""
+    from lif.bench_precision import run
 
     table = run(tiny_run, exported)
     assert set(table) == {f"{m}, {b}" for m in ("No fusion", "LIF full")
@@ -253,6 +253,8 @@ def test_shipped_onnx_models_are_what_lif_export_writes_from_the_shipped_weights
         assert sha256_of(ROOT / "export" / "weights" / "default" / src["file"]) == src["sha256"], src["file"]
     for f in manifest["files"]:
         assert sha256_of(shipped / f["file"]) == f["sha256"], f["file"]
-    export_run(ROOT / "export" / "weights" / "default", tmp_path, int8=True)
+    from sim_link.synth import stream_samples
+
+    export_run(ROOT / "export" / "weights" / "default", tmp_path, int8=True, stream=stream_samples)
     again = json.loads((tmp_path / "manifest.json").read_text())
     assert [(f["file"], f["sha256"]) for f in again["files"]] == [(f["file"], f["sha256"]) for f in manifest["files"]]

@@ -14,6 +14,7 @@ from edge.pose import convert
 from edge.pose.buffer import PoseBuffer, PoseUnavailableError
 from edge.pose.clock import ClockSync
 from edge.pose.source import MavlinkPoseSource
+from lif.pose_accuracy import measure_pose_interpolation
 from lifcore.geodesy import GeoOrigin, enu_from_geodetic, geodetic_from_enu
 from lifcore.mavlink.bindings import mavlink_module
 from lifcore.rotations import (
@@ -24,7 +25,6 @@ from lifcore.rotations import (
     rotation_angle_between,
 )
 from lifcore.transforms import make_transform
-from sim_link.replay.accuracy import measure_pose_interpolation
 from tests.net_helpers import feed as _feed
 from tests.net_helpers import free_udp_port as _free_udp_port
 

@@ -10,15 +10,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from lif.pose_accuracy import CaptureTransport
 from lifcore.geodesy import DEFAULT_ORIGIN, enu_from_geodetic
 from lifcore.mavlink.bindings import mavlink_module
 from lifcore.rotations import frd_attitude_from_enu, quat_to_matrix, rot_x, rot_y, rot_z, rotation_angle_between
 from lifcore.transforms import make_transform
-from sim_link.replay.accuracy import CaptureTransport
+from lifcore.uav3d.records import Sample, UavView
 from sim_link.replay.swarm import ReplaySwarm, scene_samples, tracks_from_samples
 from sim_link.replay.trajectory import Trajectory
 from sim_link.replay.vehicle import PX4_ONBOARD_RATES_HZ, ReplayVehicle
-from sim_link.uav3d.records import Sample, UavView
 from tests.net_helpers import free_base_port as _free_base_port
 
 

@@ -7,7 +7,7 @@ from lifcore.bev_grid import BevGrid
 from lifcore.camera import Camera, intrinsics_from_hfov
 from lifcore.rotations import FLU_FROM_OPTICAL, rot_y, rot_z
 from lifcore.transforms import make_transform
-from sim_link.uav3d.records import CAMERA_NAMES, CameraView, Sample, UavView, channel_name
+from lifcore.uav3d.records import CAMERA_NAMES, CameraView, Sample, UavView, channel_name
 
 torch = pytest.importorskip("torch", reason="needs the [train] extra")
 
@@ -127,8 +127,8 @@ def test_default_preset_trains_on_50_towns_and_validates_on_10_full_scenes():
 def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, capsys):
     """The benchmark end to end on a 1-frame val split: every row of the table, with the
     bytes a peer sends, the submission files for lif eval, and the picture."""
-    from export.bench_methods import METHOD_ROWS, main
-    from export.ship import ship
+    from lif.bench_methods import METHOD_ROWS, main
+    from lif.ship import ship
 
     weights = tmp_path / "weights"
     ship(tiny_run, weights)

@@ -6,8 +6,8 @@ from uav3d_fakes import fake_scene_source, make_frame
 
 from lifcore import carla
 from lifcore.rotations import wrap_angle
+from lifcore.uav3d import layout
 from sim_link.synth import generate_dataset
-from sim_link.uav3d import layout
 
 nuscenes = pytest.importorskip(
     "nuscenes.nuscenes",

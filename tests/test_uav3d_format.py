@@ -12,9 +12,9 @@ from uav3d_fakes import fake_scene_source, make_frame
 
 from lifcore import carla
 from lifcore.rotations import wrap_angle
+from lifcore.uav3d import layout
+from lifcore.uav3d.reader import Uav3dDataset
 from sim_link.synth import generate_dataset, stream_samples
-from sim_link.uav3d import layout
-from sim_link.uav3d.reader import Uav3dDataset
 from sim_link.uav3d.writer import Uav3dWriter
 
 SEED = 7
@@ -335,7 +335,7 @@ def test_failed_generation_leaves_no_tables(tmp_path):
 
 def test_infos_rebuilt_from_tables_on_disk_equal_the_written_pkl(written):
     """build_infos regenerates the pkl from the tables alone, as UAV3D's converter does."""
-    from sim_link.uav3d.reader import TableIndex, load_table
+    from lifcore.uav3d.reader import TableIndex, load_table
     from sim_link.uav3d.writer import build_infos
 
     root, _ = written

@@ -8,9 +8,9 @@ import pytest
 from lifcore.camera import Camera
 from lifcore.rotations import rot_z
 from lifcore.transforms import make_transform
+from lifcore.uav3d.rig import uav_cameras
 from sim_link.world import ground as gnd
 from sim_link.world.mesh import concat_facesets, prisms_faceset, rect_xy, regular_polygon
-from sim_link.world.rig import uav_cameras
 from sim_link.world.scene import (
     OBJ_BUILDING,
     OBJ_CANOPY,

@@ -7,8 +7,8 @@ import pytest
 
 from lifcore.rotations import rot_x, rot_y, rot_z
 from lifcore.transforms import make_transform
-from sim_link.uav3d.records import CAMERA_NAMES
-from sim_link.world.rig import body_from_cam, uav_cameras
+from lifcore.uav3d.records import CAMERA_NAMES
+from lifcore.uav3d.rig import body_from_cam, uav_cameras
 from sim_link.world.scene import FRAME_DT_US, WorldConfig, generate_scene
 
 SMALL = WorldConfig(town_margin_m=250.0, car_margin_m=150.0)

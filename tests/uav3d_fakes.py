@@ -7,7 +7,7 @@ import numpy as np
 from lifcore.camera import Camera, intrinsics_from_hfov
 from lifcore.rotations import FLU_FROM_OPTICAL, euler_zyx_to_matrix, rot_y, rot_z
 from lifcore.transforms import make_transform
-from sim_link.uav3d.records import CAMERA_NAMES
+from lifcore.uav3d.records import CAMERA_NAMES
 from sim_link.world.synth_frame import SynthFrame, SynthUav
 
 _AZ = {"CAMERA_FRONT": 0.0, "CAMERA_BACK": np.pi, "CAMERA_LEFT": np.pi / 2, "CAMERA_RIGHT": -np.pi / 2}

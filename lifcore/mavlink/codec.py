@@ -67,6 +67,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from lifcore.errors import LifError
 from lifcore.mavlink.bindings import mavlink_module, new_mavlink
 
 F64 = NDArray[np.float64]
@@ -558,7 +559,7 @@ def encode_node_status(status: NodeStatus) -> Any:
 
 # --- decoders -----------------------------------------------------------------------------------------------------
 
-class DecodeError(ValueError):
+class DecodeError(LifError, ValueError):
     """A LIF message that passed the CRC but cannot be decoded; ``reason`` is a short counter key."""
 
     def __init__(self, reason: str, detail: str) -> None:

@@ -20,6 +20,8 @@ import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+from lifcore.errors import LifError
+
 DIALECT_XML = Path(__file__).with_name("lif.xml")
 GENERATED_DIR = Path(__file__).with_name("generated")
 MODULE_NAME = "lif"  # generated/lif.py
@@ -39,7 +41,7 @@ _INIT = (
 )
 
 
-class GenerationError(RuntimeError):
+class GenerationError(LifError, RuntimeError):
     """mavgen refused the dialect; the message carries mavgen's own output."""
 
 

@@ -36,6 +36,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from lifcore.errors import LifError
 from lifcore.mavlink.transport import Transport, open_transport
 
 MAGIC_V1 = 0xFE
@@ -53,7 +54,7 @@ NEW_STREAM_WINDOW = 60 * TIMESTAMP_UNITS_PER_S  # a new stream may be at most 60
 REJECT_REASONS: tuple[str, ...] = ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed")
 
 
-class KeyFileError(ValueError):
+class KeyFileError(LifError, ValueError):
     """A signing key file is missing, malformed or readable by others."""
 
 

@@ -17,6 +17,8 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
+from lifcore.errors import LifError
+
 MAX_PAYLOAD_B = 255
 HEADER_B = 10
 CRC_B = 2
@@ -35,7 +37,7 @@ _FIELD_TYPE_RE = re.compile(r"^([a-z0-9_]+)(?:\[(\d+)\])?$")
 DEFAULT_XML = Path(__file__).with_name("lif.xml")
 
 
-class PayloadTooLargeError(ValueError):
+class PayloadTooLargeError(LifError, ValueError):
     """A message definition whose full payload exceeds 255 bytes."""
 
 

@@ -5,5 +5,5 @@
 * :mod:`sim_link.replay.vehicle` -- one emulated PX4-like vehicle: telemetry at PX4
   onboard rates, CAMERA_TRIGGER at keyframes, answers to TIMESYNC and commands.
 * :mod:`sim_link.replay.swarm` -- one vehicle per UAV of a scene, on one bounded loop.
-* :mod:`sim_link.replay.accuracy` -- pose interpolation error through the whole MAVLink path.
+* :mod:`lif.pose_accuracy` -- pose interpolation error through the whole MAVLink path.
 """

@@ -17,9 +17,10 @@ import numpy as np
 from lifcore.background import BackgroundThread
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink.transport import UdpTransport
+from lifcore.uav3d.layout import scene_aliases
+from lifcore.uav3d.records import Sample
 from sim_link.replay.trajectory import Trajectory
 from sim_link.replay.vehicle import ReplayVehicle
-from sim_link.uav3d.records import Sample
 
 PX4_ONBOARD_BASE_PORT = 14540
 MAX_SLEEP_S = 0.005  # the loop wakes at least this often to keep 100 Hz streams on time
@@ -49,14 +50,6 @@ def scene_samples(samples: Iterable[Sample], scene: str) -> list[Sample]:
     return sorted(out, key=lambda s: s.timestamp_us)
 
 
-def scene_aliases(scene: str) -> set[str]:
-    """The names a scene argument may match: itself and, for a number, scene_NNNN / scene-NNNN / NNNN."""
-    wanted = {scene}
-    digits = "".join(ch for ch in scene if ch.isdigit())
-    if digits:
-        n = int(digits)
-        wanted |= {f"scene_{n:04d}", f"scene-{n:04d}", f"{n:04d}", str(n)}
-    return wanted
 
 
 def tracks_from_samples(samples: Sequence[Sample]) -> list[UavTrack]:

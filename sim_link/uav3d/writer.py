@@ -29,9 +29,9 @@ from numpy.typing import NDArray
 
 from lifcore import carla
 from lifcore.boxes import as_boxes
-from sim_link.uav3d import layout
-from sim_link.uav3d.reader import TableIndex, Tables
-from sim_link.uav3d.records import CAMERA_NAMES, channel_name
+from lifcore.uav3d import layout
+from lifcore.uav3d.reader import TableIndex, Tables
+from lifcore.uav3d.records import CAMERA_NAMES, channel_name
 from sim_link.world.synth_frame import SynthFrame
 
 ATTRIBUTES = (

@@ -24,7 +24,7 @@ Object ids (:func:`object_id_buffer`): cars 0..N-1 (the row in ``boxes_world``),
 buildings -1, canopies -2, trunks -3, ground NO_OBJECT; in the *face* buffer of the
 rasteriser -1 means "ground".
 
-Tuning (from the world's own statistics only — ``python -m sim_link.world.measure``,
+Tuning (from the world's own statistics only — ``python -m lif.world_measure``,
 never from a model): building heights, tree cover (street trees over the parking
 strips, crowns 4-7 m up), formation spacing and the visibility thresholds were swept
 on seed 0, scenes 0-15 (2 frames each), aiming at a peer-only share of 0.25-0.33 with
@@ -45,11 +45,11 @@ from numpy.typing import NDArray
 from lifcore.camera import Camera
 from lifcore.rotations import euler_zyx_to_matrix, rot_z
 from lifcore.transforms import invert_transform, make_transform
-from sim_link.uav3d.records import CAMERA_NAMES
+from lifcore.uav3d.records import CAMERA_NAMES
+from lifcore.uav3d.rig import NATIVE_SIZE_PX, uav_cameras
 from sim_link.world import ground as gnd
 from sim_link.world.mesh import FaceSet, concat_facesets, prisms_faceset, rect_xy
 from sim_link.world.raster import rasterize
-from sim_link.world.rig import NATIVE_SIZE_PX, uav_cameras
 from sim_link.world.synth_frame import SynthFrame, SynthUav
 from sim_link.world.town import Solids, Town, build_town
 

@@ -22,7 +22,7 @@ class SynthUav:
 
     uav_index: int
     world_from_body: NDArray[np.float64]  # 4x4, body FLU -> world ENU
-    # in sim_link.uav3d.records.CAMERA_NAMES order, calibrated for the rendered image size
+    # in lifcore.uav3d.records.CAMERA_NAMES order, calibrated for the rendered image size
     # (width_px/height_px say which)
     cameras: tuple[Camera, ...]
     # renders the 5 BGR uint8 images in CAMERA_NAMES order (lazy: the stream may skip it)

@@ -1,10 +1,10 @@
 """Copy a finished run's weights into a shippable folder (no optimiser state, a few MB).
 
-    python -m export.ship --run runs/default --out export/weights/default [--table T.json]
+    python -m lif.ship --run runs/default --out export/weights/default [--table T.json]
 
 Keeps ``config.toml``, ``timing.json`` and, per checkpoint, the model weights, the step,
-the fusion flags and the training seconds; :mod:`export.bench_methods` and the edge load
-this folder. With ``--table`` (the JSON of ``python -m export.bench_methods``) it also
+the fusion flags and the training seconds; :mod:`lif.bench_methods` and the edge load
+this folder. With ``--table`` (the JSON of ``python -m lif.bench_methods``) it also
 writes ``MODEL_CARD.md`` from what the folder and the table hold.
 """
 
@@ -43,9 +43,9 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
     """MODEL_CARD.md text for a shipped folder: data, config, training, metrics, commands."""
     import json
 
-    from export.bench_methods import COLUMNS
     from export.config import load_config
     from export.train import split_scenes
+    from lif.bench_methods import COLUMNS
 
     cfg = load_config(weights / "config.toml")
     ck = {p.stem: torch.load(p, map_location="cpu", weights_only=False)
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--table", type=Path, help="bench_methods JSON: also write MODEL_CARD.md")
     ap.add_argument("--reproduce", default="lif train --config export/configs/default.toml --out runs/default\n"
-                    "python -m export.bench_methods --weights export/weights/default --json out/table.json",
+                    "python -m lif.bench_methods --weights export/weights/default --json out/table.json",
                     help="the commands the card lists")
     ap.add_argument("--note", default="", help="what else the card must say about how this run was trained")
     a = ap.parse_args(argv)

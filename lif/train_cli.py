@@ -14,7 +14,7 @@ import argparse
 import os
 from pathlib import Path
 
-from lif.cli import CliError
+from lif.errors import CliError
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.toml"
 
@@ -49,6 +49,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from export.models import LifEncoder
     from export.stage2 import FUSION_VARIANTS, build_cache, train_stage2
     from export.train import cached_examples, train_stage1
+    from sim_link.synth import stream_samples
 
     try:
         cfg = load_config(args.config)
@@ -85,7 +86,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             timing_path.write_text(json.dumps(timing, indent=2))
 
     t = time.perf_counter()
-    examples = cached_examples(cfg, "train", args.cache) if need else None  # rendered once, both stages
+    # rendered once, for both stages
+    examples = cached_examples(cfg, "train", args.cache, stream=stream_samples) if need else None
     if need:
         lap("examples_s", t)
     if args.stage in ("1", "all"):

@@ -3,7 +3,7 @@
     lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--boxes 30]
                   [--spread-ms 10] [--frame-wait-ms 600] [--json FILE] [--profile DIR]
 
-Per UAV count N, three processes (``python -m gcs.bench --station | --load``, started by :func:`run_bench`):
+Per UAV count N, three processes (``python -m lif.bench_gcs --station | --load``, started by :func:`run_bench`):
 
 * **the station**, pinned to ONE core (``os.sched_setaffinity``): a :class:`~gcs.station.GroundStation` built as
   ``lif gcs run`` builds it -- a :class:`~lifcore.mavlink.secure_link.SecureLink` on ``udpin:127.0.0.1:PORT``
@@ -243,7 +243,7 @@ def _timed_store(path: str) -> Any:
 
 
 def station_worker(a: argparse.Namespace) -> int:
-    """``python -m gcs.bench --station``: serve the swarm on one core, write what was measured as JSON."""
+    """``python -m lif.bench_gcs --station``: serve the swarm on one core, write what was measured as JSON."""
     from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
     from lifcore.mavlink.secure_link import SecureLink, load_key
     from lifcore.mavlink.transport import open_transport
@@ -333,7 +333,7 @@ def station_worker(a: argparse.Namespace) -> int:
 # --- the load worker --------------------------------------------------------------------------------------------
 
 def load_worker(a: argparse.Namespace) -> int:
-    """``python -m gcs.bench --load``: N signed UAVs on one socket, on schedule; writes what it sent as JSON."""
+    """``python -m lif.bench_gcs --load``: N signed UAVs on one socket, on schedule; writes what it sent as JSON."""
     from lifcore.mavlink import codec
     from lifcore.mavlink.secure_link import SecureLink, load_key
     from lifcore.mavlink.transport import UdpTransport
@@ -403,7 +403,7 @@ def load_worker(a: argparse.Namespace) -> int:
 def _spawn(args: list[str]) -> subprocess.Popen[str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return subprocess.Popen([sys.executable, "-m", "gcs.bench", *args], cwd=str(REPO), env=env, text=True,
+    return subprocess.Popen([sys.executable, "-m", "lif.bench_gcs", *args], cwd=str(REPO), env=env, text=True,
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
 
@@ -610,8 +610,8 @@ def format_table(doc: dict[str, Any]) -> str:
 
 
 def worker_main(argv: list[str] | None = None) -> int:
-    """``python -m gcs.bench --station|--load ...`` (started by :func:`run_one`)."""
-    p = argparse.ArgumentParser(prog="python -m gcs.bench", description="lif bench gcs worker processes")
+    """``python -m lif.bench_gcs --station|--load ...`` (started by :func:`run_one`)."""
+    p = argparse.ArgumentParser(prog="python -m lif.bench_gcs", description="lif bench gcs worker processes")
     role = p.add_mutually_exclusive_group(required=True)
     role.add_argument("--station", action="store_true")
     role.add_argument("--load", action="store_true")

@@ -59,6 +59,7 @@ from lifcore.merge import late_fusion
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters, uncertainty
 from sim_link.radio.model import LinkModel, LinkParams, link_rng
+from sim_link.synth import stream_samples
 
 Key = tuple[str, int, int]
 KEYFRAME_S = 0.5
@@ -116,7 +117,7 @@ def prepare(weights: Path, onnx_dir: Path, cache_dir: Path | None, scenes: int |
         cfg = replace(cfg, data=replace(cfg.data, eval_scenes=scenes))
     enc = LifEncoder(cfg.model).eval()
     enc.load_state_dict(torch.load(weights / "stage1.pt", map_location="cpu", weights_only=False)["model"])
-    examples = cached_examples(cfg, "val", cache_dir)
+    examples = cached_examples(cfg, "val", cache_dir, stream=stream_samples)
     cache = build_cache(enc, cfg, "val", examples=examples)
     del examples
     fusion = {v: ort_session(onnx_dir / f"fusion_{v}.onnx") for v in ("full", "bobev")}
@@ -402,20 +403,3 @@ def _write(args: argparse.Namespace, data: Any, plot: Any) -> None:
     if args.figure:
         args.figure.parent.mkdir(parents=True, exist_ok=True)
         plot(data, args.figure)
-
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m export.bench_comm bandwidth|robust ...`` (the same as ``lif bench bandwidth|robust``)."""
-    from export.bench_comm_cli import register_bandwidth, register_robust
-
-    parser = argparse.ArgumentParser(prog="python -m export.bench_comm")
-    sub = parser.add_subparsers(dest="which", required=True)
-    register_bandwidth(sub)
-    register_robust(sub)
-    args = parser.parse_args(argv)
-    return int(args.func(args))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

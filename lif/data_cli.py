@@ -4,7 +4,7 @@
     lif data info data/synth [--json info.json]
     lif data show data/synth --sample 0 --out sample0.png
 
-Thin commands over :mod:`sim_link.synth`, :mod:`sim_link.uav3d.reader` and the plain
+Thin commands over :mod:`sim_link.synth`, :mod:`lifcore.uav3d.reader` and the plain
 functions below (:func:`dataset_info`, :func:`render_sample`).
 """
 
@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lif.cli import CliError
+from lif.errors import CliError
 from lifcore.camera import Camera
-from sim_link.uav3d.records import CameraView, Sample
+from lifcore.uav3d.records import CameraView, Sample
 
 RANGE_M = 102.4  # UAV3D's GT / BEV range around each UAV
 _EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
@@ -86,7 +86,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         source = default_scene_source()
     except ModuleNotFoundError as exc:
         raise CliError(f"the synthetic world is not in this build ({exc})") from exc
-    from sim_link.uav3d.layout import first_scenes_of_split
+    from lifcore.uav3d.layout import first_scenes_of_split
 
     scenes = args.scenes if args.split == "all" else first_scenes_of_split(args.split, args.scenes)
     s = generate_dataset(args.out, scenes, args.frames, args.seed, args.size, scene_source=source,
@@ -103,8 +103,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _open_splits(root: Path) -> dict[str, Any]:
-    from sim_link.uav3d.layout import SPLITS, version_of_split
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.layout import SPLITS, version_of_split
+    from lifcore.uav3d.reader import Uav3dDataset
 
     if not root.is_dir():
         raise CliError(f"dataset not found: {root}")

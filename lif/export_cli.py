@@ -15,12 +15,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lif.cli import CliError
+from lif.errors import CliError
 
 
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", "--ckpt", dest="weights", type=Path, required=True,
-                        help="run folder of lif train (or export.ship): config.toml, stage1.pt, stage2*.pt; "
+                        help="run folder of lif train (or lif.ship): config.toml, stage1.pt, stage2*.pt; "
                              "--ckpt FILE takes the folder of that checkpoint")
     parser.add_argument("--out", type=Path, required=True, help="folder for the .onnx files and manifest.json")
     parser.add_argument("--int8", action="store_true", help="also write static INT8 (QDQ) models")
@@ -38,11 +38,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if importlib.util.find_spec("torch") is None:
         raise CliError("lif export needs PyTorch: pip install -e '.[train]'")
     from export.onnx_export import ParityError, export_run
+    from sim_link.synth import stream_samples
 
     try:
         weights = args.weights.parent if args.weights.is_file() else args.weights  # a checkpoint: its run folder
         report = export_run(weights, args.out, opset=args.opset, int8=args.int8,
-                            calib_frames=args.calib_frames, check=args.check)
+                            calib_frames=args.calib_frames, check=args.check, stream=stream_samples)
     except (FileNotFoundError, ValueError, ParityError) as exc:
         raise CliError(str(exc)) from exc
     for p in report.parity:

@@ -1,6 +1,6 @@
 """Score every fusion method on one split with the UAV3D protocol, every UAV in turn as the ego.
 
-    python -m export.bench_methods --weights export/weights/default [--split val] [--json T.json]
+    python -m lif.bench_methods --weights export/weights/default [--split val] [--json T.json]
                                    [--figure docs/fig3_bev.jpg] [--cache runs/cache]
 
 Prints the paper's Table I: mAP, NDS, mATE, mASE, mAOE, AP per threshold and the
@@ -46,6 +46,7 @@ from lifcore.mavlink.sizes import frame_wire_bytes
 from lifcore.merge import late_fusion
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
+from sim_link.synth import stream_samples
 
 JPEG_QUALITY = 90
 LATE, EARLY, INTER = "Late fusion", "Early fusion (trained)", "Intermediate (max, trained)"
@@ -94,7 +95,7 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
     early_enc = _load(weights / EARLY_CKPT, LifEncoder(cfg.model)) if (weights / EARLY_CKPT).exists() else None
     inter = (_load(weights / INTERMEDIATE_CKPT, IntermediateFusion(cfg.model))
              if (weights / INTERMEDIATE_CKPT).exists() else None)
-    examples = cached_examples(cfg, split, cache_dir, progress=progress)
+    examples = cached_examples(cfg, split, cache_dir, progress=progress, stream=stream_samples)
     cache = build_cache(enc, cfg, split, progress=progress, examples=examples)
     early = early_fusion(early_enc, examples, cfg, progress) if early_enc is not None else {}
     jpeg = jpeg_bytes_per_frame(examples)
@@ -157,7 +158,7 @@ def write_predictions(preds: dict, out_dir: Path, seed: int) -> list[Path]:
     """One submission file per method; keys are the streamed samples' tokens (the same as a
     ``lif data synth --split ...`` of the same seed writes), ``@uav<k>`` for the ego."""
     from lifcore.metrics.submission import ego_key, write_submission
-    from sim_link.uav3d.layout import scene_number_of, token
+    from lifcore.uav3d.layout import scene_number_of, token
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []

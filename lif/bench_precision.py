@@ -1,10 +1,10 @@
 """No fusion and LIF full with the exported ONNX models (FP32, INT8) against torch, on one split.
 
     lif export --weights export/weights/default --out out/onnx --int8
-    python -m export.bench_precision --weights export/weights/default --onnx out/onnx [--cache runs/cache]
+    python -m lif.bench_precision --weights export/weights/default --onnx out/onnx [--cache runs/cache]
 
 The edge runs the ONNX files; this prints what that costs in accuracy: the same
-protocol, split and code path as :mod:`export.bench_methods`, with the encoder and the
+protocol, split and code path as :mod:`lif.bench_methods`, with the encoder and the
 LIF-full fusion head run by onnxruntime.
 """
 
@@ -18,13 +18,14 @@ import torch
 from tqdm import tqdm
 
 from edge.results import decode_boxes_world
-from export.bench_methods import COLUMNS, format_table
 from export.config import load_config
 from export.models import LifEncoder, LifFusion
 from export.stage2 import build_cache, received
 from export.train import cached_examples, grid_of, split_scenes
+from lif.bench_methods import COLUMNS, format_table
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from lifcore.raster import received_rasters
+from sim_link.synth import stream_samples
 
 
 class OrtModel:
@@ -62,7 +63,7 @@ def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | Non
     if (onnx_dir / "encoder_int8.onnx").exists():
         backends["onnxruntime INT8"] = (OrtModel(onnx_dir / "encoder_int8.onnx"),
                                         OrtModel(onnx_dir / "fusion_full_int8.onnx"))
-    examples = cached_examples(cfg, split, cache_dir)
+    examples = cached_examples(cfg, split, cache_dir, stream=stream_samples)
     if scenes:  # the first scenes of the split's cached examples (no new rendering)
         keep = set(split_scenes(cfg.data, split)[:scenes])
         examples = [e for e in examples if int(e["key"][0]) in keep]

@@ -22,13 +22,13 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _bandwidth(args: argparse.Namespace) -> int:
-    from export.bench_comm import bandwidth_main
+    from lif.bench_comm import bandwidth_main
 
     return bandwidth_main(args)
 
 
 def _robust(args: argparse.Namespace) -> int:
-    from export.bench_comm import robust_main
+    from lif.bench_comm import robust_main
 
     return robust_main(args)
 

@@ -62,7 +62,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _origin(text: str | None) -> GeoOrigin:
-    from lif.cli import CliError
+    from lif.errors import CliError
     from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 
     if text is None:
@@ -77,10 +77,11 @@ def _origin(text: str | None) -> GeoOrigin:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
-    from sim_link.replay.swarm import ReplaySwarm, scene_aliases, scene_samples, tracks_from_samples
-    from sim_link.uav3d import layout
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lif.errors import CliError
+    from lifcore.uav3d import layout
+    from lifcore.uav3d.layout import scene_aliases
+    from lifcore.uav3d.reader import Uav3dDataset
+    from sim_link.replay.swarm import ReplaySwarm, scene_samples, tracks_from_samples
 
     if args.speed < 0 or not math.isfinite(args.speed):
         raise CliError(f"--speed {args.speed}: must be >= 0")
@@ -118,7 +119,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_radio(args: argparse.Namespace) -> int:
-    from lif.cli import CliError
+    from lif.errors import CliError
     from sim_link.radio.emulator import RadioEmulator
     from sim_link.radio.model import LinkParams
 
@@ -147,7 +148,7 @@ def cmd_radio(args: argparse.Namespace) -> int:
 
 
 def cmd_pose_accuracy(args: argparse.Namespace) -> int:
-    from sim_link.replay.accuracy import measure_pose_interpolation
+    from lif.pose_accuracy import measure_pose_interpolation
 
     r = measure_pose_interpolation(rate_hz=args.rate_hz, duration_s=args.duration)
     print(f"pose interpolation on a banked turn, telemetry at {r['rate_hz']:g} Hz, {int(r['queries'])} camera times:")

@@ -11,6 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from gcs import export as gexport
+from gcs import store as gstore
+from lif.errors import CliError
+from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="gcs_command", metavar="GCS_COMMAND")
@@ -31,8 +36,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="val")
     p.add_argument("--scene", default="", help="the replayed scene (with --dataset)")
     p.set_defaults(func=_run)
-    from gcs.export import register_export
-
     register_export(sub)
 
 
@@ -57,7 +60,7 @@ def gt_provider(dataset: str, split: str, scene: str) -> Any:
 def _run(args: argparse.Namespace) -> int:
     from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
     from gcs.store import GcsStore
-    from lif.cli import CliError
+    from lif.errors import CliError
     from lifcore.mavlink.secure_link import KeyFileError, SecureLink, load_key
     from lifcore.mavlink.transport import open_transport
 
@@ -101,3 +104,54 @@ def _run(args: argparse.Namespace) -> int:
         if live is not None:
             live.close()
     return 0
+
+
+# --- lif gcs export ---------------------------------------------------------------------------------------------
+
+def parse_origin(text: str) -> GeoOrigin:
+    """``LAT,LON`` or ``LAT,LON,ALT`` (degrees, degrees, metres) -> GeoOrigin; argparse type."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError("expected LAT,LON or LAT,LON,ALT")
+        return GeoOrigin(*(float(p) for p in parts))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"bad --origin {text!r}: {exc}") from exc
+
+
+def _format_of(args: argparse.Namespace) -> str:
+    if args.format:
+        return str(args.format)
+    suffix = Path(args.out).suffix.lower().lstrip(".") if args.out != "-" else ""
+    guess = {"json": "geojson", "ndjson": "jsonl"}.get(suffix, suffix)
+    if guess in gexport.FORMATS:
+        return guess
+    raise CliError(f"give --format ({', '.join(gexport.FORMATS)}): it cannot be told from --out {args.out!r}")
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    fmt = _format_of(args)
+    try:
+        n = gexport.export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us)
+    except (gstore.StoreError, ValueError, OSError) as exc:
+        raise CliError(str(exc)) from exc
+    where = "stdout" if args.out == "-" else args.out
+    print(f"lif gcs export: {n} object records from {args.db} written to {where} as {fmt}", file=sys.stderr)
+    return 0
+
+
+def register_export(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``export`` to the ``lif gcs`` subcommands (``subparsers`` from ``parser.add_subparsers()``)."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "export", help="export the stored aggregated objects as JSON lines, CSV or GeoJSON",
+        description="Export every aggregated object of every stored frame (one record per object per frame).")
+    p.add_argument("--db", required=True, metavar="FILE", help="the ground-station SQLite database")
+    p.add_argument("--format", choices=gexport.FORMATS, help="output format (default: from --out's extension)")
+    p.add_argument("--out", default="-", metavar="FILE", help="output file (default: stdout)")
+    p.add_argument("--origin", type=parse_origin, default=DEFAULT_ORIGIN, metavar="LAT,LON[,ALT]",
+                   help="geodetic origin of the world frame, degrees and metres (default "
+                   f"{DEFAULT_ORIGIN.lat_deg},{DEFAULT_ORIGIN.lon_deg},{DEFAULT_ORIGIN.alt_m})")
+    p.add_argument("--since-us", type=int, default=None, metavar="T",
+                   help="only frames with t_us >= T (Unix microseconds)")
+    p.set_defaults(func=_cmd_export)
+    return p

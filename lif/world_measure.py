@@ -1,6 +1,6 @@
 """Measure the synthetic world: generation speed and its collaboration statistics.
 
-    python -m sim_link.world.measure --scenes 3 --seed 0 [--render] [--json out.json]
+    python -m lif.world_measure --scenes 3 --seed 0 [--render] [--json out.json]
 
 Statistics come from the world alone (GT boxes, the visibility rule, the UAV poses),
 never from a model: peer-only / ego-visible / invisible shares of the (car, ego)
@@ -52,7 +52,7 @@ def measure_scenes(scenes: list[int], seed: int, n_frames: int, image_size: tupl
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sim_link.world.measure", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m lif.world_measure", description=__doc__.split("\n")[0])
     p.add_argument("--scenes", type=int, default=3)
     p.add_argument("--first-scene", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)

@@ -105,3 +105,13 @@ def fixed_token(*parts: object) -> str:
     """A token that does not depend on the seed (sensors, categories, the map)."""
     key = "/".join(["lif-uav3d-fixed", *(str(p) for p in parts)])
     return hashlib.md5(key.encode()).hexdigest()
+
+
+def scene_aliases(scene: str) -> set[str]:
+    """The names a scene argument may match: itself and, for a number, scene_NNNN / scene-NNNN / NNNN."""
+    wanted = {scene}
+    digits = "".join(ch for ch in scene if ch.isdigit())
+    if digits:
+        n = int(digits)
+        wanted |= {f"scene_{n:04d}", f"scene-{n:04d}", f"{n:04d}", str(n)}
+    return wanted

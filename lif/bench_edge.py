@@ -16,7 +16,7 @@ backend fuses the same inputs.
 Backends (the same :class:`~edge.detector.LifDetector` numpy code; only the two network runners differ):
 ``ort-fp32`` (``encoder.onnx`` + ``fusion_full.onnx``), ``ort-int8`` (their ``_int8`` files), ``torch``
 (the run folder's eager modules, :mod:`export.torch_runner`; needs torch). Each backend runs in its own
-subprocess (``python -m edge.bench --worker``), so its peak RSS (:func:`peak_rss_mib`) is its own. Latencies are
+subprocess (``python -m lif.bench_edge --worker``), so its peak RSS (:func:`peak_rss_mib`) is its own. Latencies are
 wall-clock milliseconds (``time.perf_counter``): median, 90th percentile and minimum over ``--frames``
 iterations after ``--warmup``; Hz = 1000 / median frame ms. Each row also says how many cores other
 processes kept busy while it was measured (from /proc/stat): on a shared machine that, not the backend,
@@ -81,7 +81,7 @@ THREAD_ENV = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCK
 # --- inputs --------------------------------------------------------------------------------------------------------
 
 def frame_of_sample(sample: Any, uav_index: int) -> CameraFrame:
-    """One UAV of a :class:`~sim_link.uav3d.records.Sample` as the camera frame the node receives
+    """One UAV of a :class:`~lifcore.uav3d.records.Sample` as the camera frame the node receives
     (as :meth:`edge.camera.ReplayCameraSource.frames_for_index` builds it; K at the images' size)."""
     from lifcore.transforms import invert_transform
 
@@ -117,7 +117,7 @@ def dataset_frames(dataset: str | Path, split: str) -> tuple[list[CameraFrame], 
     Raises :class:`~edge.camera.CameraSourceError` for a missing dataset, split or scene.
     """
     from edge.camera import ReplayCameraSource
-    from sim_link.uav3d.reader import Uav3dDataset
+    from lifcore.uav3d.reader import Uav3dDataset
 
     try:
         ds = Uav3dDataset(dataset, split)
@@ -384,8 +384,8 @@ def peak_rss_mib() -> float:
 
 
 def worker_main(argv: Sequence[str] | None = None) -> int:
-    """``python -m edge.bench --worker BACKEND ...``: measure one backend, write its JSON to ``--out``."""
-    p = argparse.ArgumentParser(prog="python -m edge.bench", description="one backend of `lif bench edge`")
+    """``python -m lif.bench_edge --worker BACKEND ...``: measure one backend, write its JSON to ``--out``."""
+    p = argparse.ArgumentParser(prog="python -m lif.bench_edge", description="one backend of `lif bench edge`")
     p.add_argument("--worker", required=True, choices=BACKENDS)
     p.add_argument("--inputs", required=True, help="the .npz of prepare_inputs")
     p.add_argument("--out", required=True, help="JSON file to write")
@@ -434,8 +434,8 @@ def _worker_env(threads: int) -> dict[str, str]:
 
 def run_worker(backend: str, inputs_npz: Path, out_json: Path, model_dir: str | Path, weights: str | Path,
                frames: int, warmup: int, threads: int, progress: bool = True) -> dict[str, Any]:
-    """One backend in its own ``python -m edge.bench --worker`` process; its raw result (or {"error": ...})."""
-    cmd = [sys.executable, "-m", "edge.bench", "--worker", backend, "--inputs", str(inputs_npz), "--out",
+    """One backend in its own ``python -m lif.bench_edge --worker`` process; its raw result (or {"error": ...})."""
+    cmd = [sys.executable, "-m", "lif.bench_edge", "--worker", backend, "--inputs", str(inputs_npz), "--out",
            str(out_json), "--models", str(Path(model_dir).resolve()), "--weights", str(Path(weights).resolve()),
            "--frames", str(frames), "--warmup", str(warmup), "--threads", str(threads)]
     if not progress:

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from lifcore.camera import Camera, intrinsics_from_hfov, scale_intrinsics
 from lifcore.rotations import FLU_FROM_OPTICAL, rot_y, rot_z
 from lifcore.transforms import make_transform
-from sim_link.uav3d.records import CAMERA_NAMES
+from lifcore.uav3d.records import CAMERA_NAMES
 
 F64 = NDArray[np.float64]
 

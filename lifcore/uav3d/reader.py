@@ -1,4 +1,4 @@
-"""Read a UAV3D-layout dataset (the real one or ours) into :class:`~sim_link.uav3d.records.Sample`.
+"""Read a UAV3D-layout dataset (the real one or ours) into :class:`~lifcore.uav3d.records.Sample`.
 
 Only the nuScenes JSON tables are read (the info pkls are derived files); CARLA
 conventions are undone by :mod:`lifcore.carla`. ``Sample.box_names`` are detection
@@ -23,8 +23,8 @@ from numpy.typing import NDArray
 from lifcore import carla
 from lifcore.camera import Camera
 from lifcore.transforms import make_transform
-from sim_link.uav3d import layout
-from sim_link.uav3d.records import CAMERA_NAMES, CameraView, Sample, UavView
+from lifcore.uav3d import layout
+from lifcore.uav3d.records import CAMERA_NAMES, CameraView, Sample, UavView
 
 _CHANNEL_RE = re.compile(r"^(CAMERA_[A-Z]+)_id_(\d+)$")
 
