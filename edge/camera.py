@@ -2,7 +2,7 @@
 
     src = ReplayCameraSource("data/uav3d", "val", "scene_0001", uav_index=0, pose_source=pose)
     for frame in src.poll(0.1):          # one CameraFrame per CAMERA_TRIGGER of the autopilot
-        world_from_cam = pose.camera_at(frame.t_capture_us, frame.body_from_cam[0])
+        world_from_cam = pose.pose_at(frame.t_capture_us).world_from_body @ frame.body_from_cam[0]
 
     cams = OpenCvCameraSource(["/dev/video0", "/dev/video2", "1", "rtsp://10.0.0.5/cam", "back.avi"])
     frames = cams.poll(0.5)              # at most rate_hz frames per second
@@ -32,8 +32,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifcore.camera import intrinsics, scale_intrinsics
+from lifcore.clock import now_us
 from lifcore.errors import LifError
 from lifcore.transforms import invert_transform
+from lifcore.typed_toml import read_toml
 from lifcore.uav3d.records import CAMERA_NAMES, Sample
 
 F64 = NDArray[np.float64]
@@ -144,8 +146,6 @@ class Rig:
     @classmethod
     def load(cls, path: str | Path) -> Rig:
         """Read a calibration TOML file; CameraSourceError naming the file and the key."""
-        from edge.config import read_toml
-
         p = Path(path)
         raw = read_toml(p, "camera calibration file", CameraSourceError)
         extra = sorted(set(raw) - {"camera"})
@@ -436,7 +436,7 @@ class OpenCvCameraSource:
         ok = True
         for i, cap in enumerate(self._caps):
             good = bool(cap.grab())
-            t_grab_us.append(time.time_ns() // 1000)
+            t_grab_us.append(now_us())
             if not good:
                 self._failed(i)
                 ok = False

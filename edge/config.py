@@ -4,9 +4,10 @@
     print(config_to_toml(cfg))          # what `lif edge run --print-config` shows
 
 Typed frozen dataclasses, one per table (``[node]``, ``[models]``, ``[autopilot]``, ``[camera]``,
-``[radio]``, ``[gcs]``, ``[timing]``, ``[exchange]``). Unknown tables or keys and values of the wrong
-type are errors (:class:`ConfigError`, naming the dotted key): a typo must not silently run the
-default. An integer is accepted where a float is expected. A key left out takes its default.
+``[radio]``, ``[gcs]``, ``[timing]``, ``[exchange]``), loaded by :mod:`lifcore.typed_toml` (the rules
+the training config follows too): unknown tables or keys and values of the wrong type are errors
+(:class:`ConfigError`, naming the dotted key): a typo must not silently run the default. An integer
+is accepted where a float is expected; floats must be finite. A key left out takes its default.
 
 Relative paths (``models.dir``, ``node.log_path``, ``camera.dataset``, ``radio.key_file``, ...) are
 relative to the **current directory** of the process, not to the config file; the systemd unit sets
@@ -17,32 +18,18 @@ lists and explains every key.
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from edge.exchange import ExchangeConfig
+from edge.exchange import RANKINGS, ExchangeConfig
 from lifcore.errors import LifError
+from lifcore.typed_toml import build, coerce, read_toml
 
 CAMERA_SOURCES = ("replay", "opencv")
 SPLITS = ("train", "val", "test")
-RANKINGS = ("uncertainty", "objectness")
-
-
-def read_toml(path: str | Path, what: str, error: type[Exception]) -> dict[str, Any]:
-    """A TOML file as a dict; ``error`` (with ``what`` and the file in its message) if missing or invalid."""
-    p = Path(path)
-    if not p.is_file():
-        raise error(f"{what} not found: {p}")
-    try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise error(f"{p}: invalid TOML: {exc}") from None
-    except OSError as exc:
-        raise error(f"{what} {p} cannot be read: {exc}") from None
 
 
 class ConfigError(LifError, ValueError):
@@ -230,39 +217,6 @@ def _field_types(section: str) -> dict[str, Any]:
     return get_type_hints(_section_types()[section])
 
 
-def _coerce(value: Any, t: Any, key: str) -> Any:
-    """A TOML value checked against a field type (int -> float allowed; a list of str -> tuple)."""
-    if t is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if t == tuple[str, ...]:
-        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{key} must be a list of strings, got {type(value).__name__} {value!r}")
-        return tuple(value)
-    if not isinstance(value, t) or (t is int and isinstance(value, bool)):
-        raise ConfigError(f"{key} must be {t.__name__}, got {type(value).__name__} {value!r}")
-    if t is float and not math.isfinite(value):
-        raise ConfigError(f"{key} must be a finite number, got {value!r}")
-    return value
-
-
-def _build(raw: Mapping[str, Any]) -> EdgeConfig:
-    unknown = sorted(set(raw) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(f"unknown table(s) {', '.join(unknown)}; allowed: {', '.join(SECTIONS)}")
-    sections = {}
-    for name, cls in _section_types().items():
-        values = raw.get(name, {})
-        if not isinstance(values, dict):
-            raise ConfigError(f"{name} must be a table ([{name}]), got {type(values).__name__}")
-        hints = get_type_hints(cls)
-        bad = sorted(set(values) - set(hints))
-        if bad:
-            raise ConfigError(f"unknown key(s) {', '.join(f'{name}.{k}' for k in bad)}; "
-                              f"[{name}] has {', '.join(hints)}")
-        sections[name] = cls(**{k: _coerce(v, hints[k], f"{name}.{k}") for k, v in values.items()})
-    return EdgeConfig(**sections)
-
-
 def parse_override_value(key: str, text: str) -> Any:
     """An override's text as the type of the field ``key`` (``"section.name"``); ConfigError if it is not."""
     section, _, name = key.partition(".")
@@ -287,7 +241,7 @@ def parse_override_value(key: str, text: str) -> Any:
             return float(s)
         if t == tuple[str, ...]:
             if s.startswith("["):
-                return tuple(_coerce(tomllib.loads(f"v = {s}")["v"], t, key))
+                return tuple(coerce(tomllib.loads(f"v = {s}")["v"], t, key, ConfigError))
             return tuple(p.strip() for p in s.split(",") if p.strip())
     except (ValueError, tomllib.TOMLDecodeError):
         kind = "a list of strings (a,b or [\"a\", \"b\"])" if t == tuple[str, ...] else t.__name__
@@ -324,10 +278,8 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, str] | N
             raise ConfigError(f"{where}: {section} must be a table")
         table[name] = list(value) if isinstance(value, tuple) else value
     try:
-        return _build(raw)
+        return build(EdgeConfig, raw, ConfigError)
     except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
-    except TypeError as exc:  # a dataclass refusing its arguments: should not happen after the checks
         raise ConfigError(f"{where}: {exc}") from None
 
 

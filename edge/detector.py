@@ -19,7 +19,7 @@ the wire carries only results, which is what lets a heterogeneous swarm fuse.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -48,6 +48,13 @@ class Perception:
     origin_xy_world_m: F64  # the BEV frame's origin: the UAV's ground point
     bev_feat: NDArray[np.float32] | None = None  # (1, C, H, W) for the fusion model
     latency_ms: dict[str, float] = field(default_factory=dict)
+    shared: FrameResults | None = None  # what the node answers with, when not ``results`` (see below)
+
+    @property
+    def shared_results(self) -> FrameResults:
+        """The results this frame's answers draw from: ``results``, unless a detector shares something else
+        (the benchmarks' condition of a peer whose pose is off or whose view is old)."""
+        return self.results if self.shared is None else self.shared
 
 
 @dataclass(frozen=True)
@@ -233,6 +240,35 @@ class LifOnnxDetector(LifDetector):
                          bobev_layout=fmeta.get("bobev_layout", "offset") if fmeta else "offset")
 
 
+def _no_encoder(feeds: dict[str, NDArray[np.float32]]) -> Sequence[NDArray[np.float32]]:
+    raise RuntimeError("a RecordedDetector replays its encoder's outputs and runs no encoder")
+
+
+class RecordedDetector(LifDetector):
+    """A LIF detector whose encoder already ran: :meth:`perceive` replays recorded perceptions in order,
+    and :meth:`fuse` is :class:`LifDetector`'s (the fusion runner, or late fusion without one).
+
+    The benchmarks and stage 2 record the encoder once per split (the stage-1 cache) and then run the
+    node's own steps over it as often as they need: the same node code whether the encoder is computed
+    or replayed. A perception for another pose than the node's is an error (the replay is out of step).
+    """
+
+    def __init__(self, meta: dict[str, Any], perceptions: Iterable[Perception], fusion: Runner | None, name: str,
+                 bobev_layout: str = "offset") -> None:
+        super().__init__(meta, _no_encoder, fusion, name, bobev_layout)
+        self._replay = iter(perceptions)
+
+    def perceive(self, images_bgr: Sequence[NDArray[np.uint8]], cameras: Sequence[Camera],
+                 origin_xy_world_m: F64) -> Perception:
+        p = next(self._replay, None)
+        if p is None:
+            raise ValueError(f"{self.name}: no recorded frame left to replay")
+        if not np.allclose(p.origin_xy_world_m, np.asarray(origin_xy_world_m, np.float64)[:2], atol=1e-6):
+            raise ValueError(f"{self.name}: the recorded frame is at {p.origin_xy_world_m}, the node at "
+                             f"{np.asarray(origin_xy_world_m)[:2]}: the replay is out of step")
+        return p
+
+
 # what a box-only detector returns for one frame: boxes (N, 7) world, scores (N,),
 # projected 2D centres (K, 2) world and their confidences (K,) (may be empty)
 BoxFn = Callable[[Sequence[NDArray[np.uint8]], Sequence[Camera], F64], tuple[F64, F64, F64, F64]]
@@ -242,7 +278,7 @@ class BoxDetectorAdapter:
     """Any detector that emits boxes, as a node's detector: it shares its boxes and late-fuses.
 
     ``detect(images_bgr, cameras, origin_xy_world_m)`` returns (boxes_world (N, 7), scores (N,),
-    centres_xy_world (K, 2), centre_confidences (K,)). The heatmap S its requests are computed
+    centres_xy_world_m (K, 2), centre_confidences (K,)). The heatmap S its requests are computed
     from is its boxes' anti-aliased footprints (the BoBEV score channel), so it asks its peers
     about everything it did not see.
     """
@@ -276,6 +312,6 @@ def encoder_boxes(detector: LifOnnxDetector) -> BoxFn:
     def detect(images_bgr: Sequence[NDArray[np.uint8]], cameras: Sequence[Camera],
                origin_xy_world_m: F64) -> tuple[F64, F64, F64, F64]:
         r = detector.perceive(images_bgr, cameras, origin_xy_world_m).results
-        return r.boxes_world, r.box_scores, r.centres_xy_world, r.centre_scores
+        return r.boxes_world, r.box_scores, r.centres_xy_world_m, r.centre_scores
 
     return detect

@@ -60,9 +60,6 @@ RANKINGS = (RANKING_UNCERTAINTY, RANKING_OBJECTNESS)
 MAX_FRAME_BOXES = codec.MAX_PARTS * codec.MAX_BOXES_PER_PACKET
 MAX_FRAME_CENTRES = codec.MAX_PARTS * codec.MAX_CENTERS_PER_PACKET
 
-_POS_HALF_CODES = 1 << 13  # 14-bit signed x, y offsets
-_Z_HALF_CODES = 1 << 9  # 10-bit signed z
-
 
 @dataclass(frozen=True)
 class ExchangeConfig:
@@ -177,33 +174,6 @@ def _wire_bytes(n_centres: int, n_boxes: int) -> int:
     return frame_wire_bytes(n_centres, n_boxes, signed=True)
 
 
-def _offset_codable(values_m: F64, origin_m: float, half_codes: int) -> NDArray[np.bool_]:
-    """Whether world coordinates encode as offsets from ``origin_m`` (codec's own rounding, 1 cm origin)."""
-    o_cm = np.rint(origin_m / codec.ORIGIN_STEP_M)
-    with np.errstate(invalid="ignore", over="ignore"):
-        q = np.rint((values_m - o_cm * codec.ORIGIN_STEP_M) / codec.POS_STEP_M)
-        # one code of margin at each end: the codec's own float path may round the boundary the other way
-        return np.isfinite(q) & (q >= -half_codes + 1) & (q <= half_codes - 2)
-
-
-def _codable_boxes(boxes_world: F64, scores: F64, origin: F64) -> NDArray[np.bool_]:
-    ok = np.all(np.isfinite(boxes_world), axis=1) & np.isfinite(scores)
-    ok &= _offset_codable(boxes_world[:, 0], origin[0], _POS_HALF_CODES)
-    ok &= _offset_codable(boxes_world[:, 1], origin[1], _POS_HALF_CODES)
-    with np.errstate(invalid="ignore"):
-        qz = np.rint(boxes_world[:, 2] / codec.POS_STEP_M)
-        ok &= (qz >= -_Z_HALF_CODES + 1) & (qz <= _Z_HALF_CODES - 2)
-        ok &= np.all(boxes_world[:, 3:6] > 0, axis=1)
-    return ok
-
-
-def _codable_centres(xy_world: F64, confs: F64, origin: F64) -> NDArray[np.bool_]:
-    ok = np.all(np.isfinite(xy_world), axis=1) & np.isfinite(confs)
-    ok &= _offset_codable(xy_world[:, 0], origin[0], _POS_HALF_CODES)
-    ok &= _offset_codable(xy_world[:, 1], origin[1], _POS_HALF_CODES)
-    return ok
-
-
 def _own_certainty(xy_world: F64, scores: F64, own_u: NDArray[np.float32], grid: BevGrid, origin: F64,
                    phi: float) -> F64:
     """1 - U_j at each item's own BEV cell; outside the own grid, 1 - U of the item's own score (|s - φ|)."""
@@ -274,13 +244,13 @@ def select_answer(results: FrameResults, own_uncertainty: ArrayLike, grid: BevGr
 
     boxes = np.asarray(results.boxes_world, dtype=np.float64).reshape(-1, 7)
     b_scores = np.asarray(results.box_scores, dtype=np.float64).reshape(-1)
-    centres = np.asarray(results.centres_xy_world, dtype=np.float64).reshape(-1, 2)
+    centres = np.asarray(results.centres_xy_world_m, dtype=np.float64).reshape(-1, 2)
     c_scores = np.asarray(results.centre_scores, dtype=np.float64).reshape(-1)
     with np.errstate(invalid="ignore"):
         b_cand = b_scores >= cfg.min_box_score
         c_cand = c_scores >= cfg.min_centre_score
-    b_ok = b_cand & _codable_boxes(boxes, b_scores, origin)
-    c_ok = c_cand & _codable_centres(centres, c_scores, origin)
+    b_ok = b_cand & codec.codable_boxes(boxes, b_scores, origin)
+    c_ok = c_cand & codec.codable_centers(centres, c_scores, origin)
     skipped = int(b_cand.sum() - b_ok.sum() + c_cand.sum() - c_ok.sum())
     b_idx, c_idx = np.flatnonzero(b_ok), np.flatnonzero(c_ok)
     xy = np.concatenate([boxes[b_idx, :2], centres[c_idx]])
@@ -319,7 +289,7 @@ def select_answer(results: FrameResults, own_uncertainty: ArrayLike, grid: BevGr
 def answer_messages(results: FrameResults, selection: Selection, origin_xy_world_m: ArrayLike, t_capture_us: int,
                     frame_seq: int) -> list[Any]:
     """The selection as MAVLink messages: LIF_BOXES_3D / LIF_CENTERS_2D of this frame, positions relative to the
-    sender's BEV origin ``origin_xy_world_m`` (world metres; z stays world z).
+    sender's BEV origin ``origin_xy_world_m`` on the wire (world metres; z stays world z).
 
     An empty selection that fits the budget gives one empty LIF_BOXES_3D packet (peers learn the frame ran);
     a selection with ``wire_bytes == 0`` gives ``[]`` (nothing is sent). ``t_capture_us``/``frame_seq`` are
@@ -330,54 +300,8 @@ def answer_messages(results: FrameResults, selection: Selection, origin_xy_world
     o = np.asarray(origin_xy_world_m, dtype=np.float64).reshape(-1)[:2]
     bi = np.asarray(selection.box_indices, dtype=np.int64)
     ci = np.asarray(selection.centre_indices, dtype=np.int64)
-    boxes_bev = np.asarray(results.boxes_world, dtype=np.float64).reshape(-1, 7)[bi].copy()
-    boxes_bev[:, :2] -= o
-    centres_bev = np.asarray(results.centres_xy_world, dtype=np.float64).reshape(-1, 2)[ci] - o
-    return codec.encode_frame(boxes_bev, np.asarray(results.box_scores, dtype=np.float64)[bi], centres_bev,
+    return codec.encode_frame(np.asarray(results.boxes_world, dtype=np.float64).reshape(-1, 7)[bi],
+                              np.asarray(results.box_scores, dtype=np.float64)[bi],
+                              np.asarray(results.centres_xy_world_m, dtype=np.float64).reshape(-1, 2)[ci],
                               np.asarray(results.centre_scores, dtype=np.float64)[ci], o, int(t_capture_us),
                               int(frame_seq))
-
-
-def decoded_request(heatmap: ArrayLike, grid: BevGrid, origin_xy_world_m: ArrayLike, cfg: ExchangeConfig,
-                    t_capture_us: int = 1, frame_seq: int = 0) -> tuple[codec.UncertaintyRequest, int]:
-    """A UAV's request as its peers decode it (:func:`build_request` through the codec) and its signed wire bytes.
-
-    With :func:`decoded_answer`, the exchange without radios: the node's own build -> select -> encode ->
-    decode steps, so that training and the benchmarks see what a node receives (selected, quantised).
-    """
-    msg, _ = build_request(heatmap, grid, origin_xy_world_m, t_capture_us, frame_seq, cfg)
-    request = codec.decode_message(msg)
-    if not isinstance(request, codec.UncertaintyRequest):  # our own encoder's output: a bug, not bad input
-        raise RuntimeError("an encoded uncertainty request did not decode")
-    return request, message_wire_bytes([msg])
-
-
-def decoded_answer(results: FrameResults, origin_xy_world_m: ArrayLike, requests: Sequence[codec.UncertaintyRequest],
-                   grid: BevGrid, cfg: ExchangeConfig, request_bytes: int = 0, t_capture_us: int = 1,
-                   frame_seq: int = 0) -> tuple[F64, F64, F64, F64, Selection]:
-    """A UAV's broadcast answer to the ``requests`` it heard, as its peers decode it.
-
-    The UAV (its ``results`` and BEV origin) ranks with its own U (from ``results.heatmap``) and
-    spends what ``cfg.budget_bytes`` leaves after its own request (``request_bytes``); the messages of
-    :func:`answer_messages` go through the codec's decoders. Returns the received (boxes_world (N, 7),
-    scores (N,), centres_xy_world (K, 2), confidences (K,)) and the :class:`Selection`.
-    """
-    sel = select_answer(results, uncertainty(results.heatmap, cfg.phi), grid, origin_xy_world_m, requests, cfg,
-                        budget_left(cfg, request_bytes))
-    parts = [codec.decode_message(m) for m in answer_messages(results, sel, origin_xy_world_m, t_capture_us,
-                                                               frame_seq)]
-    return (*received_items(parts), sel)
-
-
-def received_items(parts: Sequence[object]) -> tuple[F64, F64, F64, F64]:
-    """Decoded parts -> (boxes_world (N, 7), scores (N,), centres_xy_world (K, 2), confidences (K,)), in order;
-    anything that is not a box or centre part (None for a part that failed to decode, a request) is skipped."""
-    boxes, scores, centres, confs = [np.zeros((0, 7))], [np.zeros(0)], [np.zeros((0, 2))], [np.zeros(0)]
-    for part in parts:
-        if isinstance(part, codec.BoxesPart):
-            boxes.append(part.boxes_world)
-            scores.append(part.scores)
-        elif isinstance(part, codec.CentersPart):
-            centres.append(part.centers_world_xy_m)
-            confs.append(part.confidences)
-    return np.concatenate(boxes), np.concatenate(scores), np.concatenate(centres), np.concatenate(confs)

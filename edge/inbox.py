@@ -7,17 +7,19 @@ time, ``now_us`` the receiver's clock when the item arrived).
 
 Every part of a frame is usable alone (the codec makes each packet self-contained), so nothing waits for a
 frame to complete: a lost part only loses its own records. Kept per sender: its frames (box and centre parts
-keyed by ``(t_capture_us, frame_seq)``), its requests and its latest node status. Memory: at most
-``max_frames`` frames and requests together (each frame at most 255 box + 255 centre parts), beyond that the
-oldest capture of the sender holding the most is evicted, so one flooding peer cannot push the others out;
-plus one status and one last-heard time per sysid (at most 256).
+keyed by ``(t_capture_us, frame_seq)``), its requests and its latest node status. Frames and requests are held
+by one :class:`~lifcore.mavlink.collector.PartCollector` (a request is a one-part frame on its own channel).
+Memory: at most ``max_frames`` frames and requests together (each frame at most 255 box + 255 centre parts),
+beyond that the oldest capture of the sender holding the most is evicted, so one flooding peer cannot push the
+others out; plus one status and one last-heard time per sysid (at most 256).
 
 Dropped items are counted in :attr:`PeerInbox.counters` by reason: ``own`` (our own sysid: an echo),
 ``no_sender`` (sysid 0: not from the air), ``stale`` (captured more than ``max_age_us`` before now),
 ``future`` (more than ``max_future_us`` after now), ``duplicate`` (the same part or request already held: the
 radio duplicates packets), ``fused_for_gcs`` (LIF_FUSED_BOXES are for the ground station), ``evicted`` (parts
-and requests dropped by the memory bound) and ``invalid`` (not a decoded LIF item). Kept items are counted
-by kind in :attr:`PeerInbox.accepted`.
+and requests dropped by the memory bound), ``inconsistent`` (a part whose part_count disagrees with the one its
+frame's first part of that kind announced) and ``invalid`` (not a decoded LIF item, or a part index outside
+its part_count). Kept items are counted by kind in :attr:`PeerInbox.accepted`.
 """
 
 from __future__ import annotations
@@ -29,27 +31,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifcore.mavlink.codec import BoxesPart, CentersPart, Decoded, NodeStatus, UncertaintyRequest
+from lifcore.mavlink.collector import KEPT, FrameKey, PartCollector
 
 F64 = NDArray[np.float64]
 
-DROP_REASONS = ("own", "no_sender", "stale", "future", "duplicate", "fused_for_gcs", "evicted", "invalid")
-
-
-@dataclass
-class _Frame:
-    """The parts of one sender frame held so far."""
-
-    t_capture_us: int
-    frame_seq: int
-    boxes: dict[int, BoxesPart] = field(default_factory=dict)
-    centres: dict[int, CentersPart] = field(default_factory=dict)
-    box_part_count: int = 0
-    centre_part_count: int = 0
-    last_arrival_us: int = 0
-
-    @property
-    def n_parts(self) -> int:
-        return len(self.boxes) + len(self.centres)
+DROP_REASONS = ("own", "no_sender", "stale", "future", "duplicate", "fused_for_gcs", "evicted", "inconsistent",
+                "invalid")
+REQUEST = "request"  # the collector channel of requests (a sender's answer parts use the default channel)
+BOXES, CENTRES, REQUESTS = "boxes_3d", "centers_2d", "uncertainty_request"  # the collector streams: item kinds
 
 
 @dataclass(frozen=True)
@@ -91,16 +80,15 @@ def _valid(item: object) -> bool:
             return (_is_uint(item.sender_sysid, 255) and _is_uint(item.t_capture_us, 2**64 - 1)
                     and _is_uint(item.frame_seq, 2**16 - 1)
                     and isinstance(item.mask, np.ndarray) and item.mask.ndim == 2)
-        if isinstance(item, BoxesPart | CentersPart):
+        if isinstance(item, BoxesPart | CentersPart):  # part index and count: checked by the collector
             h = item.header
             if not (_is_uint(h.sender_sysid, 255) and _is_uint(h.t_capture_us, 2**64 - 1)
-                    and _is_uint(h.frame_seq, 2**16 - 1) and _is_uint(h.part_index, 254)
-                    and _is_uint(h.part_count, 255)):
+                    and _is_uint(h.frame_seq, 2**16 - 1)):
                 return False
             if isinstance(item, BoxesPart):
                 b, s = np.asarray(item.boxes_world), np.asarray(item.scores)
                 return b.ndim == 2 and b.shape[1] == 7 and s.shape == (len(b),)
-            c, s = np.asarray(item.centers_world_xy_m), np.asarray(item.confidences)
+            c, s = np.asarray(item.centres_xy_world_m), np.asarray(item.confidences)
             return c.ndim == 2 and c.shape[1] == 2 and s.shape == (len(c),)
     except Exception:  # a malformed object must cost one item, not the node
         return False
@@ -119,27 +107,31 @@ class PeerInbox:
         self.max_age_us = int(max_age_us)
         self.max_future_us = int(max_future_us)
         self.max_frames = int(max_frames)
-        self.counters: Counter[str] = Counter()  # drops by reason (DROP_REASONS)
         self.accepted: Counter[str] = Counter()  # kept items by kind
-        self._frames: dict[int, dict[tuple[int, int], _Frame]] = {}
-        self._requests: dict[int, dict[tuple[int, int], tuple[UncertaintyRequest, int]]] = {}
+        self._drops: Counter[str] = Counter()  # the inbox's own drop reasons; the collector counts the rest
+        self._held: PartCollector[BoxesPart | CentersPart | UncertaintyRequest] = PartCollector(
+            self.max_frames, self.max_age_us, streams=(BOXES, CENTRES, REQUESTS))
         self._status: dict[int, tuple[NodeStatus, int]] = {}
         self._last_heard: dict[int, int] = {}
 
+    @property
+    def counters(self) -> Counter[str]:
+        """Dropped items by reason (:data:`DROP_REASONS`; evictions count the parts they drop), a fresh copy."""
+        return self._drops + self._held.counters
+
     def __len__(self) -> int:
         """Frames and requests held (what ``max_frames`` bounds)."""
-        return sum(map(len, self._frames.values())) + sum(map(len, self._requests.values()))
+        return len(self._held)
 
     @property
     def n_items(self) -> int:
         """Box parts, centre parts and requests held (node statuses not included)."""
-        return sum(f.n_parts for fr in self._frames.values() for f in fr.values()) + \
-            sum(map(len, self._requests.values()))
+        return self._held.n_parts
 
     # --- input ---------------------------------------------------------------------------------------------------
 
-    def _drop(self, reason: str, n: int = 1) -> bool:
-        self.counters[reason] += n
+    def _drop(self, reason: str) -> bool:
+        self._drops[reason] += 1
         return False
 
     def add(self, item: Decoded, now_us: int) -> bool:
@@ -162,82 +154,31 @@ class PeerInbox:
             return self._keep(sender, item.kind, now)
         if isinstance(item, BoxesPart) and item.fused:
             return self._drop("fused_for_gcs")
-        t = int(item.t_capture_us if isinstance(item, UncertaintyRequest) else item.header.t_capture_us)
-        if t < now - self.max_age_us:
-            return self._drop("stale")
-        if t > now + self.max_future_us:
-            return self._drop("future")
         if isinstance(item, UncertaintyRequest):
-            reqs = self._requests.setdefault(sender, {})
-            key = (t, int(item.frame_seq))
-            if key in reqs:
-                return self._drop("duplicate")
-            reqs[key] = (item, now)
-            return self._bound(now, ("request", sender, key)) and self._keep(sender, item.kind, now)
-        h = item.header
-        key = (t, int(h.frame_seq))
-        frames = self._frames.setdefault(sender, {})
-        frame = frames.get(key)
-        if frame is None:
-            frame = frames[key] = _Frame(t, int(h.frame_seq))
-        parts: dict = frame.boxes if isinstance(item, BoxesPart) else frame.centres
-        if int(h.part_index) in parts:
-            return self._drop("duplicate")
-        parts[int(h.part_index)] = item
-        if isinstance(item, BoxesPart):
-            frame.box_part_count = max(frame.box_part_count, int(h.part_count))
+            key = FrameKey(sender, int(item.t_capture_us), int(item.frame_seq), REQUEST)
+            index, count = 0, 1
         else:
-            frame.centre_part_count = max(frame.centre_part_count, int(h.part_count))
-        frame.last_arrival_us = max(frame.last_arrival_us, now)
-        return self._bound(now, ("frame", sender, key)) and self._keep(sender, item.kind, now)
+            key = FrameKey(sender, int(item.header.t_capture_us), int(item.header.frame_seq))
+            index, count = item.header.part_index, item.header.part_count
+        if key.t_capture_us > now + self.max_future_us:
+            return self._drop("future")
+        # stale (older than max_age_us), duplicate, inconsistent, invalid index and evicted: counted by the collector
+        if self._held.add(key, item, index, count, now, stream=item.kind) not in KEPT:
+            return False
+        return self._keep(sender, item.kind, now)
 
     def _keep(self, sender: int, kind: str, now: int) -> bool:
         self.accepted[kind] += 1
         self._last_heard[sender] = max(self._last_heard.get(sender, now), now)
         return True
 
-    def _bound(self, now: int, added: tuple[str, int, tuple[int, int]]) -> bool:
-        """Enforce ``max_frames``; False if the entry just added was the one evicted."""
-        if len(self) <= self.max_frames:
-            return True
-        self.prune(now)
-        added_kept = True
-        while len(self) > self.max_frames:
-            sizes = {s: len(self._frames.get(s, {})) + len(self._requests.get(s, {}))
-                     for s in set(self._frames) | set(self._requests)}
-            sender = max(sizes, key=lambda s: (sizes[s], s))
-            cands = [(k, "frame") for k in self._frames.get(sender, {})]
-            cands += [(k, "request") for k in self._requests.get(sender, {})]
-            key, what = min(cands)  # oldest capture time (then frame_seq; frames before requests)
-            if what == "frame":
-                frame = self._frames[sender].pop(key)
-                self._drop("evicted", frame.n_parts)
-            else:
-                self._requests[sender].pop(key)
-                self._drop("evicted")
-            if (what, sender, key) == added:
-                added_kept = False
-        self._forget_empty()
-        return added_kept
-
-    def _forget_empty(self) -> None:
-        for table in (self._frames, self._requests):
-            for s in [s for s, v in table.items() if not v]:
-                del table[s]
-
     def prune(self, now_us: int) -> None:
         """Forget frames and requests captured more than ``max_age_us`` before ``now_us``, and statuses that
         arrived that long ago (the last-heard times stay, for :meth:`peers_heard`)."""
+        self._held.prune(now_us)
         oldest = int(now_us) - self.max_age_us
-        for frames in self._frames.values():
-            for k in [k for k in frames if k[0] < oldest]:
-                del frames[k]
-        for reqs in self._requests.values():
-            for k in [k for k in reqs if k[0] < oldest]:
-                del reqs[k]
         for s in [s for s, (_, arrival) in self._status.items() if arrival < oldest]:
             del self._status[s]
-        self._forget_empty()
 
     # --- output --------------------------------------------------------------------------------------------------
 
@@ -246,11 +187,12 @@ class PeerInbox:
         by ascending sysid."""
         t, tol = int(t_capture_us), int(tolerance_us)
         out = []
-        for sender in sorted(self._requests):
-            near = [(k[0], arrival, k[1]) for k, (_, arrival) in self._requests[sender].items() if abs(k[0] - t) <= tol]
-            if near:
-                best = max(near)
-                out.append(self._requests[sender][(best[0], best[2])][0])
+        for sender in self._held.senders():
+            near = [f for f in self._held.frames(sender)
+                    if f.key.channel == REQUEST and abs(f.key.t_capture_us - t) <= tol]
+            if near:  # the latest capture (then arrival, then frame_seq)
+                best = max(near, key=lambda f: (f.key.t_capture_us, f.first_arrival_us, f.key.frame_seq))
+                out.append(best.parts_of(REQUESTS)[0])
         return out
 
     def collect(self, t_capture_us: int, tolerance_us: int) -> PeerData:
@@ -259,28 +201,27 @@ class PeerInbox:
         t, tol = int(t_capture_us), int(tolerance_us)
         boxes, scores, pts, confs = [], [], [], []
         peers, counts, arrival, t_cap, missing = [], {}, {}, {}, {}
-        for sender in sorted(self._frames):
-            near = [f for f in self._frames[sender].values() if abs(f.t_capture_us - t) <= tol]
+        for sender in self._held.senders():
+            near = [f for f in self._held.frames(sender)
+                    if f.key.channel != REQUEST and abs(f.key.t_capture_us - t) <= tol]
             if not near:
                 continue
-            f = min(near, key=lambda f: (abs(f.t_capture_us - t), -f.t_capture_us, -f.n_parts, f.frame_seq))
+            f = min(near, key=lambda f: (abs(f.key.t_capture_us - t), -f.key.t_capture_us, -f.n_parts,
+                                         f.key.frame_seq))
             nb = nc = 0
-            for k in sorted(f.boxes):
-                p = f.boxes[k]
+            for p in f.parts_of(BOXES):
                 boxes.append(np.asarray(p.boxes_world, dtype=np.float64).reshape(-1, 7))
                 scores.append(np.asarray(p.scores, dtype=np.float64).reshape(-1))
                 nb += len(p.scores)
-            for k in sorted(f.centres):
-                p = f.centres[k]
-                pts.append(np.asarray(p.centers_world_xy_m, dtype=np.float64).reshape(-1, 2))
+            for p in f.parts_of(CENTRES):
+                pts.append(np.asarray(p.centres_xy_world_m, dtype=np.float64).reshape(-1, 2))
                 confs.append(np.asarray(p.confidences, dtype=np.float64).reshape(-1))
                 nc += len(p.confidences)
             peers.append(sender)
             counts[sender] = (nb, nc)
             arrival[sender] = f.last_arrival_us
-            t_cap[sender] = f.t_capture_us
-            missing[sender] = (max(f.box_part_count - len(f.boxes), 0) if f.boxes else 0) + \
-                (max(f.centre_part_count - len(f.centres), 0) if f.centres else 0)
+            t_cap[sender] = f.key.t_capture_us
+            missing[sender] = f.missing_parts  # announced by part_count, per kind that arrived
 
         def cat(xs: list[F64], shape: tuple[int, ...]) -> F64:
             return np.concatenate(xs) if xs else np.zeros(shape)

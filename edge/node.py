@@ -36,17 +36,13 @@ from edge.detector import Detector, Fused, Perception
 from edge.exchange import ExchangeConfig, Selection, answer_messages, budget_left, build_request, select_answer
 from edge.inbox import PeerData, PeerInbox
 from lifcore.camera import Camera
+from lifcore.clock import now_us
 from lifcore.mavlink import codec
 from lifcore.mavlink.secure_link import SecureLink
 
 F64 = NDArray[np.float64]
 LIF_NODE_STATE_RUNNING, LIF_NODE_STATE_DEGRADED = 1, 2
 RECENT_FRAMES = 32  # frames behind the status message's rate and latency
-
-
-def now_us() -> int:
-    """Local Unix time, µs (the synchronised clock the pose source maps to)."""
-    return time.time_ns() // 1000
 
 
 @dataclass
@@ -222,10 +218,10 @@ class EdgeNode:
         tol = self.timing.match_tolerance_ms * 1000
         requests = self.inbox.requests_for(st.t_capture_us, tol)
         left = budget_left(self.exchange, st.bytes_out["request"])
-        sel = select_answer(st.perception.results, st.uncertainty, self.detector.grid,
-                            st.perception.origin_xy_world_m, requests, self.exchange, left)
-        msgs = answer_messages(st.perception.results, sel, st.perception.origin_xy_world_m, st.t_capture_us,
-                               st.frame_seq)
+        shared = st.perception.shared_results
+        sel = select_answer(shared, st.uncertainty, self.detector.grid, st.perception.origin_xy_world_m, requests,
+                            self.exchange, left)
+        msgs = answer_messages(shared, sel, st.perception.origin_xy_world_m, st.t_capture_us, st.frame_seq)
         st.latency_ms["select"] = (time.perf_counter() - t0) * 1e3
         self._send(self.link, msgs, "answer", st)
         st.selection = sel
@@ -241,15 +237,12 @@ class EdgeNode:
 
     def _report(self, st: FrameState, fused: Fused) -> None:
         origin = st.perception.origin_xy_world_m
-        b = fused.boxes_world.copy()
-        b[:, :2] -= origin
-        try:
-            msgs = codec.encode_fused_boxes(b, fused.scores, origin, st.t_capture_us, st.frame_seq)
-        except ValueError as exc:  # a box the codec cannot carry (far outside the grid): send the rest
+        keep = codec.codable_boxes(fused.boxes_world, fused.scores, origin)
+        if not keep.all():  # a box the codec cannot carry (far outside the grid, NaN): send the rest
             self.counters["gcs_encode_errors"] += 1
-            keep = (np.abs(b[:, :2]) < 160.0).all(axis=1) & (np.abs(b[:, 2]) < 10.0)
-            msgs = codec.encode_fused_boxes(b[keep], fused.scores[keep], origin, st.t_capture_us, st.frame_seq)
-            self.counters[f"gcs_dropped_boxes:{type(exc).__name__}"] += int((~keep).sum())
+            self.counters["gcs_dropped_boxes:ValueError"] += int((~keep).sum())
+        msgs = codec.encode_fused_boxes(fused.boxes_world[keep], fused.scores[keep], origin, st.t_capture_us,
+                                        st.frame_seq)
         self._send(self.gcs_link or self.link, msgs, "gcs", st)
 
     def _record(self, st: FrameState, fused: Fused, peers: PeerData) -> FrameRecord:

@@ -37,7 +37,7 @@ class FrameResults:
 
     boxes_world: F64  # (N, 7)
     box_scores: F64  # (N,)
-    centres_xy_world: F64  # (K, 2) projected 2D centres on z = CAR_HEIGHT_PRIOR_M
+    centres_xy_world_m: F64  # (K, 2) projected 2D centres on z = CAR_HEIGHT_PRIOR_M
     centre_scores: F64  # (K,)
     centre_camera: NDArray[np.int64]  # (K,) camera index each centre came from
     heatmap: NDArray[np.float32]  # (H, W) single-agent S, for the uncertainty map
@@ -77,7 +77,7 @@ def single_agent_results(
     return FrameResults(
         boxes_world=boxes_world,
         box_scores=scores,
-        centres_xy_world=np.concatenate(pts) if pts else np.zeros((0, 2)),
+        centres_xy_world_m=np.concatenate(pts) if pts else np.zeros((0, 2)),
         centre_scores=np.concatenate(confs) if confs else np.zeros(0),
         centre_camera=np.concatenate(cams).astype(np.int64) if cams else np.zeros(0, np.int64),
         heatmap=np.asarray(heatmap[0], dtype=np.float32),

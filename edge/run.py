@@ -23,7 +23,8 @@ from typing import Any
 
 from edge.camera import CameraFrame
 from edge.config import EdgeConfig
-from edge.node import EdgeNode, FrameRecord, now_us
+from edge.node import EdgeNode, FrameRecord
+from lifcore.clock import now_us
 
 POSE_WAIT_US = 300_000  # a capture time the pose buffer does not cover yet: wait this long for telemetry
 IDLE_POLL_S = 0.01

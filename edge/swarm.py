@@ -13,24 +13,27 @@ form of the same steps is ``lif edge run``.
 
 from __future__ import annotations
 
+import heapq
 import time
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from edge.camera import ReplayCameraSource
+from edge.camera import CameraFrame, ReplayCameraSource
 from edge.config import TimingConfig
 from edge.detector import BoxDetectorAdapter, Detector, LifOnnxDetector, encoder_boxes
 from edge.exchange import ExchangeConfig
 from edge.model_files import fusion_file, int8_file
 from edge.node import EdgeNode, FrameRecord
+from lifcore.link_model import LinkModel, LinkParams, link_rng
 from lifcore.mavlink.secure_link import SecureLink
 from lifcore.metrics.detection import EgoKey, in_bev_range, protocol_view, score_by_ego
 
+F64 = NDArray[np.float64]
 DEFAULT_MODELS = Path(__file__).resolve().parent / "models" / "default"
 SWARM_KEY = bytes(range(32))  # in-memory links only; a real swarm loads its key file
 HETEROGENEOUS = "full,full-int8,bobev,vpe-int8,boxes-int8"
@@ -55,15 +58,44 @@ def make_detector(spec: str, model_dir: str | Path = DEFAULT_MODELS, threads: in
 
 
 class MemoryBus:
-    """A broadcast medium in memory: a datagram one endpoint sends reaches every other endpoint."""
+    """A broadcast medium in memory: a datagram one endpoint sends reaches every other endpoint.
 
-    def __init__(self) -> None:
+    Each directed link goes through the radio emulator's model (:class:`~lifcore.link_model.LinkModel`:
+    loss, bursts, latency, jitter, duplication, a byte-rate cap) when ``link`` is given, seeded per link
+    (:func:`~lifcore.link_model.link_rng`) so a run is reproducible; without it every datagram arrives
+    at once, exactly once. Time is the swarm's ``clock`` (µs): a datagram is received once the clock has
+    reached its arrival time.
+    """
+
+    def __init__(self, clock: Callable[[], int] | None = None, link: LinkParams | None = None, seed: int = 0) -> None:
         self.endpoints: list[MemoryTransport] = []
+        self.clock = clock or (lambda: 0)
+        self.link = link
+        self.seed = seed
+        self.links: dict[tuple[int, int], LinkModel] = {}
+        self._order = 0  # FIFO among datagrams that arrive at the same µs
 
     def endpoint(self) -> MemoryTransport:
-        t = MemoryTransport(self)
+        t = MemoryTransport(self, len(self.endpoints))
         self.endpoints.append(t)
         return t
+
+    def carry(self, src: int, data: bytes) -> None:
+        """Offer one datagram of endpoint ``src`` to every other endpoint's link."""
+        now_us = self.clock()
+        for t in self.endpoints:
+            if t.index == src:
+                continue
+            if self.link is None:
+                arrivals = [now_us]
+            else:
+                model = self.links.get((src, t.index))
+                if model is None:
+                    model = self.links[(src, t.index)] = LinkModel(self.link, link_rng(self.seed, src, t.index))
+                arrivals = [round(s * 1e6) for s in model.deliveries(now_us / 1e6, len(data))]
+            for a in arrivals:
+                heapq.heappush(t.pending, (a, self._order, bytes(data)))
+                self._order += 1
 
 
 class MemoryTransport:
@@ -71,23 +103,44 @@ class MemoryTransport:
 
     is_datagram = True
 
-    def __init__(self, bus: MemoryBus) -> None:
+    def __init__(self, bus: MemoryBus, index: int) -> None:
         self.bus = bus
-        self.queue: deque[bytes] = deque()
+        self.index = index
+        self.pending: list[tuple[int, int, bytes]] = []  # heap of (arrival µs, order, datagram)
         self.bytes_sent = 0
 
     def send(self, data: bytes) -> bool:
         self.bytes_sent += len(data)
-        for t in self.bus.endpoints:
-            if t is not self:
-                t.queue.append(bytes(data))
+        self.bus.carry(self.index, data)
         return True
 
     def recv(self, timeout_s: float) -> bytes:
-        return self.queue.popleft() if self.queue else b""
+        """The next datagram that has arrived by the bus clock, or b"" (never waits: the clock is simulated)."""
+        if self.pending and self.pending[0][0] <= self.bus.clock():
+            return heapq.heappop(self.pending)[2]
+        return b""
 
     def close(self) -> None:
-        self.queue.clear()
+        self.pending.clear()
+
+
+class CountingSink:
+    """A transport that only counts what is sent (the ground-station side of a lockstep node)."""
+
+    is_datagram = True
+
+    def __init__(self) -> None:
+        self.bytes_sent = 0
+
+    def send(self, data: bytes) -> bool:
+        self.bytes_sent += len(data)
+        return True
+
+    def recv(self, timeout_s: float) -> bytes:
+        return b""
+
+    def close(self) -> None:
+        pass
 
 
 class SimClock:
@@ -102,8 +155,69 @@ class SimClock:
 
 def _deliver(nodes: Sequence[EdgeNode], transports: Sequence[MemoryTransport]) -> None:
     for node, t in zip(nodes, transports, strict=True):
-        while t.queue:  # bounded: nothing is sent while delivering
-            node.receive(t.queue.popleft())
+        while True:  # bounded: nothing is sent while delivering, and recv pops
+            data = t.recv(0.0)
+            if not data:
+                break
+            node.receive(data)
+
+
+@dataclass(frozen=True)
+class SwarmFrame:
+    """One UAV's input at one keyframe: its cameras' frame, its pose, and the truth it is scored on."""
+
+    camera: CameraFrame
+    world_from_body: F64  # 4x4, the pose at the capture time
+    gt_boxes_world: F64  # (N, 7), every car of the keyframe
+
+
+class Lockstep:
+    """One scene of a swarm stepped in lockstep: one :class:`~edge.node.EdgeNode` per detector, a
+    :class:`MemoryBus` between their signed links, and the clock.
+
+    :meth:`step` runs a keyframe through the node's steps at the node's own deadlines: all perceive and
+    broadcast requests at the capture time t; what has arrived by t + request_wait is received and all
+    answer; what has arrived by t + deadline is received and all fuse. Reports to the ground station go
+    to a counting sink, not to the peers.
+    """
+
+    def __init__(self, detectors: Sequence[Detector], exchange: ExchangeConfig | None = None,
+                 timing: TimingConfig | None = None, link: LinkParams | None = None, seed: int = 0) -> None:
+        self.timing = timing or LOCKSTEP_TIMING
+        self.clock = SimClock()
+        self.bus = MemoryBus(self.clock, link, seed)
+        self.transports = [self.bus.endpoint() for _ in detectors]
+        self.nodes = [EdgeNode(d, SecureLink(t, SWARM_KEY, u, u + 1, 191), exchange, self.timing,
+                               gcs_link=SecureLink(CountingSink(), SWARM_KEY, u, u + 1, 191), clock_us=self.clock)
+                      for u, (d, t) in enumerate(zip(detectors, self.transports, strict=True))]
+
+    def step(self, frames: Sequence[SwarmFrame]) -> list[FrameRecord]:
+        """One keyframe, every UAV's frame (in the detectors' order); returns their records."""
+        t = frames[0].camera.t_capture_us
+        self.clock.t_us = t
+        states = [n.perceive(f.camera, f.world_from_body) for n, f in zip(self.nodes, frames, strict=True)]
+        self.clock.t_us = t + self.timing.request_wait_ms * 1000
+        _deliver(self.nodes, self.transports)
+        for n, st in zip(self.nodes, states, strict=True):
+            n.answer(st)
+        self.clock.t_us = t + self.timing.deadline_ms * 1000
+        _deliver(self.nodes, self.transports)
+        return [n.finish(st) for n, st in zip(self.nodes, states, strict=True)]
+
+    def close(self) -> list[dict[str, int]]:
+        """Close the nodes; every node's counters (its own, ``inbox_*``, ``link_*``)."""
+        out = []
+        for n in self.nodes:
+            c = {k: int(v) for k, v in n.counters.items()}
+            c.update({f"inbox_{k}": int(v) for k, v in n.inbox.counters.items()})
+            c.update({f"link_{k}": int(v) for k, v in n.link.counters().items()})
+            out.append(c)
+            n.close()
+        return out
+
+
+# the lockstep default: the node's deadlines, and a wider age window than a real-time node's (a keyframe is 0.5 s)
+LOCKSTEP_TIMING = TimingConfig(max_age_ms=2000, max_future_ms=1000)
 
 
 @dataclass
@@ -118,12 +232,50 @@ class SwarmRun:
     counters: list[dict[str, int]]
 
 
-def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: str | Path = DEFAULT_MODELS,
-              exchange: ExchangeConfig | None = None, scenes: int | None = None, frames: int | None = None,
-              threads: int = 2, progress: bool = True) -> SwarmRun:
-    """Play ``scenes`` scenes (all by default) of a UAV3D-format split through one node per UAV."""
+# a scene: its name and its keyframes, each the list of every UAV's frame
+Scene = tuple[str, Iterable[Sequence[SwarmFrame]]]
+
+
+def run_lockstep(scenes: Iterable[Scene], detectors_for: Callable[[str], Sequence[Detector]],
+                 exchange: ExchangeConfig | None = None, timing: TimingConfig | None = None,
+                 link: LinkParams | None = None, seed: int = 0, progress: bool = True,
+                 total: int | None = None, desc: str = "swarm") -> SwarmRun:
+    """The one engine every swarm number comes from: each scene through a fresh :class:`Lockstep` of
+    ``detectors_for(scene)`` (one per UAV), keyframe by keyframe. Links are seeded by ``seed`` and the
+    scene's position in ``scenes``; GT is kept within each ego's BEV range."""
     from tqdm import tqdm
 
+    records: dict[EgoKey, FrameRecord] = {}
+    gts: dict[EgoKey, np.ndarray] = {}
+    origins: dict[EgoKey, np.ndarray] = {}
+    counters: list[dict[str, int]] = []
+    names: list[str] = []
+    t_start = time.perf_counter()
+    bar = tqdm(total=total, desc=desc, unit="keyframe", disable=not progress)
+    for s, (scene, keyframes) in enumerate(scenes):
+        detectors = list(detectors_for(scene))
+        names = names or [d.name for d in detectors]
+        swarm = Lockstep(detectors, exchange, timing, link, seed * 100_003 + s)
+        for frames in keyframes:
+            for u, (f, rec) in enumerate(zip(frames, swarm.step(frames), strict=True)):
+                key = (scene, f.camera.frame_index, u)
+                origin = np.asarray(f.world_from_body, np.float64)[:2, 3].copy()
+                records[key], origins[key] = rec, origin
+                gts[key] = f.gt_boxes_world[in_bev_range(f.gt_boxes_world, origin)]
+            bar.update(1)
+        for u, c in enumerate(swarm.close()):
+            if u >= len(counters):
+                counters.append({})
+            for name, v in c.items():
+                counters[u][name] = counters[u].get(name, 0) + v
+    bar.close()
+    return SwarmRun(names, records, gts, origins, time.perf_counter() - t_start, counters)
+
+
+def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: str | Path = DEFAULT_MODELS,
+              exchange: ExchangeConfig | None = None, scenes: int | None = None, frames: int | None = None,
+              threads: int = 2, progress: bool = True, link: LinkParams | None = None, seed: int = 0) -> SwarmRun:
+    """Play ``scenes`` scenes (all by default) of a UAV3D-format split through one ONNX node per UAV."""
     from lifcore.uav3d.reader import Uav3dDataset
 
     ds = Uav3dDataset(dataset, split)
@@ -133,51 +285,20 @@ def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: 
         raise ValueError(f"{len(specs)} detectors given for {n_uavs} UAVs ({', '.join(specs)})")
     cache: dict[str, Detector] = {}
     detectors = [cache.setdefault(s, make_detector(s, model_dir, threads)) for s in specs]
-    exchange = exchange or ExchangeConfig()
-    timing = TimingConfig(max_age_ms=2000, max_future_ms=1000)
-    records: dict[EgoKey, FrameRecord] = {}
-    gts: dict[EgoKey, np.ndarray] = {}
-    origins: dict[EgoKey, np.ndarray] = {}
-    counters: list[dict[str, int]] = [{} for _ in specs]
-    t_start = time.perf_counter()
-    per_scene = len(ds) // max(1, len(ds.scene_names))
-    total = len(scene_names) * (min(frames, per_scene) if frames else per_scene)
-    bar = tqdm(total=total, desc="swarm", unit="keyframe", disable=not progress)
-    for scene in scene_names:
-        clock = SimClock()
-        bus = MemoryBus()
-        transports = [bus.endpoint() for _ in specs]
-        links = [SecureLink(t, SWARM_KEY, u, u + 1, 191) for u, t in enumerate(transports)]
-        nodes = [EdgeNode(d, link, exchange, timing, clock_us=clock) for d, link in zip(detectors, links, strict=True)]
+
+    def keyframes(scene: str) -> Iterator[list[SwarmFrame]]:
         first = ReplayCameraSource(dataset, split, scene, 0)
         cams = [first.with_uav(u) for u in range(n_uavs)]
         for k in cams[0].frame_indices[:frames] if frames else cams[0].frame_indices:
             fr = [c.frames_for_index(k) for c in cams]
-            clock.t_us = fr[0].t_capture_us
-            states = [n.perceive(f, f.gt_world_from_body) for n, f in zip(nodes, fr, strict=True)]
-            _deliver(nodes, transports)
-            for n, st in zip(nodes, states, strict=True):
-                n.answer(st)
-            _deliver(nodes, transports)
-            for u, (n, st) in enumerate(zip(nodes, states, strict=True)):
-                rec = n.finish(st)
-                sample = cams[u].sample(k)
-                key = (sample.scene_name, k, u)
-                origin = fr[u].gt_world_from_body[:2, 3]
-                records[key], origins[key] = rec, origin
-                gts[key] = sample.boxes_world[in_bev_range(sample.boxes_world, origin)]
-            _deliver(nodes, transports)
-            bar.update(1)
-        for u, n in enumerate(nodes):
-            for name, v in n.counters.items():
-                counters[u][name] = counters[u].get(name, 0) + int(v)
-            for name, v in n.inbox.counters.items():
-                counters[u][f"inbox_{name}"] = counters[u].get(f"inbox_{name}", 0) + int(v)
-            for name, v in n.link.counters().items():
-                counters[u][f"link_{name}"] = counters[u].get(f"link_{name}", 0) + int(v)
-            n.close()
-    bar.close()
-    return SwarmRun(list(specs), records, gts, origins, time.perf_counter() - t_start, counters)
+            yield [SwarmFrame(f, f.gt_world_from_body, cams[u].sample(k).boxes_world) for u, f in enumerate(fr)]
+
+    per_scene = len(ds) // max(1, len(ds.scene_names))
+    total = len(scene_names) * (min(frames, per_scene) if frames else per_scene)
+    run = run_lockstep(((s, keyframes(s)) for s in scene_names), lambda _: detectors, exchange, link=link,
+                       seed=seed, progress=progress, total=total)
+    run.specs = list(specs)
+    return run
 
 
 def score_run(run: SwarmRun) -> dict[str, Any]:

@@ -116,7 +116,7 @@ def augmented_example(ex: dict[str, np.ndarray], aug: Stage1Augment | None, grid
                       rng: np.random.Generator) -> dict[str, np.ndarray]:
     """One stage-1 example with augmentation applied and its BEV targets rebuilt (a shallow copy).
 
-    Needs the example's ``gt_boxes_world``, ``origin_xy`` and ``gt_seen`` (see export.train);
+    Needs the example's ``gt_boxes_world``, ``origin_xy`` and ``gt_seen`` (see export.data);
     with ``aug`` None it only applies the clean-target rule (the deterministic evaluation form).
     """
     out = dict(ex)

@@ -29,9 +29,10 @@ from edge.preprocess import slot_geometry
 from edge.results import decode_boxes_world
 from export.augment import random_symmetry, stage1_targets, transform_boxes_bev, transform_cells
 from export.config import StageConfig, TrainConfig, config_to_dict
+from export.data import grid_of
 from export.losses import detection_losses
 from export.models import CenterHead, FusionBlock, LifEncoder, ModelConfig
-from export.train import _lr_at, grid_of, optimise, resume, save_checkpoint, seeded
+from export.train import lr_at, optimise, resume, save_checkpoint, seeded
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid, stack_slot_grids
 from lifcore.camera import Camera
@@ -58,10 +59,10 @@ def keyframe_cameras(exs: list[dict], cfg: TrainConfig) -> list[Camera]:
     return [Camera(K, T, w, h) for e in exs for K, T in zip(e["cam_K"], e["cam_world_from_cam"], strict=True)]
 
 
-def early_geometry(cams: list[Camera], origin_xy: np.ndarray, grid: BevGrid, image_height_px: int,
+def early_geometry(cams: list[Camera], origin_xy_world_m: np.ndarray, grid: BevGrid, image_height_px: int,
                    sym: tuple[bool, bool, bool] = (False, False, False)) -> tuple[np.ndarray, np.ndarray]:
     """Slot sampling grid and counts of ``cams`` around one ego origin, under a BEV symmetry."""
-    g, valid = bev_sampling_grid(cams, grid, origin_xy)
+    g, valid = bev_sampling_grid(cams, grid, origin_xy_world_m)
     if any(sym):
         n, dh, w, _ = g.shape
         d = valid.shape[1]
@@ -97,7 +98,7 @@ def train_early(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, examples: li
                disable=not progress)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = _lr_at(step, sched)
+            g["lr"] = lr_at(step, sched)
         exs = pyrng.choice(frames)
         images = torch.from_numpy(np.concatenate([e["images"] for e in exs])).float().to(device) / 255.0
         with torch.no_grad():
@@ -157,13 +158,13 @@ def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
 # --- Intermediate fusion ------------------------------------------------------------------------
 
 
-def warp_to_ego(feat: torch.Tensor, peer_origin_xy: np.ndarray, ego_origin_xy: np.ndarray,
+def warp_to_ego(feat: torch.Tensor, peer_origin_xy_world_m: np.ndarray, ego_origin_xy_world_m: np.ndarray,
                 grid: BevGrid) -> torch.Tensor:
     """A peer's BEV features (C, H, W) resampled onto the ego's grid (zeros outside the peer's).
 
     Both BEV frames have the world's axes, so the warp is the translation between origins.
     """
-    d = (np.asarray(ego_origin_xy, dtype=np.float64) - np.asarray(peer_origin_xy, dtype=np.float64))[:2]
+    d = (np.asarray(ego_origin_xy_world_m, dtype=np.float64) - np.asarray(peer_origin_xy_world_m, dtype=np.float64))[:2]
     H, W = grid.shape
     # ego cell centre -> peer grid, in grid_sample's normalised coordinates (align_corners=False)
     xs = (np.arange(W) + 0.5 + d[0] / grid.cell_m) / W * 2.0 - 1.0
@@ -202,7 +203,7 @@ def peer_features(cache: dict, key: Key, n_uavs: int, grid: BevGrid, aug, rng: n
         p = cache.get((scene, f, j))
         if p is None:
             continue
-        w = warp_to_ego(torch.from_numpy(p.bev_feat.astype(np.float32)), p.origin_xy, e.origin_xy, grid)
+        w = warp_to_ego(torch.from_numpy(p.bev_feat.astype(np.float32)), p.origin_xy_world_m, e.origin_xy_world_m, grid)
         out = w if out is None else torch.maximum(out, w)
     return out if out is not None else torch.zeros(e.bev_feat.shape)
 
@@ -232,7 +233,7 @@ def train_intermediate(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, cache
                disable=not progress)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = _lr_at(step, sched)
+            g["lr"] = lr_at(step, sched)
         picked = pyrng.sample(keys, min(cfg.stage2.batch_size, len(keys)))
         feats = torch.stack([torch.from_numpy(cache[k].bev_feat.astype(np.float32)) for k in picked]).to(device)
         peers = torch.stack([peer_features(cache, k, n_uavs, grid, cfg.augment, rng) for k in picked]).to(device)

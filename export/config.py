@@ -1,19 +1,26 @@
 """Training configuration: TOML files under version control, loaded into typed objects.
 
-Unknown keys are errors (a typo must not silently train the default), and so are
-values of the wrong type. ``export/configs/default.toml`` is the shipped preset.
+Loaded by :mod:`lifcore.typed_toml` (the rules of the edge config too): unknown keys are errors
+(a typo must not silently train the default), and so are values of the wrong type and NaN or
+infinite numbers; every error is a :class:`TrainConfigError` naming the file and the dotted key.
+``export/configs/default.toml`` is the shipped preset.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any
 
 from export.augment import Stage1Augment
 from export.models import ModelConfig
+from lifcore.errors import LifError
+from lifcore.typed_toml import load_typed
+
+
+class TrainConfigError(LifError, ValueError):
+    """An invalid training configuration: the message names the file and the dotted key."""
 
 
 @dataclass(frozen=True)
@@ -92,42 +99,9 @@ class TrainConfig:
         return self.baselines.ablation_steps
 
 
-def _build(cls: type, values: dict[str, Any], where: str) -> Any:
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"unknown key(s) in [{where or 'top level'}]: {', '.join(unknown)}; "
-                         f"allowed: {', '.join(sorted(names))}")
-    kwargs = {}
-    for key, v in values.items():
-        t = hints[key]
-        if dataclasses.is_dataclass(t):
-            if not isinstance(v, dict):
-                raise ValueError(f"[{where}.{key}] must be a table")
-            kwargs[key] = _build(t, v, f"{where}.{key}" if where else key)
-            continue
-        if t is float and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        if not isinstance(v, t) or (t is int and isinstance(v, bool)):
-            raise ValueError(f"{where}.{key} must be {t.__name__}, got {type(v).__name__} {v!r}")
-        kwargs[key] = v
-    return cls(**kwargs)
-
-
 def load_config(path: str | Path) -> TrainConfig:
-    """Read a TOML file into a :class:`TrainConfig`; errors name the file and the key."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"config file not found: {p}")
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{p}: invalid TOML: {exc}") from exc
-    try:
-        return _build(TrainConfig, raw, "")
-    except ValueError as exc:
-        raise ValueError(f"{p}: {exc}") from exc
+    """Read a TOML file into a :class:`TrainConfig`; TrainConfigError naming the file and the key."""
+    return load_typed(TrainConfig, path, TrainConfigError)
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

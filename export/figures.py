@@ -14,7 +14,7 @@ GREEN, RED, WHITE = (60, 200, 60), (40, 40, 230), (235, 235, 235)  # BGR
 MIN_SCORE = 0.3
 
 
-def bev_panel(gt_world: NDArray, pred_world: NDArray, pred_scores: NDArray, origin_xy: NDArray, grid: BevGrid,
+def bev_panel(gt_world: NDArray, pred_world: NDArray, pred_scores: NDArray, origin_xy_world_m: NDArray, grid: BevGrid,
               title: str, size_px: int = 360, min_score: float = MIN_SCORE) -> NDArray[np.uint8]:
     """One ego's BEV range, north up: GT footprints green, predictions with score >= min_score red."""
     import cv2
@@ -23,7 +23,7 @@ def bev_panel(gt_world: NDArray, pred_world: NDArray, pred_scores: NDArray, orig
     scale = size_px / (grid.x_max_m - grid.x_min_m)
 
     def px(xy_world: NDArray) -> NDArray[np.int32]:
-        xy = np.asarray(xy_world, dtype=np.float64) - origin_xy[:2]
+        xy = np.asarray(xy_world, dtype=np.float64) - origin_xy_world_m[:2]
         u = (xy[..., 0] - grid.x_min_m) * scale
         v = (grid.y_max_m - xy[..., 1]) * scale
         return np.stack([u, v], axis=-1).round().astype(np.int32)
@@ -31,7 +31,7 @@ def bev_panel(gt_world: NDArray, pred_world: NDArray, pred_scores: NDArray, orig
     for boxes, colour in ((gt_world, GREEN), (pred_world[pred_scores >= min_score], RED)):
         if len(boxes):
             cv2.polylines(img, list(px(bev_corners(boxes))), True, colour, 1, cv2.LINE_AA)
-    c = px(np.asarray(origin_xy[:2])[None])[0]
+    c = px(np.asarray(origin_xy_world_m[:2])[None])[0]
     cv2.drawMarker(img, (int(c[0]), int(c[1])), WHITE, cv2.MARKER_CROSS, 10, 1)
     cv2.putText(img, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
     return img

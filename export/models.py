@@ -258,3 +258,22 @@ class LifFusion(nn.Module):
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
         return self.head(f + self.block(torch.cat([f, b], dim=1)))
+
+
+@dataclass(frozen=True)
+class FusionVariant:
+    """One fusion network ``lif train`` trains: its checkpoint, inputs, BoBEV layout and table row."""
+
+    checkpoint: str
+    use_vpe: bool
+    use_bobev: bool
+    bobev_layout: str
+    row: str
+
+
+FUSION_VARIANTS: dict[str, FusionVariant] = {
+    "full": FusionVariant("stage2", True, True, "offset", "LIF full (ours, 10-ch BoBEV)"),
+    "vpe": FusionVariant("stage2_vpe", True, False, "offset", "VPE only"),
+    "bobev": FusionVariant("stage2_bobev", False, True, "offset", "LIF base (ours, 10-ch BoBEV)"),
+    "paper": FusionVariant("stage2_paper", True, True, "paper", "LIF full (paper's 5-ch BoBEV)"),
+}

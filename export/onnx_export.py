@@ -57,8 +57,8 @@ from lifcore.errors import LifError
 
 if TYPE_CHECKING:
     from export.config import TrainConfig
+    from export.data import SampleStream
     from export.models import LifEncoder, LifFusion
-    from export.train import SampleStream
     from lifcore.bev_grid import BevGrid
     from lifcore.uav3d.records import Sample
 
@@ -97,8 +97,7 @@ def load_run(folder: str | Path) -> RunWeights:
     import torch
 
     from export.config import load_config
-    from export.models import LifEncoder, LifFusion
-    from export.stage2 import FUSION_VARIANTS
+    from export.models import FUSION_VARIANTS, LifEncoder, LifFusion
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -145,7 +144,7 @@ def model_metadata(cfg: TrainConfig, role: str, variant: str | None = None, use_
     """The metadata of one exported model, as Python values (see the module docstring)."""
     from edge.results import FEATURE_STRIDE, Thresholds
     from export.config import config_to_dict
-    from export.train import grid_of
+    from export.data import grid_of
     from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE
     from lifcore.box_coding import REG_CHANNELS
 
@@ -188,7 +187,7 @@ def set_metadata(model: onnx.ModelProto, meta: dict[str, Any]) -> None:
 
 def example_feeds(cfg: TrainConfig, bobev_layout: str = "offset") -> tuple[Feeds, Feeds]:
     """Zero inputs of the right shapes for the encoder and the fusion models (tracing only)."""
-    from export.train import grid_of
+    from export.data import grid_of
     from lifcore.raster import bobev_channels
 
     m, (H, W) = cfg.model, grid_of(cfg.data).shape
@@ -301,10 +300,9 @@ def export_fusion(fusion: LifFusion, cfg: TrainConfig, variant: str, path: Path,
 class FrameInputs:
     """Network inputs of one keyframe, every UAV in turn as the ego (batch 1, float32).
 
-    ``fusion`` holds, per BoBEV layout, two cases per ego: what it receives through the exchange
-    (as in stage 2, :func:`export.stage2.received`), then the frame's ground truth as if sent
-    by perfect peers, so the VPE and BoBEV inputs are never all zero even for a barely
-    trained model.
+    ``fusion`` holds, per BoBEV layout, two cases per ego: what its node receives in the lockstep
+    exchange (as in stage 2, :func:`export.replay.received_pass`), then the frame's ground truth as if
+    sent by perfect peers, so the VPE and BoBEV inputs are never all zero even for a barely trained model.
     """
 
     encoder: list[Feeds]
@@ -317,7 +315,7 @@ def real_samples(cfg: TrainConfig, n_samples: int, stream: SampleStream | None =
     or the first ones on disk."""
     import dataclasses
 
-    from export.train import iter_samples
+    from export.data import iter_samples
     from lifcore.uav3d.layout import first_scenes_of_split
 
     if cfg.data.source == "stream":
@@ -336,9 +334,9 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
 
     from edge.preprocess import slot_geometry
     from edge.results import single_agent_results
-    from export.data import uav_example
-    from export.stage2 import CacheEntry, received
-    from export.train import grid_of
+    from export.cache import CacheEntry
+    from export.data import grid_of, uav_example
+    from export.replay import received_pass
     from lifcore.raster import BOBEV_LAYOUTS, received_rasters
 
     grid = grid_of(cfg.data)
@@ -360,14 +358,15 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
         key = (sample.scene_name, sample.frame_index, u)
         cache[key] = CacheEntry(key, origin, f, res, {}, sample.boxes_world)
     fus_feeds: dict[str, list[Feeds]] = {layout: [] for layout in BOBEV_LAYOUTS}
-    rng = np.random.default_rng(0)  # unused without augmentation
     n_boxes = len(sample.boxes_world)
+    received = received_pass(cache, model_metadata(cfg, "encoder"))
     for key, e in cache.items():
-        b, s, p, c, _ = received(cache, key, len(sample.uavs), grid, None, rng)
+        r = received[key]
         gt = sample.boxes_world
-        for msg in ((b, s, p, c), (gt, np.ones(n_boxes), gt[:, :2], np.ones(n_boxes))):
+        for msg in ((r.boxes_world, r.box_scores, r.centres_xy_world_m, r.centre_confidences),
+                    (gt, np.ones(n_boxes), gt[:, :2], np.ones(n_boxes))):
             for layout, feeds in fus_feeds.items():
-                vpe, bobev = received_rasters(*msg, e.origin_xy, grid, layout)
+                vpe, bobev = received_rasters(*msg, e.origin_xy_world_m, grid, layout)
                 feeds.append({"bev_feat": e.bev_feat[None].astype(np.float32),
                               "vpe_map": vpe[None].astype(np.float32), "bobev": bobev[None].astype(np.float32)})
     return FrameInputs(enc_feeds, fus_feeds)
@@ -466,11 +465,6 @@ class Parity:
     n_unpaired: int = 0  # decoded boxes / 2D detections without a twin, both sides
     n_boundary: int = 0  # peaks decided differently within 2 atol of the decision
     n_unexplained: int = 0  # peaks decided differently away from any boundary
-
-    @property
-    def identical(self) -> bool:
-        """The same decoded boxes on both sides, each within ``atol``."""
-        return self.n_unpaired == 0
 
     def ok(self) -> bool:
         """Every output within ``atol``, and every decoded box too unless a boundary tie excuses it."""
@@ -626,13 +620,13 @@ def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET,
     and raises :class:`ParityError` beyond ``atol``. ``int8`` quantizes every model, calibrated on
     ``calib_frames`` UAV frames (5 per keyframe) of the train split; a fusion model whose
     quantization fails stays FP32 and the report says why. ``stream`` renders those keyframes when
-    the run trained on the streamed world (:data:`export.train.SampleStream`).
+    the run trained on the streamed world (:data:`export.data.SampleStream`).
     """
     if opset < DEFAULT_OPSET:
         raise ValueError(f"opset {opset} is too old: GridSample needs 16 and we export at >= {DEFAULT_OPSET}")
     if int8 and calib_frames < 1:
         raise ValueError(f"calib_frames must be >= 1, got {calib_frames}")
-    from export.train import grid_of
+    from export.data import grid_of
 
     run = load_run(weights)
     out = Path(out)

@@ -63,8 +63,8 @@ def torch_detector(weights: str | Path, model_dir: str | Path, threads: int = 2,
     checkpoint or fusion variant, :class:`~edge.model_files.ModelFileError` for a bad encoder file, and
     ValueError when the weights and the ONNX models are not of one run (grid, image size or cameras differ).
     """
+    from export.data import grid_of
     from export.onnx_export import load_run
-    from export.train import grid_of
 
     meta: dict[str, Any] = read_metadata(Path(model_dir) / ENCODER_FILE)
     run = load_run(weights)

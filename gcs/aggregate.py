@@ -88,7 +88,7 @@ class _PartHeaderLike(Protocol):
     sender_sysid: int
     t_capture_us: int
     frame_seq: int
-    origin_world_xy_m: tuple[float, float]
+    origin_xy_world_m: tuple[float, float]
 
 
 class _BoxesPartLike(Protocol):
@@ -149,7 +149,7 @@ class UavFrame:
                     f"{(h.sender_sysid, h.t_capture_us, h.frame_seq)}")
         boxes = np.concatenate([as_boxes(p.boxes_world) for p in parts])
         scores = np.concatenate([np.asarray(p.scores, dtype=np.float64).reshape(-1) for p in parts])
-        return cls(h0.sender_sysid, h0.t_capture_us, tuple(h0.origin_world_xy_m), boxes, scores)
+        return cls(h0.sender_sysid, h0.t_capture_us, tuple(h0.origin_xy_world_m), boxes, scores)
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,6 +291,36 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
 
 # --- tracking -------------------------------------------------------------------------------------------------
 
+def _detection_arrays(merged: Sequence[MergedBox]) -> tuple[F64, F64, list[tuple[int, ...]]]:
+    """``[(box (7,), score, seen_by)]`` -> boxes (D, 7), scores (D,), seen_by tuples of checked sysids; ValueError
+    naming the first item that is not of that form. The values are checked by :func:`_check_detection_values`."""
+    boxes, scores, seen = [], [], []
+    for i, item in enumerate(merged):
+        try:
+            box, score, seen_by = item
+        except (TypeError, ValueError):
+            raise ValueError(f"merged[{i}] must be (box (7,), score, seen_by), got {item!r}") from None
+        b = np.asarray(box, dtype=np.float64)
+        if b.shape != (BOX_DIM,):
+            raise ValueError(f"merged[{i}] box must have shape (7,) [x, y, z, l, w, h, yaw], got {b.shape}")
+        try:
+            scores.append(float(score))
+        except (TypeError, ValueError):
+            raise ValueError(f"merged[{i}] score must be a number, got {score!r}") from None
+        boxes.append(b)
+        seen.append(tuple(_check_sysid(s, f"merged[{i}] seen_by") for s in seen_by))
+    return (np.array(boxes, dtype=np.float64).reshape(-1, BOX_DIM), np.array(scores, dtype=np.float64), seen)
+
+
+def _check_detection_values(boxes: F64, scores: F64) -> None:
+    """Detections (D, 7) and (D,) checked in one vectorised pass; ValueError naming the first bad one."""
+    bad = ~np.all(np.isfinite(boxes), axis=1) | np.any(boxes[:, 3:6] <= 0, axis=1) | ~np.isfinite(scores)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        _one_box(boxes[k], f"merged[{k}] box")
+        _finite(scores[k], f"merged[{k}] score")
+
+
 @dataclass
 class _Track:
     """Mutable tracker state of one object; position is the last detection's box at ``t_us``."""
@@ -304,9 +334,6 @@ class _Track:
     age_frames: int
     hits: int
     misses: int  # consecutive updates without a detection
-
-    def predicted_xy(self, t_us: int) -> F64:
-        return self.box_world[:2] + self.velocity_xy_m_s * ((t_us - self.t_us) * 1e-6)
 
     def to_dict(self) -> dict[str, Any]:
         return {"track_id": self.track_id, "box_world": self.box_world.tolist(), "score": self.score,
@@ -422,45 +449,6 @@ class Tracker:
         """Live tracks, reported or not (coasting and not yet confirmed included)."""
         return len(self._tracks)
 
-    def _check_merged(self, merged: Sequence[MergedBox]) -> list[MergedBox]:
-        fast = self._check_merged_fast(merged)
-        if fast is not None:
-            return fast
-        out: list[MergedBox] = []
-        for i, item in enumerate(merged):
-            try:
-                box, score, seen_by = item
-            except (TypeError, ValueError):
-                raise ValueError(f"merged[{i}] must be (box (7,), score, seen_by), got {item!r}") from None
-            out.append((_one_box(box, f"merged[{i}] box"), _finite(score, f"merged[{i}] score"),
-                        tuple(_check_sysid(s, f"merged[{i}] seen_by") for s in seen_by)))
-        return out
-
-    @staticmethod
-    def _check_merged_fast(merged: Sequence[MergedBox]) -> list[MergedBox] | None:
-        """:meth:`_check_merged` for what :func:`merge_views` makes (float64 (7,) arrays, float scores, tuples of
-        int sysids), checked in one vectorised pass: the same result, or None (anything else, or anything
-        invalid: the per-item path then names the problem)."""
-        if not isinstance(merged, list | tuple):
-            return None
-        out: list[MergedBox] = []
-        boxes = []
-        for item in merged:
-            if type(item) is not tuple or len(item) != 3:
-                return None
-            box, score, seen_by = item
-            if (type(box) is not np.ndarray or box.dtype != np.float64 or box.shape != (BOX_DIM,)
-                    or type(score) is not float or not math.isfinite(score) or type(seen_by) is not tuple
-                    or not all(type(s) is int and 1 <= s <= 255 for s in seen_by)):
-                return None
-            boxes.append(box)
-            out.append(item)
-        if boxes:
-            b = np.stack(boxes)
-            if not np.all(np.isfinite(b)) or np.any(b[:, 3:6] <= 0):
-                return None
-        return out
-
     def update(self, t_us: int, merged: Sequence[MergedBox]) -> list[AggObject]:
         """Advance to ``t_us`` (Unix µs) with the instant's merged detections; the reported objects.
 
@@ -468,8 +456,7 @@ class Tracker:
         ``t_us`` older than the last update raises ValueError and changes nothing (the station drops the
         frame); an equal ``t_us`` is accepted (dt = 0). Bad detections raise ValueError, also unchanged.
         """
-        t_us = self._check_t(t_us)
-        return self._advance(t_us, self._check_merged(merged))
+        return self._update_arrays(t_us, *_detection_arrays(merged))
 
     def _check_t(self, t_us: Any) -> int:
         t_us = _check_time_us(t_us, "t_us")
@@ -479,28 +466,22 @@ class Tracker:
         return t_us
 
     def _update_arrays(self, t_us: int, boxes: F64, scores: F64, seen: list[tuple[int, ...]]) -> list[AggObject]:
-        """:meth:`update` with :func:`_merge_arrays`' output: its boxes are checked in one vectorised pass (the
-        per-detection checks only run, and raise, when that finds a bad value)."""
+        """:meth:`update` with the detections as arrays (what :func:`_merge_arrays` gives): boxes (D, 7), scores
+        (D,), seen_by per detection. The one check of their values, then the update proper."""
         t_us = self._check_t(t_us)
-        if len(boxes) and (not np.all(np.isfinite(boxes)) or np.any(boxes[:, 3:6] <= 0)
-                           or not np.all(np.isfinite(scores))):
-            return self._advance(t_us, self._check_merged(
-                [(boxes[k], float(scores[k]), seen[k]) for k in range(len(seen))]))
-        dets = [(b, s, sb) for b, s, sb in zip(boxes, scores.tolist(), seen, strict=True)]
-        return self._advance(t_us, dets, boxes)
+        _check_detection_values(boxes, scores)
+        return self._advance(t_us, boxes, scores, seen)
 
-    def _advance(self, t_us: int, dets: list[MergedBox], det_boxes: F64 | None = None) -> list[AggObject]:
-        """The update proper, with checked ``t_us`` and detections (``det_boxes``: their boxes as one array, if at
-        hand). Vectorised over all tracks with the per-track formulas, so the values are those of a per-track
-        loop: predict, gate, pairs closest first (ties: track id, then detection index) taken greedily, the
-        exponential velocity filter, new tracks for the detections left."""
+    def _advance(self, t_us: int, det_boxes: F64, det_scores: F64, seen_by: list[tuple[int, ...]]) -> list[AggObject]:
+        """The update proper, with checked ``t_us`` and detections. Vectorised over all tracks with the per-track
+        formulas, so the values are those of a per-track loop: predict, gate, pairs closest first (ties: track id,
+        then detection index) taken greedily, the exponential velocity filter, new tracks for the detections
+        left."""
         # the gap limit ends tracks before association
         max_gap_us = self.max_gap_s * 1e6
         tb = self._tracks
         lv = tb.take(np.flatnonzero((t_us - tb.t_us) <= max_gap_us)) if len(tb) else tb
-        n, n_det = len(lv), len(dets)
-        if det_boxes is None:
-            det_boxes = np.array([d[0] for d in dets], dtype=np.float64).reshape(-1, BOX_DIM)
+        n, n_det = len(lv), len(det_boxes)
         det_xy = det_boxes[:, :2]
         dt_s = (t_us - lv.t_us) * 1e-6
         matched = np.full(n, -1, dtype=np.int64)  # live row -> its detection
@@ -522,7 +503,6 @@ class Tracker:
         m = matched >= 0
         mi = np.flatnonzero(m)
         dm = matched[mi]
-        det_scores = np.array([d[1] for d in dets], dtype=np.float64)
         vel = lv.vel.copy()
         moving = mi[dt_s[mi] > 0]
         if len(moving):  # v = (new - old) / dt for a track's 2nd detection, else alpha v + (1 - alpha) v_old
@@ -535,7 +515,7 @@ class Tracker:
         score[mi] = det_scores[dm]
         seen = list(lv.seen)
         for i, d in zip(mi.tolist(), dm.tolist(), strict=True):
-            seen[i] = dets[d][2]
+            seen[i] = seen_by[d]
         t_new = lv.t_us.copy()
         t_new[mi] = t_us
         misses = np.where(m, 0, lv.misses + 1)
@@ -544,7 +524,7 @@ class Tracker:
         k = len(fresh)
         ones = np.ones(k, dtype=np.int64)
         born = _TrackTable(self._next_id + np.arange(k, dtype=np.int64), det_boxes[fresh], det_scores[fresh],
-                           [dets[d][2] for d in fresh.tolist()], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
+                           [seen_by[d] for d in fresh.tolist()], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
                            ones, ones.copy(), np.zeros(k, dtype=np.int64))
         self._next_id += k
         self._tracks = upd.take(np.flatnonzero(m | (misses <= self.max_misses))).then(born)

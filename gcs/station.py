@@ -1,8 +1,8 @@
 """The ground station: signed LIF messages in, one aggregated world picture per instant out.
 
-    link (signed MAVLink) -> decode -> fused-box parts grouped per UAV frame -> frames of one instant
-    grouped into a slot -> at the slot's deadline: merge + track (gcs.aggregate) -> one SQLite
-    transaction (gcs.store: the slot's messages, the objects, the tracker state) -> the live page
+    link (signed MAVLink) -> decode -> fused-box parts grouped per UAV frame (lifcore.mavlink.collector)
+    -> frames of one instant grouped into a slot -> at the slot's deadline: merge + track (gcs.aggregate)
+    -> one SQLite transaction (gcs.store: the slot's messages, the objects, the tracker state) -> the live page
 
 A slot is every UAV frame whose capture time lies within ``match_tolerance_ms`` of the slot's first;
 it closes when every UAV heard recently has reported, or ``frame_wait_ms`` after its first message.
@@ -25,12 +25,15 @@ import numpy as np
 
 from gcs.aggregate import AggregatedFrame, Aggregator, Tracker, UavFrame
 from gcs.store import GcsStore, MessageRow, ObjectRow, StatusRow
+from lifcore.clock import now_us
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink import codec
+from lifcore.mavlink.collector import KEPT, FrameKey, PartCollector
 from lifcore.mavlink.secure_link import SecureLink
 
 GCS_SYSID, GCS_COMPID = 255, 190
 HEARTBEAT_PERIOD_S = 1.0
+FRAME_WAIT_MS = 600  # an instant closes this long after its first packet at the latest (lif gcs run's default)
 PUBLISH_PERIOD_S = 0.25
 RATE_WINDOW_S = 5.0
 TRAIL_POINTS = 40
@@ -40,10 +43,12 @@ TRAIL_POINTS = 40
 # at net.core.rmem_max (raise that with sysctl where it is lower); a bigger buffer would only turn an overload into
 # seconds of queueing instead of drops.
 RCVBUF_BYTES = 1 << 20
-
-
-def now_us() -> int:
-    return time.time_ns() // 1000
+# frames one slot holds: every UAV (sysid 1..255) reports once per instant, and a slot may take a few frames of a
+# UAV (those within match_tolerance_ms); beyond this, a flooding sender's oldest frames go first
+SLOT_MAX_FRAMES = 4 * 256
+# collector outcome -> station counter
+_PART_DROPS = {"duplicate": "duplicate_parts", "inconsistent": "inconsistent_parts", "invalid": "invalid_parts",
+               "stale": "late", "evicted": "evicted_parts"}
 
 
 @dataclass
@@ -93,20 +98,27 @@ class UavLinkStats:
 
 @dataclass
 class _Slot:
+    """The UAV frames of one instant, as they arrive. A part is held as (arrival number, part, its message row)."""
+
     t_us: int
     first_rx_wall_s: float
-    parts: dict[tuple[int, int], list[codec.BoxesPart]] = field(default_factory=dict)  # (sysid, seq) -> parts
-    rows: list[MessageRow] = field(default_factory=list)
-    complete: dict[int, int] = field(default_factory=dict)  # sysid -> its frames here with all parts, kept by
-    # _add_part: a sysid is complete when > 0 (len(parts) == part_count of the first part, as _slot_done checked)
+    frames: PartCollector[tuple[int, codec.BoxesPart, MessageRow]] = field(
+        default_factory=lambda: PartCollector(SLOT_MAX_FRAMES))
+    n_rx: int = 0  # parts taken, for the message rows' arrival order
     blocker: tuple[Any, int] = (None, 0)  # (last_frame, sysid): the UAV of it this slot waited for last check
+
+    def rows(self) -> list[MessageRow]:
+        """The message rows of the parts held, in arrival order."""
+        held = sorted(p for f in self.frames for p in f.parts.values())  # arrival numbers are unique
+        return [row for _, _, row in held]
 
 
 class GroundStation:
     """Aggregates every UAV's fused boxes; ``store`` and ``live`` (a :class:`gcs.web.LiveServer`) optional."""
 
     def __init__(self, link: SecureLink, store: GcsStore | None = None, live: Any = None,
-                 aggregator: Aggregator | None = None, frame_wait_ms: int = 400, match_tolerance_ms: int = 100,
+                 aggregator: Aggregator | None = None, frame_wait_ms: int = FRAME_WAIT_MS,
+                 match_tolerance_ms: int = 100,
                  origin: GeoOrigin = DEFAULT_ORIGIN, gt_at: Callable[[dict[int, tuple[float, float]]], list] | None
                  = None, clock_us: Callable[[], int] = now_us) -> None:
         self.link = link
@@ -177,22 +189,18 @@ class GroundStation:
         stats.seqs.add(h.frame_seq)
         if len(stats.seqs) > 4096:
             stats.seqs = set(sorted(stats.seqs)[-2048:])
-        stats.note_origin(h.origin_world_xy_m)
+        stats.note_origin(h.origin_xy_world_m)
         slot = next((s for s in self.slots if abs(s.t_us - h.t_capture_us) <= self.tol_us), None)
         if slot is None:
             slot = _Slot(h.t_capture_us, time.monotonic())
             self.slots.append(slot)
-        parts = slot.parts.setdefault((h.sender_sysid, h.frame_seq), [])
-        if any(p.header.part_index == h.part_index for p in parts):
-            self.counters["duplicate_parts"] += 1
+        key = FrameKey(h.sender_sysid, h.t_capture_us, h.frame_seq)
+        outcome = slot.frames.add(key, (slot.n_rx, part, MessageRow.from_decoded(now, raw, part)), h.part_index,
+                                  h.part_count, now)
+        if outcome not in KEPT:
+            self.counters[_PART_DROPS[outcome]] += 1
             return
-        parts.append(part)
-        count = parts[0].header.part_count
-        if len(parts) == count:  # this (sysid, seq) frame just became complete
-            slot.complete[h.sender_sysid] = slot.complete.get(h.sender_sysid, 0) + 1
-        elif len(parts) == count + 1:  # ... or stopped being so (parts disagreeing on part_count)
-            slot.complete[h.sender_sysid] -= 1
-        slot.rows.append(MessageRow.from_decoded(now, raw, part))
+        slot.n_rx += 1
         self.counters["fused_parts"] += 1
 
     # --- aggregate ---------------------------------------------------------------------------
@@ -206,12 +214,12 @@ class GroundStation:
         # reading per check, and the slot keeps its complete senders: O(UAVs) per check, not O(UAVs x parts))
         now = self.clock_us()
         frame, b = slot.blocker  # the expected UAV found incomplete last time usually still is: O(1) per check
-        if frame is self.last_frame and now - self.uavs[b].last_rx_us < 3e6 and not slot.complete.get(b):
+        if frame is self.last_frame and now - self.uavs[b].last_rx_us < 3e6 and not slot.frames.n_complete(b):
             return False
         any_expected = False
         for s in self.last_frame.uavs:
             if now - self.uavs[s].last_rx_us < 3e6:
-                if not slot.complete.get(s):
+                if not slot.frames.n_complete(s):
                     slot.blocker = (self.last_frame, s)
                     return False
                 any_expected = True
@@ -226,7 +234,7 @@ class GroundStation:
                 continue
             self.slots.remove(slot)
             if slot.t_us <= self.last_t_us:
-                self.counters["late"] += len(slot.rows)
+                self.counters["late"] += slot.frames.n_parts
                 continue
             try:
                 out.append(self._commit(slot))
@@ -237,19 +245,16 @@ class GroundStation:
 
     def _commit(self, slot: _Slot) -> AggregatedFrame:
         frames = []
-        for (sysid, _), parts in sorted(slot.parts.items()):
-            boxes = np.concatenate([p.boxes_world for p in parts]) if parts else np.zeros((0, 7))
-            scores = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
-            frames.append(UavFrame(sysid, parts[0].header.t_capture_us, parts[0].header.origin_world_xy_m,
-                                   boxes, scores))
-            self.uavs[sysid].frames += 1
-            if len(parts) < parts[0].header.part_count:
+        for f in slot.frames:  # by (sysid, t_capture_us, frame_seq); a missing part only loses its boxes
+            frames.append(UavFrame.from_parts([part for _, part, _ in f.parts_of()]))
+            self.uavs[f.key.sender_sysid].frames += 1
+            if not f.complete:
                 self.counters["incomplete_frames"] += 1
         agg = self.aggregator.aggregate(slot.t_us, frames)
         if self.store is not None:
             objs = [ObjectRow(o.track_id, *o.box_world.tolist(), float(o.score), tuple(o.seen_by),
                               *o.velocity_xy_m_s.tolist()) for o in agg.objects]
-            self.store.commit_frame(slot.rows, slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
+            self.store.commit_frame(slot.rows(), slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
                                     self.statuses)
             self.statuses = []
         self.last_t_us = slot.t_us

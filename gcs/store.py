@@ -29,7 +29,6 @@ import json
 import math
 import sqlite3
 import threading
-import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from numbers import Integral, Real
@@ -38,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from lifcore.clock import now_us
 from lifcore.errors import LifError
 
 __all__ = [
@@ -236,7 +236,7 @@ class MessageRow:
         header = getattr(decoded, "header", None)
         src = header if header is not None else decoded
         n = 0
-        for name in ("boxes_world", "centers_world_xy_m"):
+        for name in ("boxes_world", "centres_xy_world_m"):
             arr = getattr(decoded, name, None)
             if arr is not None:
                 n = len(arr)
@@ -387,7 +387,7 @@ class GcsStore:
                 for stmt in _statements(MIGRATIONS[target - 1]):
                     conn.execute(stmt)
                 conn.execute("INSERT INTO schema_version (version, applied_us) VALUES (?, ?)",
-                             (target, time.time_ns() // 1000))
+                             (target, now_us()))
             if version < SCHEMA_VERSION:
                 bad = conn.execute("PRAGMA foreign_key_check").fetchall()
                 if bad:

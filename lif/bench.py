@@ -17,6 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
+from gcs.station import FRAME_WAIT_MS
 from lif.bench_edge import BACKENDS as _BACKENDS  # numpy and the edge modules only (no torch, no onnxruntime)
 from lif.bench_edge import DEFAULT_MODELS as _DEFAULT_MODELS
 from lif.bench_edge import DEFAULT_WEIGHTS as _DEFAULT_WEIGHTS
@@ -60,8 +61,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--boxes", type=int, default=30, help="boxes per UAV frame (default 30: 2 packets)")
     g.add_argument("--spread-ms", type=float, default=10.0,
                    help="UAVs send each aligned instant U(0, spread) ms after it (default 10)")
-    g.add_argument("--frame-wait-ms", type=int, default=600, help="the station's deadline per instant (default 600, "
-                   "as lif gcs run)")
+    g.add_argument("--frame-wait-ms", type=int, default=FRAME_WAIT_MS,
+                   help=f"the station's deadline per instant (default {FRAME_WAIT_MS}, as lif gcs run)")
     g.add_argument("--profile", default=None, help="run the station under cProfile; write station_N.prof/.txt here")
     g.add_argument("--json", default=None, help="also write the results to this JSON file")
     g.set_defaults(func=gcs_main)

@@ -1,13 +1,13 @@
 """Communication benchmarks: accuracy vs measured bytes (``lif bench bandwidth``), robustness (``lif bench robust``).
 
-Every UAV of every val keyframe is in turn the ego (the protocol of the results table). Per keyframe,
-each UAV does what its node does (:mod:`edge.node`): it builds its uncertainty request, and answers the
-requests of all the others with one broadcast selection under the byte budget
-(:func:`edge.exchange.select_answer`), encoded as real signed MAVLink packets. Each packet crosses the
-directed link to each ego through the radio emulator's link model (:mod:`sim_link.radio.model`: loss,
-independent or bursty), the survivors are decoded by the real decoder, and the ego fuses them with the
-shipped ONNX fusion models (:mod:`edge.detector`). Bytes are those packets' signed wire sizes; the paper's
-formula (12 B per 2D centre + 32 B per 3D box) is shown beside them.
+Every UAV of every val keyframe is in turn the ego (the protocol of the results table). Each sweep point is
+one run of the one engine (:func:`export.replay.replay` over :func:`edge.swarm.run_lockstep`): the val
+split's recorded stage-1 perceptions replayed through one :class:`~edge.node.EdgeNode` per UAV, which
+requests, answers under the byte budget with real signed MAVLink packets, receives at its deadlines and
+fuses with the shipped ONNX fusion models, exactly as on the drone. Every directed link follows the radio
+emulator's model (:mod:`lifcore.link_model`: loss, independent or bursty), requests included. Bytes are
+what each node's link sent its peers (request + answer, signed); the paper's formula (12 B per 2D centre
++ 32 B per 3D box) is shown beside them.
 
 Methods: LIF full (boxes + centres, ``fusion_full``), LIF base (boxes only, ``fusion_bobev``), Late fusion
 (boxes only, circle NMS with the ego's own), and the Intermediate baseline in its bandwidth-limited form:
@@ -16,7 +16,7 @@ cell index (not MAVLink: feature maps are not what the dialect carries), max-fus
 stage-1 head.
 
 Robustness perturbs what the peers send: pose noise (one Gaussian rigid error in x, y and yaw per peer
-frame, about the peer's position, :func:`export.stage2.perturb_pose`), latency (each peer box and centre
+frame, about the peer's position, :func:`export.cache.perturb_pose`), latency (each peer box and centre
 moved back along its car's ground-truth velocity by the latency: the peer saw the car that long ago; parked
 cars do not move) and packet loss through the link model.
 """
@@ -35,30 +35,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from edge.detector import ort_session
+from edge.detector import onnx_runner, ort_session
 from edge.exchange import (
     ExchangeConfig,
-    answer_messages,
-    budget_left,
-    build_request,
-    message_wire_bytes,
-    received_items,
-    select_answer,
 )
 from edge.model_files import read_metadata
 from edge.results import FrameResults, decode_boxes_world
 from export.baselines import warp_to_ego
+from export.cache import CacheEntry, build_cache, perturb_pose
 from export.config import load_config
+from export.data import cached_examples, grid_of
 from export.models import LifEncoder
-from export.stage2 import CacheEntry, build_cache, perturb_pose
-from export.train import cached_examples, grid_of
-from lifcore.mavlink import codec
-from lifcore.mavlink.bindings import new_mavlink
-from lifcore.mavlink.sizes import paper_bytes
-from lifcore.merge import late_fusion
+from export.replay import replay, score_replay
+from lifcore.link_model import LinkParams
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
-from lifcore.raster import received_rasters, uncertainty
-from sim_link.radio.model import LinkModel, LinkParams, link_rng
 from sim_link.synth import stream_samples
 
 Key = tuple[str, int, int]
@@ -79,6 +69,7 @@ class Setup:
     head: Any  # the stage-1 CenterHead (torch), for the Intermediate baseline
     velocity: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # GT xy, v
     bobev_layout: dict[str, str] = field(default_factory=dict)  # variant -> its fusion model's BoBEV layout
+    meta: dict[str, Any] = field(default_factory=dict)  # the encoder's export metadata (grid, thresholds)
 
     @property
     def frames(self) -> list[tuple[str, int]]:
@@ -110,7 +101,7 @@ def gt_velocities(cfg: Any, scenes: Sequence[int]) -> dict[tuple[str, int], tupl
 
 def prepare(weights: Path, onnx_dir: Path, cache_dir: Path | None, scenes: int | None = None) -> Setup:
     """Stage-1 outputs of the val split (torch encoder over the cached examples) and the ONNX fusion models."""
-    from export.train import split_scenes
+    from export.data import split_scenes
 
     cfg = load_config(weights / "config.toml")
     if scenes:
@@ -123,7 +114,7 @@ def prepare(weights: Path, onnx_dir: Path, cache_dir: Path | None, scenes: int |
     fusion = {v: ort_session(onnx_dir / f"fusion_{v}.onnx") for v in ("full", "bobev")}
     layouts = {v: read_metadata(onnx_dir / f"fusion_{v}.onnx").get("bobev_layout", "paper") for v in fusion}
     return Setup(cache, grid_of(cfg.data), 1 + max(k[2] for k in cache), fusion, enc.head,
-                 gt_velocities(cfg, split_scenes(cfg.data, "val")), layouts)
+                 gt_velocities(cfg, split_scenes(cfg.data, "val")), layouts, read_metadata(onnx_dir / "encoder.onnx"))
 
 
 @dataclass(frozen=True)
@@ -147,7 +138,7 @@ def _perturbed(setup: Setup, key: Key, cond: Condition, rng: np.random.Generator
     """What UAV ``key[2]`` sends from, after the condition's pose error and latency."""
     e = setup.cache[key]
     r = e.results
-    boxes, centres = r.boxes_world, r.centres_xy_world
+    boxes, centres = r.boxes_world, r.centres_xy_world_m
     if cond.latency_ms > 0:
         gt_xy, v = setup.velocity.get((key[0], key[1]), (np.zeros((0, 2)), np.zeros((0, 2))))
 
@@ -163,73 +154,26 @@ def _perturbed(setup: Setup, key: Key, cond: Condition, rng: np.random.Generator
         boxes[:, :2] = back(boxes[:, :2])
         centres = back(centres)
     if cond.pose_sigma > 0:
-        boxes, centres = perturb_pose(boxes, centres, e.origin_xy, rng, cond.pose_sigma, cond.pose_sigma)
-    return dataclasses.replace(r, boxes_world=boxes, centres_xy_world=centres)
-
-
-def _decode(msgs: list, sysid: int) -> list:
-    mav = new_mavlink(sysid, 191)
-    dec = codec.LifPacketDecoder()
-    out = []
-    for m in msgs:
-        out += dec.feed(bytes(m.pack(mav)))
-    return out
+        boxes, centres = perturb_pose(boxes, centres, e.origin_xy_world_m, rng, cond.pose_sigma, cond.pose_sigma)
+    return dataclasses.replace(r, boxes_world=boxes, centres_xy_world_m=centres)
 
 
 def run_lif_like(setup: Setup, method: str, cond: Condition, seed: int = 0,
                  progress: bool = False) -> dict[str, Any]:
-    """mAP/NDS and bytes of one message-based method (LIF full, LIF base, Late fusion) under one condition."""
+    """mAP/NDS and bytes of one message-based method (LIF full, LIF base, Late fusion) under one condition:
+    the recorded val split through the lockstep swarm of nodes (:func:`export.replay.replay`)."""
     box_only = method != "LIF full"
-    cfg = ExchangeConfig(budget_bytes=cond.budget_bytes, ranking=cond.ranking, **(BOX_ONLY if box_only else {}))
+    xcfg = ExchangeConfig(budget_bytes=cond.budget_bytes, ranking=cond.ranking, **(BOX_ONLY if box_only else {}))
+    variant = None if method == "Late fusion" else "full" if method == "LIF full" else "bobev"
     rng = np.random.default_rng(seed)
-    links = {(j, i): LinkModel(cond.link(), link_rng(seed, j, i))
-             for j in range(setup.n_uavs) for i in range(setup.n_uavs) if i != j}
-    gts, preds = {}, {}
-    wire, paper = [], []
-    for fi, (scene, frame) in enumerate(tqdm(setup.frames, desc=f"{method} {cond}", unit="keyframe",
-                                             disable=not progress)):
-        keys = [(scene, frame, u) for u in range(setup.n_uavs) if (scene, frame, u) in setup.cache]
-        sent: dict[int, list] = {}
-        requests, req_bytes = {}, {}
-        for k in keys:  # every UAV's request
-            e = setup.cache[k]
-            msg, _ = build_request(e.results.heatmap, setup.grid, e.origin_xy, 1, frame, cfg)
-            decoded = _decode([msg], k[2] + 1)
-            if decoded:  # (a request always decodes; a peer without one is answered by objectness)
-                requests[k[2]] = decoded[0]
-            req_bytes[k[2]] = message_wire_bytes([msg])
-        for k in keys:  # every UAV's one broadcast answer to the others' requests
-            e = setup.cache[k]
-            res = _perturbed(setup, k, cond, rng)
-            others = [requests[u] for u in requests if u != k[2]]
-            sel = select_answer(res, uncertainty(e.results.heatmap), setup.grid, e.origin_xy, others, cfg,
-                                budget_left(cfg, req_bytes[k[2]]))
-            msgs = answer_messages(res, sel, e.origin_xy, 1, frame)
-            sent[k[2]] = msgs
-            wire.append(req_bytes[k[2]] + sel.wire_bytes)
-            paper.append(paper_bytes(len(sel.centre_indices), len(sel.box_indices)))
-        t0 = fi * KEYFRAME_S
-        for k in keys:  # every UAV as the ego: what survived the links, decoded
-            e = setup.cache[k]
-            parts = []
-            for j, msgs in sent.items():
-                if j == k[2]:
-                    continue
-                arrived = [m for n, m in enumerate(msgs) if links[(j, k[2])].deliveries(t0 + n * 1e-3, 255)]
-                parts += _decode(arrived, j + 1)
-            b, s, c, w = received_items(parts)
-            gts[k] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
-            if method == "Late fusion":
-                preds[k] = protocol_view(*late_fusion(e.results.boxes_world, e.results.box_scores, b, s), e.origin_xy)
-                continue
-            variant = "full" if method == "LIF full" else "bobev"
-            vpe, bobev = received_rasters(b, s, c, w, e.origin_xy, setup.grid, setup.bobev_layout.get(variant, "paper"))
-            sess = setup.fusion[variant]
-            heat, reg = sess.run(None, {"bev_feat": e.bev_feat[None].astype(np.float32), "vpe_map": vpe[None],
-                                        "bobev": bobev[None]})
-            preds[k] = protocol_view(*decode_boxes_world(heat[0, 0], reg[0], setup.grid, e.origin_xy), e.origin_xy)
-    return {**score_by_ego(gts, preds, setup.n_uavs), "wire_bytes": float(np.mean(wire)),
-            "paper_bytes": float(np.mean(paper))}
+    shared = None
+    if cond.pose_sigma > 0 or cond.latency_ms > 0:
+        def shared(key: Key, e: CacheEntry) -> FrameResults:
+            return _perturbed(setup, key, cond, rng)
+    run = replay(setup.cache, setup.meta, onnx_runner(setup.fusion[variant]) if variant else None,
+                 setup.bobev_layout.get(variant or "", "offset"), method, xcfg, cond.link(), seed, shared, progress)
+    s = score_replay(run)
+    return {**s["fused"], "wire_bytes": s["wire_bytes"], "paper_bytes": s["paper_bytes"]}
 
 
 @torch.no_grad()
@@ -251,19 +195,20 @@ def run_intermediate(setup: Setup, budget_bytes: int) -> dict[str, Any]:
                 mask = np.zeros(H * W, np.float32)
                 mask[keep] = 1.0
                 f = f * torch.from_numpy(mask.reshape(1, H, W))
-            fused = torch.maximum(fused, warp_to_ego(f, p.origin_xy, e.origin_xy, setup.grid))
+            fused = torch.maximum(fused, warp_to_ego(f, p.origin_xy_world_m, e.origin_xy_world_m, setup.grid))
         nbytes.append(min(n_cells, H * W) * FEATURE_CELL_B)
         heat, reg = setup.head(fused[None])
-        gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
-        preds[key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), setup.grid, e.origin_xy),
-                                   e.origin_xy)
+        gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy_world_m)]
+        preds[key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), setup.grid,
+                                                       e.origin_xy_world_m), e.origin_xy_world_m)
     return {**score_by_ego(gts, preds, setup.n_uavs), "wire_bytes": float(np.mean(nbytes)),
             "paper_bytes": float(min(n_cells, H * W) * 64 * 4)}
 
 
 def no_fusion(setup: Setup) -> dict[str, Any]:
-    gts = {k: e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)] for k, e in setup.cache.items()}
-    preds = {k: protocol_view(e.results.boxes_world, e.results.box_scores, e.origin_xy) for k, e in setup.cache.items()}
+    gts = {k: e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy_world_m)] for k, e in setup.cache.items()}
+    preds = {k: protocol_view(e.results.boxes_world, e.results.box_scores, e.origin_xy_world_m)
+             for k, e in setup.cache.items()}
     return {**score_by_ego(gts, preds, setup.n_uavs), "wire_bytes": 0.0, "paper_bytes": 0.0}
 
 

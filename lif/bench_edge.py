@@ -170,17 +170,17 @@ def prepare_inputs(frames: Sequence[CameraFrame], model_dir: str | Path, threads
         bi, ci = np.asarray(sel.box_indices, np.int64), np.asarray(sel.centre_indices, np.int64)
         boxes.append(p.results.boxes_world[bi])
         b_scores.append(p.results.box_scores[bi])
-        centres.append(p.results.centres_xy_world[ci])
+        centres.append(p.results.centres_xy_world_m[ci])
         c_scores.append(p.results.centre_scores[ci])
     req = perceptions[REQUESTER]
     return {
         "images": np.stack(ego_frame.images_bgr), "K": ego_frame.K, "body_from_cam": ego_frame.body_from_cam,
         "world_from_body": _pose(ego_frame), "t_capture_us": np.array(ego_frame.t_capture_us, np.int64),
         "peer_boxes_world": np.concatenate(boxes).reshape(-1, 7), "peer_box_scores": np.concatenate(b_scores),
-        "peer_centres_xy_world": np.concatenate(centres).reshape(-1, 2),
+        "peer_centres_xy_world_m": np.concatenate(centres).reshape(-1, 2),
         "peer_centre_confidences": np.concatenate(c_scores),
         "peer_counts": np.array([[len(b), len(c)] for b, c in zip(b_scores, c_scores, strict=True)], np.int64),
-        "requester_heatmap": req.results.heatmap, "requester_origin_xy_world": req.origin_xy_world_m,
+        "requester_heatmap": req.results.heatmap, "requester_origin_xy_world_m": req.origin_xy_world_m,
         "requester_t_capture_us": np.array(frames[REQUESTER].t_capture_us, np.int64),
     }
 
@@ -334,9 +334,9 @@ def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup
     frame = _frame_from_inputs(inputs)
     pose = np.asarray(inputs["world_from_body"], dtype=np.float64)
     origin = pose[:2, 3].copy()
-    peers = PeerData(inputs["peer_boxes_world"], inputs["peer_box_scores"], inputs["peer_centres_xy_world"],
+    peers = PeerData(inputs["peer_boxes_world"], inputs["peer_box_scores"], inputs["peer_centres_xy_world_m"],
                      inputs["peer_centre_confidences"], tuple(range(1, 1 + len(inputs["peer_counts"]))))
-    msg, _ = build_request(inputs["requester_heatmap"], det.grid, inputs["requester_origin_xy_world"],
+    msg, _ = build_request(inputs["requester_heatmap"], det.grid, inputs["requester_origin_xy_world_m"],
                            int(inputs["requester_t_capture_us"]), 0, exchange)
     requests = [codec.decode_uncertainty_request(msg)]  # as the ego's inbox holds UAV 1's request
     samples: dict[str, list[float]] = {s: [] for s in (*STAGES, FRAME)}

@@ -77,6 +77,9 @@ from typing import Any
 
 import numpy as np
 
+from gcs.station import FRAME_WAIT_MS
+from lifcore.clock import now_us
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_UAVS = (10, 50, 100, 200)
 DEFAULT_RATE_HZ = 10.0
@@ -84,7 +87,6 @@ DEFAULT_DURATION_S = 10.0
 DEFAULT_WARMUP_S = 2.0
 DEFAULT_BOXES = 30
 DEFAULT_SPREAD_MS = 10.0
-DEFAULT_FRAME_WAIT_MS = 600  # lif gcs run's default
 DRAIN_S = 1.5  # the station serves this long after the last send, then commits what is pending
 STATUS_PERIOD_S = 1.0
 OBJECT_SPACING_M = 5.0
@@ -103,7 +105,7 @@ READY_TIMEOUT_S = 60.0
 
 def swarm_views(n_uavs: int, boxes: int = DEFAULT_BOXES, variants: int = VIEW_VARIANTS, seed: int = SEED
                 ) -> list[tuple[tuple[float, float], list[tuple[np.ndarray, np.ndarray]]]]:
-    """Per UAV (sysid u + 1): (origin_world_xy_m, [(boxes_bev (boxes, 7), scores (boxes,)) per noisy view]).
+    """Per UAV (sysid u + 1): (origin_xy_world_m, [(boxes_world (boxes, 7), scores (boxes,)) per noisy view]).
 
     Objects lie 5 m apart on rows of 25 (8 m between rows); UAV u sees objects 20u .. 20u + boxes - 1, so
     neighbouring UAVs share ``boxes - 20`` of them. Its origin is the centre of what it sees (offsets stay
@@ -124,7 +126,7 @@ def swarm_views(n_uavs: int, boxes: int = DEFAULT_BOXES, variants: int = VIEW_VA
         views = []
         for _ in range(variants):
             b = seen.copy()
-            b[:, :2] += rng.normal(0.0, NOISE_M, (len(b), 2)) - origin
+            b[:, :2] += rng.normal(0.0, NOISE_M, (len(b), 2))
             b[:, 6] += rng.normal(0.0, 0.02, len(b))
             views.append((b, rng.uniform(0.4, 0.95, len(b))))
         out.append((origin, views))
@@ -226,7 +228,7 @@ def _timed_store(path: str) -> Any:
         def commit_frame(self, messages: Any, t_us: int, objects: Any, *args: Any, **kwargs: Any) -> int:
             t_start = time.perf_counter()
             fid = super().commit_frame(messages, t_us, objects, *args, **kwargs)
-            t = time.time_ns() // 1000
+            t = now_us()
             w0, w1 = self.window_us
             if w0 <= t_us < w1:
                 self.frames_in_window += 1
@@ -476,7 +478,7 @@ def summarise(n_uavs: int, rate_hz: float, duration_s: float, st: dict[str, Any]
 
 def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = DEFAULT_DURATION_S,
             warmup_s: float = DEFAULT_WARMUP_S, boxes: int = DEFAULT_BOXES, spread_ms: float = DEFAULT_SPREAD_MS,
-            frame_wait_ms: int = DEFAULT_FRAME_WAIT_MS, profile_dir: str | None = None) -> dict[str, Any]:
+            frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None) -> dict[str, Any]:
     """One UAV count: station + load processes (see the module docstring); the row's dict."""
     from lifcore.mavlink.secure_link import generate_key_file
 
@@ -537,7 +539,7 @@ def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = D
 def run_bench(uavs: Sequence[int] = DEFAULT_UAVS, rate_hz: float = DEFAULT_RATE_HZ,
               duration_s: float = DEFAULT_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
               boxes: int = DEFAULT_BOXES, spread_ms: float = DEFAULT_SPREAD_MS,
-              frame_wait_ms: int = DEFAULT_FRAME_WAIT_MS, profile_dir: str | None = None,
+              frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None,
               progress: bool = True) -> dict[str, Any]:
     """The whole sweep; returns the JSON document ``{"counts": {N: row}, "machine", "settings", "verdict"}``."""
     if not uavs or rate_hz <= 0 or duration_s <= 0 or warmup_s < 0 or boxes < 1 or spread_ms < 0:
@@ -622,7 +624,7 @@ def worker_main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--cpu", type=int, default=None)
     p.add_argument("--db", default=None)
-    p.add_argument("--frame-wait-ms", type=int, default=DEFAULT_FRAME_WAIT_MS)
+    p.add_argument("--frame-wait-ms", type=int, default=FRAME_WAIT_MS)
     p.add_argument("--profile", default=None)
     p.add_argument("--port", type=int, default=0)
     p.add_argument("--rate-hz", type=float, default=DEFAULT_RATE_HZ)

@@ -17,18 +17,20 @@ VPE only / LIF base / full    the stage-2 fusion variants (``lif train --variant
                               also with the paper's 5-channel BoBEV
 ============================  ================================================================
 
-What the peers send is what the node's exchange sends (export.stage2.received: requests,
-uncertainty-driven answers, the codec), so every row that shares results gets the same,
-quantised, selected items; bytes are real signed MAVLink 2 frames of one peer's answer per
-frame, counted for the parts a method uses (boxes for Late fusion and LIF base, centres for
-VPE only, both for LIF full); ``log2 paper`` is the LIF paper's volume, log2(12 K + 32 K̂)
-for K centres and K̂ boxes as float32 (H·W·C·4 bytes for Intermediate, the JPEG bytes for
-Early), averaged per frame.
+Every row that shares results (Late fusion and the LIF variants) is a run of the one engine
+(:func:`export.replay.replay`): the split's recorded stage-1 perceptions through one node per UAV
+(:class:`edge.node.EdgeNode`: request, uncertainty-driven answer under the budget, signed MAVLink on
+in-memory links, receive at the deadlines, fuse) with that row's fusion network and what its nodes
+share: boxes only for Late fusion and LIF base, centres only for VPE only, both for LIF full. Bytes
+are what a node's link sent its peers per frame (its request and its answer, signed MAVLink 2);
+``log2 paper`` is the LIF paper's volume, log2(12 K + 32 K̂) for the K centres and K̂ boxes a node
+sent as float32 (H·W·C·4 bytes for Intermediate, the JPEG bytes for Early), averaged per frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -36,16 +38,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from edge.exchange import ExchangeConfig
+from edge.model_files import FUSION_INPUTS
 from edge.results import decode_boxes_world
 from export.baselines import EARLY_CKPT, INTERMEDIATE_CKPT, IntermediateFusion, early_fusion, peer_features
+from export.cache import build_cache
 from export.config import load_config
-from export.models import LifEncoder, LifFusion
-from export.stage2 import FUSION_VARIANTS, build_cache, received
-from export.train import cached_examples, grid_of
-from lifcore.mavlink.sizes import frame_wire_bytes
-from lifcore.merge import late_fusion
+from export.data import cached_examples, grid_of
+from export.models import FUSION_VARIANTS, LifEncoder, LifFusion
+from export.onnx_export import model_metadata
+from export.replay import replay
+from export.torch_runner import TorchRunner
+from lifcore.mavlink.sizes import paper_bytes
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
-from lifcore.raster import received_rasters
 from sim_link.synth import stream_samples
 
 JPEG_QUALITY = 90
@@ -55,6 +60,9 @@ COLUMNS = ("mAP", "NDS", "mATE", "mASE", "mAOE", "AP@0.5", "AP@1.0", "AP@2.0", "
            "paper_log2_bytes")
 
 Key = tuple[str, int, int]
+# what a row's nodes share (scores are <= 1, so a threshold above 1 never sends that part)
+BOXES_ONLY = {"min_centre_score": 1.01}
+CENTRES_ONLY = {"min_box_score": 1.01}
 
 
 def jpeg_bytes_per_frame(examples: list[dict], n: int = 50) -> float:
@@ -79,14 +87,17 @@ def _paper_log2(n_bytes: np.ndarray) -> float:
 
 @torch.no_grad()
 def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir: Path | None = None,
-        progress: bool = True) -> tuple[dict[str, dict[str, float]], dict]:
+        progress: bool = True, scenes: int | None = None, frames: int | None = None
+        ) -> tuple[dict[str, dict[str, float]], dict]:
     """(table {method: metrics}, predictions {method: {key: (boxes, scores)}} with the GT under "GT").
 
-    Every row that shares results (Late fusion, the LIF variants) receives what the node's exchange
-    delivers (:func:`export.stage2.received`: requests, uncertainty-driven selection, the codec); bytes are
-    the signed MAVLink frames of what each peer sends per frame, counted for the parts a method uses.
+    Every row that shares results (Late fusion, the LIF variants) is a lockstep run of the node's steps
+    (:func:`export.replay.replay`); bytes are what each node sent its peers per frame.
     """
     cfg = load_config(config or weights / "config.toml")
+    if scenes or frames:  # a smaller evaluation set (the golden test's): the split's first scenes / keyframes
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, eval_scenes=scenes or cfg.data.eval_scenes,
+                                                                eval_frames=frames or cfg.data.eval_frames))
     grid = grid_of(cfg.data)
     enc = _load(weights / "stage1.pt", LifEncoder(cfg.model))
     fusions = {v.row: (_load(weights / f"{v.checkpoint}.pt", LifFusion(cfg.model, v.use_vpe, v.use_bobev,
@@ -102,42 +113,36 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
     del examples
     n_uavs = 1 + max(k[2] for k in cache)
     rng = np.random.default_rng(0)  # unused: no augmentation
-    gts: dict[Key, np.ndarray] = {}
+    gts: dict[Key, np.ndarray] = {k: e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy_world_m)]
+                                  for k, e in cache.items()}
     preds: dict[str, dict[Key, tuple[np.ndarray, np.ndarray]]] = {m: {} for m in METHOD_ROWS}
-    sent: list[tuple[int, int, int]] = []  # per (ego, peer) answer: (centres, boxes, signed wire bytes)
-    for key, e in tqdm(sorted(cache.items()), desc="methods", unit="ego-frame", disable=not progress):
-        gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
-        r = e.results
-        preds["No fusion"][key] = protocol_view(r.boxes_world, r.box_scores, e.origin_xy)
-        pb, ps, pp, pc, sels = received(cache, key, n_uavs, grid, None, rng)
-        sent += [(len(q.centre_indices), len(q.box_indices), q.wire_bytes) for q in sels]
-        preds[LATE][key] = protocol_view(*late_fusion(r.boxes_world, r.box_scores, pb, ps), e.origin_xy)
-        if key in early:
-            preds[EARLY][key] = protocol_view(*early[key], e.origin_xy)
-        feat = torch.from_numpy(e.bev_feat.astype(np.float32))[None]
-        if inter is not None:
+    C, (H, W) = cfg.model.bev_channels, grid.shape
+    bytes_per = {"No fusion": 0.0, EARLY: jpeg, INTER: float(C * H * W * 2)}
+    paper = {"No fusion": 0.0, EARLY: float(np.log2(jpeg)), INTER: float(np.log2(C * H * W * 4))}
+    for key, e in sorted(cache.items()):
+        preds["No fusion"][key] = protocol_view(e.results.boxes_world, e.results.box_scores, e.origin_xy_world_m)
+    if early:
+        preds[EARLY] = {key: protocol_view(*early[key], cache[key].origin_xy_world_m) for key in sorted(cache)
+                        if key in early}
+    if inter is not None:
+        for key, e in tqdm(sorted(cache.items()), desc=INTER, unit="ego-frame", disable=not progress):
+            feat = torch.from_numpy(e.bev_feat.astype(np.float32))[None]
             heat, reg = inter(feat, peer_features(cache, key, n_uavs, grid, None, rng)[None])
             preds[INTER][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
-                                                                 e.origin_xy), e.origin_xy)
-        rasters: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for row, (m, v) in fusions.items():
-            if v.bobev_layout not in rasters:
-                rasters[v.bobev_layout] = received_rasters(pb, ps, pp, pc, e.origin_xy, grid, v.bobev_layout)
-            vpe, bobev = rasters[v.bobev_layout]
-            heat, reg = m(feat, torch.from_numpy(vpe)[None], torch.from_numpy(bobev)[None])
-            preds[row][key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid,
-                                                                e.origin_xy), e.origin_xy)
-    k2d, k3d, wire = (np.array(c, dtype=np.float64) for c in zip(*sent, strict=True))
-    boxes_only = np.array([frame_wire_bytes(0, int(n)) for n in k3d], dtype=np.float64)
-    centres_only = np.array([frame_wire_bytes(int(n), 0) for n in k2d], dtype=np.float64)
-    C, (H, W) = cfg.model.bev_channels, grid.shape
-    bytes_per = {"No fusion": 0.0, LATE: float(boxes_only.mean()), EARLY: jpeg, INTER: float(C * H * W * 2)}
-    paper = {"No fusion": 0.0, LATE: _paper_log2(32 * k3d), EARLY: float(np.log2(jpeg)),
-             INTER: float(np.log2(C * H * W * 4))}
-    for v in FUSION_VARIANTS.values():
-        bytes_per[v.row] = float((wire if v.use_vpe and v.use_bobev else centres_only if v.use_vpe
-                                  else boxes_only).mean())
-        paper[v.row] = _paper_log2(12 * k2d * v.use_vpe + 32 * k3d * v.use_bobev)
+                                                                 e.origin_xy_world_m), e.origin_xy_world_m)
+    # every row that shares results is a run of the node's steps over the recorded split (export.replay)
+    meta = model_metadata(cfg, "encoder")
+    sharing: list[tuple[str, LifFusion | None, str, dict]] = [(LATE, None, "offset", BOXES_ONLY)]
+    sharing += [(row, m, v.bobev_layout, BOXES_ONLY if not v.use_vpe else CENTRES_ONLY if not v.use_bobev else {})
+                for row, (m, v) in fusions.items()]
+    for row, module, layout, parts in sharing:
+        runner = TorchRunner(module, FUSION_INPUTS) if module is not None else None
+        run_ = replay(cache, meta, runner, layout, row, ExchangeConfig(**parts), progress=progress)
+        preds[row] = {k: protocol_view(r.fused_boxes_world, r.fused_scores, run_.origins[k])
+                      for k, r in run_.records.items()}
+        recs = list(run_.records.values())
+        bytes_per[row] = float(np.mean([r.bytes_out.get("request", 0) + r.bytes_out.get("answer", 0) for r in recs]))
+        paper[row] = _paper_log2(np.array([paper_bytes(r.sent_centres, r.sent_boxes) for r in recs], np.float64))
     table: dict[str, dict[str, float]] = {}
     for method, by_key in preds.items():
         if not by_key:
@@ -145,7 +150,7 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
         table[method] = {**score_by_ego(gts, by_key, n_uavs), "bytes_per_agent_frame": bytes_per[method],
                          "paper_log2_bytes": paper[method]}
     preds["GT"] = {k: (g, np.ones(len(g))) for k, g in gts.items()}
-    preds["origin"] = {k: e.origin_xy for k, e in cache.items()}
+    preds["origin"] = {k: e.origin_xy_world_m for k, e in cache.items()}
     return table, preds
 
 
@@ -205,8 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", type=Path, help="keep the rendered examples of the split here and reuse them")
     ap.add_argument("--pred-dir", type=Path, help="write each method's predictions here as nuScenes submission "
                     "JSON (keys <sample_token>@uav<k>) for lif eval")
+    ap.add_argument("--scenes", type=int, help="only the split's first N scenes (default: the config's eval_scenes)")
+    ap.add_argument("--frames", type=int, help="only the first N keyframes of each scene (default: eval_frames)")
     a = ap.parse_args(argv)
-    table, preds = run(a.weights, a.split, a.config, a.cache)
+    table, preds = run(a.weights, a.split, a.config, a.cache, scenes=a.scenes, frames=a.frames)
     print(format_table(table))
     if a.markdown:
         print(format_markdown(table))

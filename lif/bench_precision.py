@@ -4,8 +4,9 @@
     python -m lif.bench_precision --weights export/weights/default --onnx out/onnx [--cache runs/cache]
 
 The edge runs the ONNX files; this prints what that costs in accuracy: the same
-protocol, split and code path as :mod:`lif.bench_methods`, with the encoder and the
-LIF-full fusion head run by onnxruntime.
+protocol, split and engine as :mod:`lif.bench_methods` (the node's steps over the recorded
+split, :func:`export.replay.replay`), with the encoder and the LIF-full fusion network run
+by torch or onnxruntime.
 """
 
 from __future__ import annotations
@@ -15,16 +16,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from edge.results import decode_boxes_world
+from edge.detector import onnx_runner, ort_session
+from edge.model_files import FUSION_INPUTS
+from export.cache import build_cache
 from export.config import load_config
+from export.data import cached_examples, split_scenes
 from export.models import LifEncoder, LifFusion
-from export.stage2 import build_cache, received
-from export.train import cached_examples, grid_of, split_scenes
+from export.onnx_export import model_metadata
+from export.replay import replay, score_replay
+from export.torch_runner import TorchRunner
 from lif.bench_methods import COLUMNS, format_table
-from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
-from lifcore.raster import received_rasters
 from sim_link.synth import stream_samples
 
 
@@ -52,38 +54,28 @@ def run(weights: Path, onnx_dir: Path, split: str = "val", cache_dir: Path | Non
         scenes: int | None = None) -> dict:
     """No fusion and LIF full per backend on ``split`` (its first ``scenes`` scenes; None: the config's)."""
     cfg = load_config(weights / "config.toml")
-    grid = grid_of(cfg.data)
     enc = LifEncoder(cfg.model).eval()
     enc.load_state_dict(torch.load(weights / "stage1.pt", map_location="cpu", weights_only=False)["model"])
     st = torch.load(weights / "stage2.pt", map_location="cpu", weights_only=False)
     fusion = LifFusion(cfg.model, st["use_vpe"], st["use_bobev"], st["bobev_layout"]).eval()
     fusion.load_state_dict(st["model"])
-    backends = {"torch": (enc, fusion),
-                "onnxruntime FP32": (OrtModel(onnx_dir / "encoder.onnx"), OrtModel(onnx_dir / "fusion_full.onnx"))}
+    backends = {"torch": (enc, TorchRunner(fusion, FUSION_INPUTS)),
+                "onnxruntime FP32": (OrtModel(onnx_dir / "encoder.onnx"),
+                                     onnx_runner(ort_session(onnx_dir / "fusion_full.onnx")))}
     if (onnx_dir / "encoder_int8.onnx").exists():
         backends["onnxruntime INT8"] = (OrtModel(onnx_dir / "encoder_int8.onnx"),
-                                        OrtModel(onnx_dir / "fusion_full_int8.onnx"))
+                                        onnx_runner(ort_session(onnx_dir / "fusion_full_int8.onnx")))
     examples = cached_examples(cfg, split, cache_dir, stream=stream_samples)
     if scenes:  # the first scenes of the split's cached examples (no new rendering)
         keep = set(split_scenes(cfg.data, split)[:scenes])
         examples = [e for e in examples if int(e["key"][0]) in keep]
+    meta = model_metadata(cfg, "encoder")
     table = {}
-    for name, (e_model, f_model) in backends.items():
+    for name, (e_model, f_runner) in backends.items():
         cache = build_cache(e_model, cfg, split, examples=examples)
-        n_uavs = 1 + max(k[2] for k in cache)
-        rng = np.random.default_rng(0)
-        gts, no, lif = {}, {}, {}
-        for key, e in tqdm(sorted(cache.items()), desc=f"fusion ({name})", unit="ego-frame"):
-            gts[key] = e.gt_boxes_world[in_bev_range(e.gt_boxes_world, e.origin_xy)]
-            no[key] = protocol_view(e.results.boxes_world, e.results.box_scores, e.origin_xy)
-            pb, ps, pp, pc, _ = received(cache, key, n_uavs, grid, None, rng)
-            vpe, bobev = received_rasters(pb, ps, pp, pc, e.origin_xy, grid, fusion.bobev_layout)
-            heat, reg = f_model(torch.from_numpy(e.bev_feat.astype(np.float32))[None], torch.from_numpy(vpe)[None],
-                                torch.from_numpy(bobev)[None])
-            lif[key] = protocol_view(*decode_boxes_world(heat[0, 0].numpy(), reg[0].numpy(), grid, e.origin_xy),
-                                     e.origin_xy)
-        for method, preds in (("No fusion", no), ("LIF full", lif)):
-            table[f"{method}, {name}"] = score_by_ego(gts, preds, n_uavs)
+        s = score_replay(replay(cache, meta, f_runner, fusion.bobev_layout, f"LIF full, {name}", progress=True))
+        table[f"No fusion, {name}"] = s["single"]
+        table[f"LIF full, {name}"] = s["fused"]
     return table
 
 

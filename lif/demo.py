@@ -26,9 +26,15 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from lifcore.clock import now_us
+
+if TYPE_CHECKING:
+    from edge.camera import ReplayCameraSource
+    from edge.swarm import SwarmRun
 
 N_UAVS = 5
 INTRUDER_SYSID = 77
@@ -120,7 +126,7 @@ def _send_intruder(port: int) -> None:
     from lifcore.mavlink.transport import UdpTransport
 
     box = codec.encode_fused_boxes(np.array([[5.0, 5.0, 0.8, 4.5, 1.9, 1.6, 0.0]]), [0.99], (0.0, 0.0),
-                                   time.time_ns() // 1000, 1)[0]
+                                   now_us(), 1)[0]
     forged = SecureLink(UdpTransport(("127.0.0.1", 0), ("127.0.0.1", port)), os.urandom(32), 9, INTRUDER_SYSID, 191)
     forged.send(box)
     forged.transport.send(bytes(box.pack(new_mavlink(INTRUDER_SYSID, 191))))
@@ -145,37 +151,68 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(values, 50)), "p90": float(np.percentile(values, 90))}
 
 
-def score_predictions(dataset: Path, preds: list[dict], out: Path | None = None) -> dict[str, Any]:
-    """Single-agent and fused mAP/NDS of the nodes' prediction lines against the scene's GT (every UAV as ego).
+def swarm_run_of(src: ReplayCameraSource, preds: list[dict], logs: dict[int, list[dict]] | None = None) -> SwarmRun:
+    """The nodes' prediction lines (with their log lines, by UAV index, where given) on the scene of ``src`` as
+    the :class:`edge.swarm.SwarmRun` of a lockstep run: a record per line, GT within each ego's BEV range."""
+    from edge.node import FrameRecord
+    from edge.swarm import SwarmRun
+    from lifcore.metrics.detection import in_bev_range
+
+    logged = {(int(r["uav"]), int(r["frame_index"])): r for ls in (logs or {}).values() for r in ls}
+    records, gts, origins = {}, {}, {}
+    for p in preds:
+        k, u = int(p["frame_index"]), int(p["uav"]) - 1
+        s = src.sample(k)
+        key = (s.scene_name, k, u)
+        origins[key] = s.uavs[u].ground_point_world[:2]
+        gts[key] = s.boxes_world[in_bev_range(s.boxes_world, origins[key])]
+        log = logged.get((u + 1, k), {})
+        records[key] = FrameRecord(
+            u + 1, int(log.get("frame_seq", 0)), k, int(p["t_capture_us"]),
+            np.array(p["single_boxes"]).reshape(-1, 7), np.array(p["single_scores"]),
+            np.array(p["fused_boxes"]).reshape(-1, 7), np.array(p["fused_scores"]), p["method"],
+            tuple(log.get("peers", ())), int(log.get("peer_boxes", 0)), int(log.get("peer_centres", 0)),
+            int(log.get("sent_boxes", 0)), int(log.get("sent_centres", 0)), log.get("ranking", ""),
+            dict(log.get("latency_ms", {})), dict(log.get("bytes_out", {})), float(log.get("capture_to_output_ms", 0)),
+            int(log.get("bytes_in", 0)), dict(log.get("drops", {})))
+    return SwarmRun(["full"] * N_UAVS, records, gts, origins, 0.0, [])
+
+
+def write_submissions(src: ReplayCameraSource, run: SwarmRun, out: Path) -> dict[str, str]:
+    """``pred_single.json`` and ``pred_fused.json`` in ``out``: a run's boxes as ``lif eval`` submissions."""
+    from lifcore.metrics.detection import protocol_view
+    from lifcore.metrics.submission import ego_key, write_submission
+
+    files = {}
+    for name in ("single", "fused"):
+        res = {}
+        for key, r in run.records.items():
+            boxes, scores = ((r.single_boxes_world, r.single_scores) if name == "single"
+                             else (r.fused_boxes_world, r.fused_scores))
+            res[ego_key(src.sample(key[1]).token, key[2])] = protocol_view(boxes, scores, run.origins[key])
+        files[name] = str(out / f"pred_{name}.json")
+        write_submission(files[name], res, {"method": f"lif demo, {name}"})
+    return files
+
+
+def score_predictions(dataset: Path, preds: list[dict], out: Path | None = None,
+                      logs: dict[int, list[dict]] | None = None) -> dict[str, Any]:
+    """Single-agent and fused mAP/NDS of the nodes' prediction lines against the scene's GT (every UAV as ego),
+    scored as a lockstep swarm is (:func:`edge.swarm.score_run`).
 
     With ``out``, also writes them as submissions (``pred_single.json``, ``pred_fused.json``) that
     ``lif eval --dataset DATASET --split val`` scores the same way.
     """
     from edge.camera import ReplayCameraSource
-    from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
-    from lifcore.metrics.submission import ego_key, write_submission
+    from edge.swarm import score_run
 
     src = ReplayCameraSource(dataset, "val", str(DEMO_SCENE), 0)
-    gts, single, fused, subs = {}, {}, {}, {"single": {}, "fused": {}}
-    for p in preds:
-        k, u = int(p["frame_index"]), int(p["uav"]) - 1
-        s = src.sample(k)
-        origin = s.uavs[u].ground_point_world[:2]
-        key = (s.scene_name, k, u)
-        gts[key] = s.boxes_world[in_bev_range(s.boxes_world, origin)]
-        single[key] = protocol_view(np.array(p["single_boxes"]).reshape(-1, 7), np.array(p["single_scores"]), origin)
-        fused[key] = protocol_view(np.array(p["fused_boxes"]).reshape(-1, 7), np.array(p["fused_scores"]), origin)
-        subs["single"][ego_key(s.token, u)] = single[key]
-        subs["fused"][ego_key(s.token, u)] = fused[key]
-    if not gts:
+    run = swarm_run_of(src, preds, logs)
+    if not run.gts:
         return {}
-    files = {}
-    if out is not None:
-        for name, res in subs.items():
-            files[name] = str(out / f"pred_{name}.json")
-            write_submission(files[name], res, {"method": f"lif demo, {name}"})
-    return {"single": score_by_ego(gts, single, N_UAVS), "fused": score_by_ego(gts, fused, N_UAVS),
-            "ego_frames": len(gts), "submissions": files}
+    files = write_submissions(src, run, out) if out is not None else {}
+    swarm = score_run(run)["swarm"]
+    return {"single": swarm["single"], "fused": swarm["fused"], "ego_frames": len(run.gts), "submissions": files}
 
 
 def score_gcs(dataset: Path, db: Path, preds: list[dict]) -> dict[str, Any]:
@@ -267,72 +304,57 @@ def _wait_for(pred: Any, timeout_s: float, sup: Supervisor, what: str) -> None:
         time.sleep(0.1)
 
 
+@dataclass(frozen=True)
+class Ports:
+    """The demo's loopback ports: the radio emulator's slots (the UAVs', the intruder's, the station's) from
+    ``radio_base``, and the replay autopilots' from ``autopilot_base``."""
+
+    radio_base: int
+    autopilot_base: int
+
+    @classmethod
+    def free(cls) -> Ports:
+        from lifcore.mavlink.transport import free_udp_base_port
+
+        radio_base = free_udp_base_port(N_UAVS + 2)
+        return cls(radio_base, free_udp_base_port(N_UAVS, start=radio_base + 100))
+
+    @property
+    def intruder(self) -> int:
+        return self.radio_base + N_UAVS
+
+    @property
+    def gcs(self) -> int:
+        return self.radio_base + N_UAVS + 1
+
+
 def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int) -> dict[str, Any]:
     """Run everything, stop everything, return the report (also written to OUT/report.json)."""
-    from tqdm import tqdm
-
     from lifcore.mavlink.secure_link import generate_key_file
-    from lifcore.mavlink.transport import free_udp_base_port
 
     t_start = time.monotonic()
-    logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    for old in [*logs.glob("*"), out / "gcs.sqlite", out / "gcs.sqlite-wal", out / "gcs.sqlite-shm"]:
-        old.unlink(missing_ok=True)
+    logs = _fresh_logs(out)
     ensure_dataset(dataset, frames)
     key = out / "swarm.key"
     generate_key_file(key, overwrite=True)
-    radio_base = free_udp_base_port(N_UAVS + 2)
-    ap_base = free_udp_base_port(N_UAVS, start=radio_base + 100)
-    gcs_port, intruder_port = radio_base + N_UAVS + 1, radio_base + N_UAVS
+    ports = Ports.free()
     sup = Supervisor(logs)
     playback_s = frames * 0.5 / speed
     budget_s = playback_s + 45.0
     try:
         radio = sup.start("radio", ["sim", "radio", "--uavs", str(N_UAVS + 1), "--gcs", "--base-port",
-                                    str(radio_base), "--duration", str(budget_s + 20)])
-        gcs = sup.start("gcs", ["gcs", "run", "--listen", f"udpout:127.0.0.1:{gcs_port}", "--key", str(key),
+                                    str(ports.radio_base), "--duration", str(budget_s + 20)])
+        gcs = sup.start("gcs", ["gcs", "run", "--listen", f"udpout:127.0.0.1:{ports.gcs}", "--key", str(key),
                                 "--db", str(out / "gcs.sqlite"), "--http-port", str(http_port), "--dataset",
                                 str(dataset), "--scene", str(DEMO_SCENE), "--duration", str(budget_s + 15),
                                 "--sse-stream-s", "1"])
-        nodes = []
-        for u in range(N_UAVS):
-            sets = {"node.uav_index": u, "node.log_path": logs / f"uav{u}.jsonl",
-                    "node.predictions_path": logs / f"uav{u}_predictions.jsonl", "models.threads": 1,
-                    "camera.dataset": dataset, "camera.split": "val", "camera.scene": DEMO_SCENE,
-                    "radio.key_file": key, "radio.url": f"udpout:127.0.0.1:{radio_base + u}",
-                    "autopilot.url": f"udpin:127.0.0.1:{ap_base + u}", "autopilot.silent_timeout_s": 60,
-                    "timing.request_wait_ms": 500, "timing.deadline_ms": 900, "timing.max_age_ms": 3000}
-            args = ["edge", "run", "--duration", str(budget_s)]
-            for k, v in sets.items():
-                args += ["--set", f"{k}={v}"]
-            nodes.append(sup.start(f"uav{u}", args))
+        nodes = [sup.start(f"uav{u}", node_args(u, logs, dataset, key, ports, budget_s)) for u in range(N_UAVS)]
         _wait_for(lambda: all("ready:" in n.log.read_text(errors="replace") for n in nodes), 90, sup,
                   "the nodes to load their models")
         replay = sup.start("replay", ["sim", "replay", "--dataset", str(dataset), "--scene", str(DEMO_SCENE),
-                                      "--base-port", str(ap_base), "--speed", str(speed), "--duration",
+                                      "--base-port", str(ports.autopilot_base), "--speed", str(speed), "--duration",
                                       str(playback_s + 3)])
-        expected = frames * N_UAVS
-        bar = tqdm(total=expected, desc="swarm frames", unit="UAV-frame")
-        done = 0
-        sent_intruder = False
-        live_capture: dict[str, Any] | None = None
-        t_end = time.monotonic() + playback_s + 30
-        while time.monotonic() < t_end:  # bounded by t_end
-            sup.check()
-            n = sum(len(_jsonl(logs / f"uav{u}.jsonl")) for u in range(N_UAVS))
-            bar.update(n - done)
-            done = n
-            if not sent_intruder and done >= N_UAVS:
-                _send_intruder(intruder_port)
-                sent_intruder = True
-            if live_capture is None and http_port and done >= 3 * N_UAVS:  # mid-replay: objects, trails, GT
-                live_capture = _capture_live(f"http://127.0.0.1:{http_port}/", out)
-            if replay.proc.poll() is not None and (done >= expected or time.monotonic() > t_end - 25):
-                time.sleep(2.0)  # the last frames' deadlines
-                break
-            time.sleep(0.3)
-        bar.close()
+        live_capture = _follow_replay(sup, replay, logs, frames * N_UAVS, playback_s, ports, http_port, out)
         for n in nodes:
             sup.stop(n)
         time.sleep(1.0)  # the GCS closes its last instant
@@ -348,6 +370,58 @@ def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int
     report["live_page_drawn"] = live_capture or {}
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     return report
+
+
+def _fresh_logs(out: Path) -> Path:
+    """OUT/logs, emptied, and no database left from an earlier run."""
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    for old in [*logs.glob("*"), out / "gcs.sqlite", out / "gcs.sqlite-wal", out / "gcs.sqlite-shm"]:
+        old.unlink(missing_ok=True)
+    return logs
+
+
+def node_args(u: int, logs: Path, dataset: Path, key: Path, ports: Ports, budget_s: float) -> list[str]:
+    """``lif edge run`` of UAV ``u``: the shipped models on the demo scene, its radio slot and autopilot."""
+    sets = {"node.uav_index": u, "node.log_path": logs / f"uav{u}.jsonl",
+            "node.predictions_path": logs / f"uav{u}_predictions.jsonl", "models.threads": 1,
+            "camera.dataset": dataset, "camera.split": "val", "camera.scene": DEMO_SCENE,
+            "radio.key_file": key, "radio.url": f"udpout:127.0.0.1:{ports.radio_base + u}",
+            "autopilot.url": f"udpin:127.0.0.1:{ports.autopilot_base + u}", "autopilot.silent_timeout_s": 60,
+            "timing.request_wait_ms": 500, "timing.deadline_ms": 900, "timing.max_age_ms": 3000}
+    args = ["edge", "run", "--duration", str(budget_s)]
+    for k, v in sets.items():
+        args += ["--set", f"{k}={v}"]
+    return args
+
+
+def _follow_replay(sup: Supervisor, replay: Child, logs: Path, expected: int, playback_s: float, ports: Ports,
+                   http_port: int, out: Path) -> dict[str, Any] | None:
+    """Watch the nodes' logs until the replay is over and their frames are in (a progress bar); meanwhile the
+    intruder sends once the first frames are done, and the live page is captured mid-replay."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=expected, desc="swarm frames", unit="UAV-frame")
+    done = 0
+    sent_intruder = False
+    live_capture: dict[str, Any] | None = None
+    t_end = time.monotonic() + playback_s + 30
+    while time.monotonic() < t_end:  # bounded by t_end
+        sup.check()
+        n = sum(len(_jsonl(logs / f"uav{u}.jsonl")) for u in range(N_UAVS))
+        bar.update(n - done)
+        done = n
+        if not sent_intruder and done >= N_UAVS:
+            _send_intruder(ports.intruder)
+            sent_intruder = True
+        if live_capture is None and http_port and done >= 3 * N_UAVS:  # mid-replay: objects, trails, GT
+            live_capture = _capture_live(f"http://127.0.0.1:{http_port}/", out)
+        if replay.proc.poll() is not None and (done >= expected or time.monotonic() > t_end - 25):
+            time.sleep(2.0)  # the last frames' deadlines
+            break
+        time.sleep(0.3)
+    bar.close()
+    return live_capture
 
 
 def _capture_live(url: str, out: Path) -> dict[str, Any]:
@@ -372,7 +446,7 @@ def build_report(out: Path, dataset: Path, logs: Path, sup: Supervisor, http_por
 
     preds = [p for u in range(N_UAVS) for p in _jsonl(logs / f"uav{u}_predictions.jsonl")]
     lines = {u: _jsonl(logs / f"uav{u}.jsonl") for u in range(N_UAVS)}
-    report: dict[str, Any] = {"wall_s": round(wall_s, 1), "edge": score_predictions(dataset, preds, out),
+    report: dict[str, Any] = {"wall_s": round(wall_s, 1), "edge": score_predictions(dataset, preds, out, lines),
                               "gcs": score_gcs(dataset, out / "gcs.sqlite", preds)}
     per_uav = {}
     stages: dict[str, list[float]] = {}

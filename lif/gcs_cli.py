@@ -13,6 +13,7 @@ import numpy as np
 
 from gcs import export as gexport
 from gcs import store as gstore
+from gcs.station import FRAME_WAIT_MS
 from lif.errors import CliError
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 
@@ -31,7 +32,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--sse-stream-s", type=float, default=30.0,
                    help="seconds an SSE stream lasts before the page reconnects (headless screenshots want ~1)")
     p.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until SIGTERM/SIGINT)")
-    p.add_argument("--frame-wait-ms", type=int, default=600, help="deadline of an instant after its first packet")
+    p.add_argument("--frame-wait-ms", type=int, default=FRAME_WAIT_MS,
+                   help=f"deadline of an instant after its first packet (default {FRAME_WAIT_MS})")
     p.add_argument("--dataset", default="", help="UAV3D-format dataset being replayed: its GT on the live page")
     p.add_argument("--split", default="val")
     p.add_argument("--scene", default="", help="the replayed scene (with --dataset)")

@@ -44,7 +44,7 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
     import json
 
     from export.config import load_config
-    from export.train import split_scenes
+    from export.data import split_scenes
     from lif.bench_methods import COLUMNS
 
     cfg = load_config(weights / "config.toml")

@@ -120,8 +120,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_radio(args: argparse.Namespace) -> int:
     from lif.errors import CliError
+    from lifcore.link_model import LinkParams
     from sim_link.radio.emulator import RadioEmulator
-    from sim_link.radio.model import LinkParams
 
     names = [f"uav{k + 1}" for k in range(args.uavs)] + (["gcs"] if args.gcs else [])
     rate = math.inf if args.rate_kbps <= 0 else args.rate_kbps * 1000.0 / 8.0

@@ -45,15 +45,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import time
 
     from export.baselines import EARLY_CKPT, INTERMEDIATE_CKPT, train_early, train_intermediate
-    from export.config import load_config
-    from export.models import LifEncoder
-    from export.stage2 import FUSION_VARIANTS, build_cache, train_stage2
-    from export.train import cached_examples, train_stage1
+    from export.cache import build_cache
+    from export.config import TrainConfigError, load_config
+    from export.data import cached_examples
+    from export.models import FUSION_VARIANTS, LifEncoder
+    from export.stage2 import train_stage2
+    from export.train import train_stage1
     from sim_link.synth import stream_samples
 
     try:
         cfg = load_config(args.config)
-    except (FileNotFoundError, ValueError) as exc:
+    except TrainConfigError as exc:
         raise CliError(str(exc)) from exc
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]

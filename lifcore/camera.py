@@ -141,10 +141,6 @@ class Camera:
         """World points to (pixels, depth); see :func:`project`."""
         return project(self.K, self.world_from_cam, xyz_world)
 
-    def to_plane(self, uv: ArrayLike, plane_z_m: float = CAR_HEIGHT_PRIOR_M) -> tuple[F64, NDArray[np.bool_]]:
-        """Pixels to world points on z = plane_z_m; see :func:`pixels_to_plane`."""
-        return pixels_to_plane(self.K, self.world_from_cam, uv, plane_z_m)
-
     def resized(self, width_px: int, height_px: int) -> Camera:
         """The same camera after resizing its image to (width_px, height_px)."""
         K = scale_intrinsics(self.K, width_px / self.width_px, height_px / self.height_px)

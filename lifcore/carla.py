@@ -306,13 +306,8 @@ def pkl_gt_boxes(annotations: list[dict], ego_origin_carla: ArrayLike) -> tuple[
     return gt[keep], keep
 
 
-def pkl_yaw_from_yaw(yaw_rad: ArrayLike) -> F64:
-    """Our yaw to the info pkl yaw (``-psi - pi/2`` with psi = -yaw), unwrapped as UC writes it."""
-    return np.asarray(yaw_rad, dtype=np.float64) - np.pi / 2.0
-
-
 def yaw_from_pkl_yaw(pkl_yaw_rad: ArrayLike) -> F64:
-    """Inverse of :func:`pkl_yaw_from_yaw`, wrapped to [-pi, pi)."""
+    """The info pkl yaw (``-psi - pi/2``, psi = -yaw, unwrapped as UC writes it) to our yaw, wrapped to [-pi, pi)."""
     return wrap_angle(np.asarray(pkl_yaw_rad, dtype=np.float64) + np.pi / 2.0)
 
 

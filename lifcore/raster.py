@@ -215,15 +215,6 @@ def uncertainty(heatmap: ArrayLike, phi: float = 0.15) -> F32:
     return (1.0 - np.abs(s - np.float32(phi))).astype(np.float32)
 
 
-def demand(u_ego: ArrayLike, u_peer: ArrayLike) -> F32:
-    """R_ij = U_i ⊙ (1 − U_j): where the ego is unsure and the peer is sure."""
-    ui = np.asarray(u_ego, dtype=np.float32)
-    uj = np.asarray(u_peer, dtype=np.float32)
-    if ui.shape != uj.shape:
-        raise ValueError(f"uncertainty maps differ in shape: {ui.shape} vs {uj.shape}")
-    return ui * (1.0 - uj)
-
-
 def received_rasters(
     boxes_world: ArrayLike,
     box_scores: ArrayLike,

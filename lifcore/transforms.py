@@ -35,9 +35,3 @@ def apply_transform(T: ArrayLike, xyz: ArrayLike) -> F64:
     m = np.asarray(T, dtype=np.float64)
     p = np.asarray(xyz, dtype=np.float64)
     return p @ m[:3, :3].T + m[:3, 3]
-
-
-def rotate_vectors(T: ArrayLike, v: ArrayLike) -> F64:
-    """Apply only the rotation of a transform to direction vectors (..., 3)."""
-    m = np.asarray(T, dtype=np.float64)
-    return np.asarray(v, dtype=np.float64) @ m[:3, :3].T

@@ -121,12 +121,9 @@ def test_vpe_splats_bilinearly_takes_max_per_cell_and_ignores_outside():
         raster.rasterize_vpe(pts, [0.1], GRID)
 
 
-def test_uncertainty_and_demand():
+def test_uncertainty():
     s = np.array([[0.0, 0.15, 1.0]], np.float32)
-    u = raster.uncertainty(s)
-    assert np.allclose(u, [[0.85, 1.0, 0.15]])
-    d = raster.demand(u, np.array([[0.15, 0.15, 1.0]], np.float32))
-    assert np.allclose(d, [[0.85 * 0.85, 0.85, 0.0]])
+    assert np.allclose(raster.uncertainty(s), [[0.85, 1.0, 0.15]])
 
 
 @settings(max_examples=30, deadline=None)

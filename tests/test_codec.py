@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from lifcore.bev_grid import BevGrid
 from lifcore.mavlink import codec
 from lifcore.mavlink.bindings import new_mavlink
+from lifcore.mavlink.collector import COMPLETED, FrameKey, PartCollector
 
 KEY = bytes(range(32))
 
@@ -47,14 +48,15 @@ finite = {"allow_nan": False, "allow_infinity": False}
 
 @st.composite
 def box_frames(draw: st.DrawFn, max_boxes: int = 60) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+    """(boxes_world (N, 7), scores (N,), origin): every box within the codable +-163.8 m of the origin."""
     n = draw(st.integers(0, max_boxes))
     seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
+    origin = (draw(st.floats(-1e5, 1e5, **finite)), draw(st.floats(-1e5, 1e5, **finite)))
     boxes = np.column_stack([
-        rng.uniform(-163.8, 163.8, (n, 2)), rng.uniform(-10.2, 10.2, n),
+        rng.uniform(-163.8, 163.8, (n, 2)) + origin, rng.uniform(-10.2, 10.2, n),
         rng.uniform(0.03, 12.77, (n, 3)), rng.uniform(-10.0, 10.0, n)])
     scores = rng.uniform(0.0, 1.0, n)
-    origin = (draw(st.floats(-1e5, 1e5, **finite)), draw(st.floats(-1e5, 1e5, **finite)))
     return boxes, scores, origin
 
 
@@ -69,8 +71,7 @@ def test_boxes_round_trip_within_quantisation(frame: tuple, fused: bool, signed:
     got = np.concatenate([p.boxes_world for p in parts])
     got_s = np.concatenate([p.scores for p in parts])
     assert got.shape == boxes.shape
-    want_xy = boxes[:, :2] + np.asarray(origin)
-    assert np.all(np.abs(got[:, :2] - want_xy) <= 0.01 + 1e-6)  # 2 cm step
+    assert np.all(np.abs(got[:, :2] - boxes[:, :2]) <= 0.01 + 1e-6)  # world in, world out: 2 cm step
     assert np.all(np.abs(got[:, 2] - boxes[:, 2]) <= 0.01 + 1e-9)
     want_size = np.clip(boxes[:, 3:6], 0.05, 12.75)  # documented clamp
     assert np.all(np.abs(got[:, 3:6] - want_size) <= 0.025 + 1e-9)  # 5 cm step
@@ -80,23 +81,23 @@ def test_boxes_round_trip_within_quantisation(frame: tuple, fused: bool, signed:
     for p in parts:
         assert p.header.sender_sysid == 7 and p.header.frame_seq == 65535
         assert p.header.t_capture_us == 1_765_000_000_000_000
-        assert abs(p.header.origin_world_xy_m[0] - origin[0]) <= 0.005 + 1e-6
+        assert abs(p.header.origin_xy_world_m[0] - origin[0]) <= 0.005 + 1e-6
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 160), st.integers(0, 2**32 - 1))
 def test_centers_round_trip_within_quantisation(n: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    xy = rng.uniform(-163.8, 163.8, (n, 2))
-    conf = rng.uniform(-0.2, 1.2, n)  # out of [0, 1]: clamped
     origin = tuple(rng.uniform(-5000, 5000, 2))
+    xy = rng.uniform(-163.8, 163.8, (n, 2)) + origin  # world frame
+    conf = rng.uniform(-0.2, 1.2, n)  # out of [0, 1]: clamped
     msgs = codec.encode_centers_2d(xy, conf, origin, 123, 9)
     assert len(msgs) == max(1, math.ceil(n / codec.MAX_CENTERS_PER_PACKET))
     parts = over_the_wire(msgs)
-    got = np.concatenate([p.centers_world_xy_m for p in parts])
+    got = np.concatenate([p.centres_xy_world_m for p in parts])
     got_c = np.concatenate([p.confidences for p in parts])
     assert got.shape == (n, 2)
-    assert np.all(np.abs(got - (xy + np.asarray(origin))) <= 0.01 + 1e-6)
+    assert np.all(np.abs(got - xy) <= 0.01 + 1e-6)
     assert np.all(np.abs(got_c - np.clip(conf, 0, 1)) <= 0.5 / 255 + 1e-12)
 
 
@@ -104,39 +105,45 @@ def test_centers_round_trip_within_quantisation(n: int, seed: int) -> None:
 @given(st.integers(0, 300), st.integers(0, 2**32 - 1))
 def test_split_frames_reassemble_and_a_lost_packet_loses_only_its_boxes(n: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    boxes = np.column_stack([rng.uniform(-100, 100, (n, 3)) / [1, 1, 20], rng.uniform(1, 5, (n, 3)),
-                             rng.uniform(-3, 3, n)])
+    boxes = np.column_stack([rng.uniform(-100, 100, (n, 3)) / [1, 1, 20] + [10.0, 20.0, 0.0],
+                             rng.uniform(1, 5, (n, 3)), rng.uniform(-3, 3, n)])  # world, around the origin
     scores = rng.uniform(0.01, 1, n)
     msgs = codec.encode_boxes_3d(boxes, scores, (10.0, 20.0), 5_000_000, 42)
     assert len(msgs) == max(1, math.ceil(n / codec.MAX_BOXES_PER_PACKET))
     parts = over_the_wire(msgs, sysid=3)
 
-    asm = codec.FrameAssembler()
-    done = [f for f in (asm.add(p, now_us=1000 + i) for i, p in enumerate(rng.permutation(parts))) if f is not None]
-    assert len(done) == 1 and done[0].complete and len(asm) == 0
-    got, got_s = done[0].boxes()
-    ref = over_the_wire(codec.encode_boxes_3d(boxes, scores, (10.0, 20.0), 5_000_000, 42))
-    assert np.array_equal(got, np.concatenate([p.boxes_world for p in ref]))  # part order restored
-    assert np.array_equal(got_s, np.concatenate([p.scores for p in ref]))
+    def collect(given: list) -> tuple[PartCollector, list[str]]:
+        frames: PartCollector = PartCollector()
+        outcomes = []
+        for i, p in enumerate(given):
+            h = p.header
+            key = FrameKey(h.sender_sysid, h.t_capture_us, h.frame_seq)
+            outcomes.append(frames.add(key, p, h.part_index, h.part_count, now_us=1000 + i))
+        return frames, outcomes
 
-    lost = int(rng.integers(len(parts)))
-    asm = codec.FrameAssembler(max_wait_us=100)
-    for i, p in enumerate(parts):
-        if i != lost:
-            assert asm.add(p, now_us=0) is None or len(parts) == 1
-    expired = asm.expire(now_us=1000)
+    frames, outcomes = collect(list(rng.permutation(parts)))
+    assert outcomes[-1] == COMPLETED and COMPLETED not in outcomes[:-1] and len(frames) == 1
+    (frame,) = frames.frames()
+    got = np.concatenate([p.boxes_world for p in frame.parts_of()])
+    assert np.all(np.abs(got[:, :2] - boxes[:, :2]) <= 0.01 + 1e-6)  # part order restored
+    assert np.array_equal(np.concatenate([p.scores for p in frame.parts_of()]),
+                          np.concatenate([p.scores for p in parts]))
+
     if len(parts) == 1:
-        assert expired == []  # nothing arrived: nothing to report
         return
-    assert len(expired) == 1 and not expired[0].complete and expired[0].missing_parts == [lost]
-    got, _ = expired[0].boxes()
+    lost = int(rng.integers(len(parts)))
+    frames, outcomes = collect([p for i, p in enumerate(parts) if i != lost])
+    assert COMPLETED not in outcomes
+    (frame,) = frames.frames()
+    assert not frame.complete and frame.missing_parts == 1
+    got = np.concatenate([p.boxes_world for p in frame.parts_of()])
     keep = np.ones(n, dtype=bool)
     keep[lost * codec.MAX_BOXES_PER_PACKET:(lost + 1) * codec.MAX_BOXES_PER_PACKET] = False
-    assert np.allclose(got[:, :2], boxes[keep, :2] + [10.0, 20.0], atol=0.0101)
+    assert np.all(np.abs(got[:, :2] - boxes[keep, :2]) <= 0.01 + 1e-6)  # the other parts' boxes, all of them
 
 
 def test_each_part_is_self_contained() -> None:
-    boxes = np.tile([[50.0, -20.0, 0.8, 4.5, 1.8, 1.5, 0.3]], (30, 1))
+    boxes = np.tile([[150.0, 180.0, 0.8, 4.5, 1.8, 1.5, 0.3]], (30, 1))  # world: 50, -20 m from the origin
     msgs = codec.encode_boxes_3d(boxes, np.full(30, 0.9), (100.0, 200.0), 1, 2)
     second = over_the_wire(msgs[1:])[0]  # the first part never arrived
     assert second.header.part_index == 1 and second.header.part_count == 2
@@ -197,18 +204,21 @@ BOX = [1.0, 2.0, 0.8, 4.5, 1.8, 1.5, 0.1]
 
 
 @pytest.mark.parametrize(("col", "value", "match"), [
-    (0, math.nan, r"boxes_bev\[0, 0\] is nan"),
-    (6, math.inf, r"boxes_bev\[0, 6\] is inf"),
-    (0, 170.0, r"boxes x\[0\] = 170\.000 m is outside"),
-    (1, -164.0, r"boxes y\[0\]"),
-    (2, 11.0, r"boxes z\[0\]"),
-    (3, 0.0, r"boxes l\[0\] = 0\.0 m: box sizes must be positive"),
+    (0, math.nan, r"boxes_world\[0, 0\] is nan"),
+    (6, math.inf, r"boxes_world\[0, 6\] is inf"),
+    (0, 1170.0, r"boxes_world x\[0\] = 1170\.000 m is 170\.000 m from the packet's reference point"),
+    (1, -2164.0, r"boxes_world y\[0\] = -2164\.000 m is -164\.000 m from"),
+    (2, 11.0, r"boxes_world z\[0\] = 11\.000 m \(world z\) is outside"),
+    (3, 0.0, r"boxes_world l\[0\] = 0\.0 m: box sizes must be positive"),
 ])
 def test_bad_boxes_are_refused_naming_the_field(col: int, value: float, match: str) -> None:
-    b = np.array([BOX])
+    b = np.array([BOX]) + [1000.0, -2000.0, 0, 0, 0, 0, 0]  # world frame, near the origin
     b[0, col] = value
+    assert codec.codable_boxes(b, [0.5], (1000.0, -2000.0)).tolist() == [False]
     with pytest.raises(ValueError, match=match):
-        codec.encode_boxes_3d(b, [0.5], (0.0, 0.0), 1, 1)
+        codec.encode_boxes_3d(b, [0.5], (1000.0, -2000.0), 1, 1)
+    with pytest.raises(ValueError, match=r"scores\[0\] is nan"):
+        codec.encode_boxes_3d(np.array([BOX]), [math.nan], (0.0, 0.0), 1, 1)
 
 
 def test_clamped_fields_are_clamped_not_wrapped() -> None:
@@ -223,48 +233,80 @@ def test_clamped_fields_are_clamped_not_wrapped() -> None:
     ({"frame_seq": 65536}, "frame_seq"),
     ({"frame_seq": -1}, "frame_seq"),
     ({"t_capture_us": -5}, "t_capture_us"),
-    ({"origin_world_xy_m": (math.nan, 0.0)}, "origin_world_xy_m"),
-    ({"origin_world_xy_m": (3e8, 0.0)}, "int32"),
+    ({"origin_xy_world_m": (math.nan, 0.0)}, "origin_xy_world_m"),
+    ({"origin_xy_world_m": (3e8, 0.0)}, "int32"),
     ({"scores": [0.5, 0.5]}, "scores must have shape"),
 ])
 def test_bad_headers_are_refused(kwargs: dict, match: str) -> None:
-    args = {"boxes_bev": [BOX], "scores": [0.5], "origin_world_xy_m": (0.0, 0.0), "t_capture_us": 1, "frame_seq": 1}
+    args = {"boxes_world": [BOX], "scores": [0.5], "origin_xy_world_m": (0.0, 0.0), "t_capture_us": 1, "frame_seq": 1}
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         codec.encode_boxes_3d(**args)
+
+
+HALF_XY, HALF_Z = 1 << 13, 1 << 9  # 14-bit and 10-bit signed position codes (the module table)
+
+
+def offsets_m(half: int) -> st.SearchStrategy[float]:
+    """Offsets (m) anywhere past the codable range, and many within half a code of its ends (where rounding decides)."""
+    edge = st.tuples(st.sampled_from([-half - 1, -half, -half + 1, half - 2, half - 1, half]),
+                     st.floats(-0.5, 0.5)).map(lambda t: (t[0] + t[1]) * codec.POS_STEP_M)
+    return st.one_of(st.floats(-1.1 * half * codec.POS_STEP_M, 1.1 * half * codec.POS_STEP_M), edge,
+                     st.just(math.nan), st.just(math.inf))
+
+
+@st.composite
+def any_boxes(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+    """(boxes_world, scores, origin): codable or not, near the limits of every refused field."""
+    origin = (draw(st.integers(-10**7, 10**7)) / 100 + draw(st.sampled_from([0.0, 0.004, -0.0049])),
+              draw(st.integers(-10**7, 10**7)) / 100)
+    ref = np.rint(np.asarray(origin) / codec.ORIGIN_STEP_M) * codec.ORIGIN_STEP_M  # what offsets are taken from
+    rows = draw(st.lists(st.tuples(offsets_m(HALF_XY), offsets_m(HALF_XY), offsets_m(HALF_Z),
+                                   st.sampled_from([0.01, 4.5, 20.0, 0.0, -1.0, math.nan]), st.just(1.9),
+                                   st.just(1.5), st.floats(-10.0, 10.0), st.sampled_from([0.5, 1.5, math.nan])),
+                         max_size=8))
+    a = np.array(rows, dtype=np.float64).reshape(-1, 8)
+    a[:, :2] += ref
+    return a[:, :7], a[:, 7], origin
+
+
+@settings(max_examples=300, deadline=None)
+@given(any_boxes())
+def test_codable_boxes_is_exactly_what_the_encoder_accepts_and_those_round_trip(frame: tuple) -> None:
+    boxes, scores, origin = frame
+    ok = codec.codable_boxes(boxes, scores, origin)
+    for i in range(len(boxes)):
+        try:
+            codec.encode_boxes(boxes[i:i + 1], scores[i:i + 1], origin, 1, 1)
+            accepted = True
+        except ValueError:
+            accepted = False
+        assert accepted == ok[i], (boxes[i], scores[i])
+    (part,) = over_the_wire(codec.encode_boxes(boxes[ok], scores[ok], origin, 1, 1))
+    assert np.all(np.abs(part.boxes_world[:, :3] - boxes[ok, :3]) <= 0.01 + 1e-6)  # world in, world out
+    centres_ok = codec.codable_centers(boxes[:, :2], scores, origin)
+    with np.errstate(invalid="ignore"):  # the module table, independently: 14-bit codes of 2 cm offsets
+        q = np.rint((boxes[:, :2] - np.rint(np.asarray(origin) / 0.01) * 0.01) / 0.02)
+        in_range = ((q >= -HALF_XY) & (q <= HALF_XY - 1)).all(axis=1)
+    assert np.array_equal(centres_ok, in_range & np.isfinite(scores))
+    (part,) = over_the_wire(codec.encode_centers_2d(boxes[centres_ok, :2], scores[centres_ok], origin, 1, 1))
+    assert np.all(np.abs(part.centres_xy_world_m - boxes[centres_ok, :2]) <= 0.01 + 1e-6)
+
+
+def test_codable_refuses_bad_shapes_and_origins_like_the_encoder() -> None:
+    with pytest.raises(ValueError, match="boxes_world must have shape"):
+        codec.codable_boxes(np.zeros((2, 6)), [0.5, 0.5], (0.0, 0.0))
+    with pytest.raises(ValueError, match="scores must have shape"):
+        codec.codable_boxes([BOX], [0.5, 0.5], (0.0, 0.0))
+    with pytest.raises(ValueError, match="origin_xy_world_m"):
+        codec.codable_centers([[0.0, 0.0]], [0.5], (math.nan, 0.0))
+    assert codec.codable_boxes(np.zeros((0, 7)), [], (0.0, 0.0)).shape == (0,)
 
 
 def test_too_many_boxes_for_one_frame_is_refused() -> None:
     n = codec.MAX_PARTS * codec.MAX_BOXES_PER_PACKET + 1
     with pytest.raises(ValueError, match="at most 5865"):
         codec.encode_boxes_3d(np.tile([BOX], (n, 1)), np.ones(n), (0.0, 0.0), 1, 1)
-
-
-def _parts(sysid: int, seq: int, n: int, t_us: int = 1) -> list:
-    b = np.tile([BOX], (n, 1))
-    return over_the_wire(codec.encode_boxes_3d(b, np.ones(n), (0.0, 0.0), t_us, seq), sysid=sysid)
-
-
-def test_assembler_ignores_duplicates_and_late_parts_and_keeps_senders_apart() -> None:
-    asm = codec.FrameAssembler()
-    a, b = _parts(1, 5, 30), _parts(2, 5, 30)  # same frame_seq, two senders
-    assert asm.add(a[0], 0) is None and asm.add(a[0], 1) is None and asm.duplicates == 1
-    assert asm.add(b[0], 2) is None and len(asm) == 2
-    assert asm.add(a[1], 3).sender_sysid == 1
-    assert asm.add(a[1], 4) is None and asm.late == 1 and len(asm) == 1
-    other = _parts(2, 5, 60)  # sysid 2 restarted frame 5 with three parts: a different capture time would differ;
-    assert asm.add(other[2], 5) is None and asm.inconsistent == 1  # same key, disagreeing part_count
-
-
-def test_assembler_memory_is_bounded_and_expiry_is_by_age() -> None:
-    asm = codec.FrameAssembler(max_frames=8, max_wait_us=1000)
-    for seq in range(20):
-        asm.add(_parts(1, seq, 30)[0], now_us=seq * 100)
-    assert len(asm) == 8 and asm.evicted == 12
-    old = asm.expire(now_us=1000 + 1450)  # first parts at 1200..1900: those up to 1400 are stale
-    assert [f.frame_seq for f in old] == [12, 13, 14]
-    assert all(f.age_us(10_000) == 10_000 - 1 for f in old)
-    assert len(asm) == 5
 
 
 @settings(max_examples=300, deadline=None)

@@ -81,7 +81,7 @@ def random_results(seed: int, n_boxes: int, n_centres: int, far: float = 0.0) ->
 
 def request(mask: np.ndarray, origin: np.ndarray = ORIGIN, cell_m: float = 6.4, sysid: int = 2) -> object:
     return codec.UncertaintyRequest(sender_sysid=sysid, t_capture_us=10, frame_seq=1,
-                                    origin_world_xy_m=(float(origin[0]), float(origin[1])), cell_m=cell_m,
+                                    origin_xy_world_m=(float(origin[0]), float(origin[1])), cell_m=cell_m,
                                     mask=np.asarray(mask, dtype=bool), threshold=0.5)
 
 
@@ -317,9 +317,9 @@ def test_answer_round_trip_positions_and_order() -> None:
     bparts = [p for p in got if isinstance(p, codec.BoxesPart)]
     cparts = [p for p in got if isinstance(p, codec.CentersPart)]
     b = np.concatenate([p.boxes_world for p in bparts]) if bparts else np.zeros((0, 7))
-    c = np.concatenate([p.centers_world_xy_m for p in cparts]) if cparts else np.zeros((0, 2))
+    c = np.concatenate([p.centres_xy_world_m for p in cparts]) if cparts else np.zeros((0, 2))
     np.testing.assert_allclose(b[:, :3], r.boxes_world[list(sel.box_indices), :3], atol=0.011)
-    np.testing.assert_allclose(c, r.centres_xy_world[list(sel.centre_indices)], atol=0.011)
+    np.testing.assert_allclose(c, r.centres_xy_world_m[list(sel.centre_indices)], atol=0.011)
 
 
 def test_out_of_grid_items_use_their_own_score() -> None:

@@ -31,14 +31,14 @@ def wire(msgs: list, sysid: int) -> list:
 def frame_items(sysid: int, t_us: int, seq: int, n_boxes: int = 3, n_centres: int = 2, seed: int = 0,
                 origin: tuple[float, float] = (100.0, 200.0), fused: bool = False) -> list:
     rng = np.random.default_rng(seed)
-    boxes = np.column_stack([rng.uniform(-90, 90, (n_boxes, 2)), np.full(n_boxes, 0.8), np.full(n_boxes, 4.5),
-                             np.full(n_boxes, 1.9), np.full(n_boxes, 1.6), rng.uniform(-3, 3, n_boxes)])
+    boxes = np.column_stack([rng.uniform(-90, 90, (n_boxes, 2)) + origin, np.full(n_boxes, 0.8), np.full(n_boxes, 4.5),
+                             np.full(n_boxes, 1.9), np.full(n_boxes, 1.6), rng.uniform(-3, 3, n_boxes)])  # world
     scores = rng.uniform(0.3, 1.0, n_boxes)
     if fused:
         msgs = codec.encode_fused_boxes(boxes, scores, origin, t_us, seq)
     else:
-        msgs = codec.encode_frame(boxes, scores, rng.uniform(-90, 90, (n_centres, 2)), rng.uniform(0.3, 1, n_centres),
-                                  origin, t_us, seq)
+        centres = rng.uniform(-90, 90, (n_centres, 2)) + origin
+        msgs = codec.encode_frame(boxes, scores, centres, rng.uniform(0.3, 1, n_centres), origin, t_us, seq)
     return wire(msgs, sysid)
 
 
@@ -131,7 +131,7 @@ def test_missing_part_still_yields_other_parts() -> None:
     data = inbox.collect(T0, 0)
     assert data.counts == {2: (7, 52)} and data.missing_parts == {2: 2}
     np.testing.assert_array_equal(data.boxes_world, boxes[1].boxes_world)
-    np.testing.assert_array_equal(data.centres_xy_world_m, centres[0].centers_world_xy_m)
+    np.testing.assert_array_equal(data.centres_xy_world_m, centres[0].centres_xy_world_m)
 
 
 def test_empty_frame_counts_as_heard_without_records() -> None:
@@ -196,6 +196,21 @@ def test_garbage_never_raises() -> None:
     assert not inbox.add(orphan, T0) and inbox.counters["no_sender"] == 1
 
 
+def test_parts_disagreeing_on_part_count_or_out_of_range_are_counted() -> None:
+    inbox = PeerInbox(OWN)
+    (template,) = frame_items(2, T0, 0, n_centres=0)
+
+    def part(index: int, count: int) -> codec.BoxesPart:
+        return codec.BoxesPart(codec.PartHeader(2, T0, 4, index, count, (0.0, 0.0)), template.boxes_world,
+                               template.scores)
+
+    assert inbox.add(part(0, 2), T0)
+    assert not inbox.add(part(1, 3), T0)  # the frame's first box part said 2 parts
+    assert not inbox.add(part(2, 2), T0) and not inbox.add(part(0, 0), T0)
+    assert inbox.counters == {"inconsistent": 1, "invalid": 2}
+    assert inbox.collect(T0, 0).missing_parts == {2: 1}
+
+
 def test_memory_bound_under_a_flood() -> None:
     rng = np.random.default_rng(0)
     inbox = PeerInbox(OWN, max_frames=64)
@@ -220,7 +235,7 @@ def test_memory_bound_under_a_flood() -> None:
                                    boxes.scores, fused=bool(rng.random() < 0.1))
         elif kind == 1:
             item = codec.CentersPart(codec.PartHeader(sender, t, seq, part, 3, (0.0, 0.0)),
-                                     centres.centers_world_xy_m, centres.confidences)
+                                     centres.centres_xy_world_m, centres.confidences)
         elif kind == 2:
             item = codec.UncertaintyRequest(sender, t, seq, (0.0, 0.0), 6.4, req.mask, 0.5)
         elif kind == 3:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -14,7 +16,7 @@ from edge.node import EdgeNode
 from edge.swarm import SWARM_KEY, MemoryBus, SimClock, _deliver
 from lifcore.bev_grid import BevGrid
 from lifcore.mavlink import codec
-from lifcore.mavlink.secure_link import SecureLink
+from lifcore.mavlink.secure_link import REJECT_REASONS, SecureLink
 
 T0_US = 1_700_000_000_000_000
 CAR = (4.5, 1.9, 1.6)
@@ -104,16 +106,30 @@ def test_stale_and_future_peer_frames_are_dropped_not_fused():
 
 
 def _valid_datagrams() -> list[bytes]:
+    """What node 0 (sysid 1) sends in one frame, as node 1 receives it: request, answer, fused boxes, status."""
     nodes, transports, clock = _swarm([_stub([_car(10, 0), _car(30, 3)], [0.9, 0.5]), _stub([], [])])
-    _lockstep(nodes, transports, clock, T0_US, [_pose(0, 0), _pose(0, 0)])
-    sent = []
+    clock.t_us = T0_US
+    st_ = nodes[0].perceive(_frame(T0_US), _pose(0, 0))
+    nodes[0].answer(st_)
+    nodes[0].finish(st_)
     nodes[0].send_status()
-    while transports[1].queue:
-        sent.append(transports[1].queue.popleft())
+    sent = []
+    while data := transports[1].recv(0.0):
+        sent.append(data)
     return sent
 
 
-VALID = _valid_datagrams()
+VALID = _valid_datagrams()  # node 0 (sysid 1): its request, answer, fused boxes and status, one frame each
+VALID_SIGNED_S = time.time()  # a receiver on this clock finds VALID's signing timestamps fresh (a new stream)
+
+
+def _fresh_peer() -> EdgeNode:
+    """Node 1 (sysid 2), hearing sysid 1 for the first time, its link clock at VALID's signing time (so whether a
+    VALID frame is fresh or a replay does not depend on how long the test session has run)."""
+    clock = SimClock()
+    clock.t_us = T0_US
+    link = SecureLink(MemoryBus().endpoint(), SWARM_KEY, 1, 2, 191, clock=lambda: VALID_SIGNED_S)
+    return EdgeNode(_stub([], []), link, None, TimingConfig(), clock_us=clock)
 
 
 @settings(max_examples=300, deadline=None)
@@ -121,17 +137,39 @@ VALID = _valid_datagrams()
                  st.tuples(st.sampled_from(range(len(VALID))), st.integers(0, 300), st.integers(0, 255)).map(
                      lambda t: bytearray(VALID[t[0]])[:t[1]] + bytes([t[2]]) + bytearray(VALID[t[0]])[t[1] + 1:])))
 def test_a_node_never_raises_on_what_it_receives(data):
-    nodes, _, clock = _swarm([_stub([], [])])
-    clock.t_us = T0_US
-    node = nodes[0]
-    node.receive(bytes(data))  # must not raise
-    node.receive(bytes(data))  # the same again: a replay
+    data = bytes(data)
+    node = _fresh_peer()
+    reasons = (*REJECT_REASONS, "accepted")
+    c0 = node.link.counters()
+    node.receive(data)  # must not raise
+    c1 = node.link.counters()
+    node.receive(data)  # the same again: a replay
+    c2 = node.link.counters()
+    first = {k: c1[k] - c0[k] for k in reasons}
+    second = {k: c2[k] - c1[k] for k in reasons}
+    # a datagram that starts with an intact valid frame (unchanged, or with one byte appended) is accepted once;
+    # any changed byte of a frame (header, payload, CRC, signature) gets it refused: the CRC or the HMAC catches it
+    intact = next((v for v in VALID if data.startswith(v)), None)
+    if intact is None:
+        assert first["accepted"] == 0
+        assert (sum(first.values()) > 0) == (len(data) > 0)  # every non-empty datagram is counted somewhere
+        assert not node.inbox.accepted and not node.inbox.counters
+        heard_boxes = False
+    else:
+        assert first == {**dict.fromkeys(reasons, 0), "accepted": 1, "malformed": len(data) - len(intact)}
+        (item,) = codec.LifPacketDecoder().feed(intact)
+        if isinstance(item, codec.BoxesPart) and item.fused:  # for the ground station: counted, not kept
+            assert node.inbox.counters == {"fused_for_gcs": 1} and not node.inbox.accepted
+        else:
+            assert node.inbox.accepted == {item.kind: 1} and not node.inbox.counters
+        heard_boxes = isinstance(item, codec.BoxesPart) and not item.fused
+    # the second copy: what was accepted is now a replay; everything else is refused again for the same reason
+    assert second == {**first, "accepted": 0, "replay": first["replay"] + first["accepted"]}
+    assert node.decode_rejects.total_rejects == 0
     st_ = node.perceive(_frame(T0_US), _pose(0, 0))
     node.answer(st_)
-    node.finish(st_)  # and the node goes on
-    c = node.link.counters()
-    assert sum(c[k] for k in ("unsigned", "bad_signature", "replay", "crc", "malformed", "unknown_id")) + \
-        c["accepted"] > 0 or len(data) == 0
+    rec = node.finish(st_)  # and the node goes on, with the peer's boxes if those were what arrived intact
+    assert rec.peers == ((1,) if heard_boxes else ())
 
 
 def test_status_reports_frames_bytes_and_rejects():

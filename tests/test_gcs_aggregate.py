@@ -314,18 +314,18 @@ def test_uav_frame_from_decoded_fused_packets():
     """A 30-box fused frame goes over (unsigned) MAVLink as 2 LIF_FUSED_BOXES parts and is joined back."""
     rng = np.random.default_rng(1)
     origin = (120.0, -40.0)
-    boxes_bev = np.column_stack([rng.uniform(-80, 80, (30, 2)), np.full(30, 0.75), np.tile([4.5, 1.9, 1.5], (30, 1)),
-                                 rng.uniform(-3, 3, 30)])
-    msgs = codec.encode_fused_boxes(boxes_bev, rng.uniform(0.3, 1, 30), origin, T0_US, frame_seq=7)
+    boxes_world = np.column_stack([rng.uniform(-80, 80, (30, 2)) + origin, np.full(30, 0.75),
+                                   np.tile([4.5, 1.9, 1.5], (30, 1)), rng.uniform(-3, 3, 30)])
+    msgs = codec.encode_fused_boxes(boxes_world, rng.uniform(0.3, 1, 30), origin, T0_US, frame_seq=7)
     tx, rx = new_mavlink(5, 191), codec.LifPacketDecoder()
     parts = [p for m in msgs for p in rx.feed(m.pack(tx))]
     assert len(parts) == 2 and all(p.fused for p in parts)
     f = UavFrame.from_parts(parts)
     assert (f.sysid, f.t_capture_us, len(f.scores)) == (5, T0_US, 30)
     assert f.origin_xy_world_m == pytest.approx(origin, abs=0.01)
-    assert np.allclose(f.boxes_world[:, :2], boxes_bev[:, :2] + origin, atol=0.02)
+    assert np.allclose(f.boxes_world[:, :2], boxes_world[:, :2], atol=0.02)
     with pytest.raises(ValueError, match="different frames"):
-        other = codec.encode_fused_boxes(boxes_bev[:1], [0.5], origin, T0_US, frame_seq=8)
+        other = codec.encode_fused_boxes(boxes_world[:1], [0.5], origin, T0_US, frame_seq=8)
         UavFrame.from_parts([parts[0], *rx.feed(other[0].pack(tx))])
     with pytest.raises(ValueError, match="at least one"):
         UavFrame.from_parts([])

@@ -27,7 +27,7 @@ def _uav_links(n: int, port: int, key: bytes = KEY) -> list[SecureLink]:
 
 
 def _send_frame(link: SecureLink, t_us: int, seq: int, cars_xy: list[tuple[float, float]], origin=(0.0, 0.0)):
-    b = np.array([[x - origin[0], y - origin[1], 0.8, 4.5, 1.9, 1.6, 0.0] for x, y in cars_xy]).reshape(-1, 7)
+    b = np.array([[x, y, 0.8, 4.5, 1.9, 1.6, 0.0] for x, y in cars_xy]).reshape(-1, 7)  # world frame
     for m in codec.encode_fused_boxes(b, np.full(len(b), 0.8), origin, t_us, seq):
         link.send(m)
 
@@ -80,6 +80,58 @@ def test_three_uavs_merge_into_tracks_and_intruders_store_nothing(tmp_path):
         for link in [*uavs, forged, station.link]:
             link.close()
         station.store.close()
+
+
+class _Sink:
+    """An in-memory datagram transport: what is sent is kept in ``sent``."""
+
+    is_datagram = True
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def send(self, data: bytes) -> bool:
+        self.sent.append(bytes(data))
+        return True
+
+    def recv(self, timeout_s: float) -> bytes:
+        return b""
+
+    def close(self) -> None:
+        pass
+
+
+def _signed_parts(sysid: int, boxes: np.ndarray, t_us: int, seq: int, order: list[int], copies: int) -> list[bytes]:
+    """The LIF_FUSED_BOXES parts ``order`` of one frame, each as ``copies`` signed datagrams, signed in that order
+    (a signed link refuses older timestamps than it has seen, so parts arrive in the order they were signed)."""
+    sink = _Sink()
+    link = SecureLink(sink, KEY, 0, sysid, 191)
+    msgs = codec.encode_fused_boxes(boxes, np.full(len(boxes), 0.8), (0.0, 0.0), t_us, seq)
+    for k in order:
+        for _ in range(copies):
+            link.send(msgs[k])  # a retransmission is signed anew
+    return sink.sent
+
+
+def test_parts_in_any_order_duplicated_or_lost_give_the_frame_of_what_arrived():
+    k = np.arange(50)
+    boxes = np.column_stack([(k % 10) * 10.0 - 45.0, (k // 10) * 10.0 - 20.0,
+                             np.tile([0.8, 4.5, 1.9, 1.6, 0.0], (50, 1))])  # 50 cars 10 m apart: 3 parts (23, 23, 4)
+
+    def run(order: list[int], copies: int) -> tuple[GroundStation, list]:
+        station = GroundStation(SecureLink(_Sink(), KEY, 250, 255, 190), clock_us=lambda: T0 + 50_000)
+        for datagram in _signed_parts(3, boxes, T0, 7, order, copies):
+            station.receive(datagram)
+        return station, station.close_due(force=True)
+
+    ref, (agg,) = run([0, 1, 2], 1)
+    assert ref.counters["fused_parts"] == 3 and ref.counters["incomplete_frames"] == 0 and len(agg.objects) == 50
+    shuffled, (agg2,) = run([2, 0, 1], 2)  # out of order, every part twice
+    assert shuffled.counters["fused_parts"] == 3 and shuffled.counters["duplicate_parts"] == 3
+    assert sorted(o.box_world.tolist() for o in agg2.objects) == sorted(o.box_world.tolist() for o in agg.objects)
+    lost, (agg3,) = run([2, 0], 1)  # part 1 never arrived: its 23 cars are missing, the others are there
+    assert lost.counters["incomplete_frames"] == 1 and len(agg3.objects) == 50 - 23
+    assert lost.uavs[3].frames == 1 and agg3.uavs == (3,)
 
 
 def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path):

@@ -129,8 +129,8 @@ def _assert_parity(p):
 
 
 def test_encoder_matches_torch_on_a_real_frame(exported, frame):
+    from export.data import grid_of
     from export.onnx_export import compare, session
-    from export.train import grid_of
 
     run, inputs = frame
     p = compare("encoder.onnx", run.encoder, session(exported / "encoder.onnx"), inputs.encoder,
@@ -142,8 +142,8 @@ def test_encoder_matches_torch_on_a_real_frame(exported, frame):
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_fusion_matches_torch_on_real_messages(exported, frame, variant):
+    from export.data import grid_of
     from export.onnx_export import compare, session
-    from export.train import grid_of
 
     run, inputs = frame
     cases = inputs.fusion[run.fusions[variant].bobev_layout]
@@ -181,8 +181,8 @@ def test_decoded_box_comparison_excuses_ties_only():
 
 
 def test_int8_models_run_and_stay_close_to_fp32(exported, frame):
+    from export.data import grid_of
     from export.onnx_export import compare, session
-    from export.train import grid_of
 
     run, inputs = frame
     grid = grid_of(run.cfg.data)

@@ -108,13 +108,6 @@ def test_gimbal_pointing_down_looks_at_the_ground():
     np.testing.assert_allclose(T[:3, :3] @ [0, 0, 1], [0, 0, -1], atol=1e-12)
 
 
-def test_fixed_camera_chain():
-    body_from_cam = make_transform(np.eye(3), [0.2, 0.0, -0.1])
-    world_from_body = make_transform(rot_z(math.pi / 2), [1.0, 2.0, 3.0])
-    T = convert.world_from_fixed_camera(world_from_body, body_from_cam)
-    np.testing.assert_allclose(T[:3, 3], [1.0, 2.2, 2.9], atol=1e-12)
-
-
 @pytest.mark.parametrize(
     ("check", "reason"),
     [

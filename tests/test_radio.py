@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
+from lifcore.link_model import LinkModel, LinkParams, link_rng
 from sim_link.radio.emulator import RadioEmulator
-from sim_link.radio.model import LinkModel, LinkParams, link_rng
 
 N = 20_000
 

@@ -301,8 +301,8 @@ def test_signature_matches_pymavlink_and_any_bit_flip_is_rejected(key, link_id, 
 
 def test_signed_traffic_through_the_radio_emulator_drops_duplicates_as_replays():
     """The radio duplicates frames; the signing layer hands each message over once."""
+    from lifcore.link_model import LinkParams
     from sim_link.radio.emulator import RadioEmulator
-    from sim_link.radio.model import LinkParams
 
     emu = RadioEmulator(["uav1", "uav2"], params=LinkParams(latency_ms=2.0, duplicate=0.5), seed=3)
     ports = emu.ports

@@ -115,7 +115,7 @@ def test_config_rejects_unknown_keys_and_wrong_types(tmp_path):
 def test_default_preset_trains_on_50_towns_and_validates_on_10_full_scenes():
     """The README's table is on 10 val scenes x 20 frames; training sees 50 other towns."""
     from export.config import load_config
-    from export.train import split_scenes
+    from export.data import split_scenes
 
     cfg = load_config("export/configs/default.toml").data
     train, val = split_scenes(cfg, "train"), split_scenes(cfg, "val")

@@ -6,7 +6,7 @@ absurd values, so nothing implausible reaches the pose buffer. The frame changes
 those of :mod:`lifcore.rotations`; this module only chains them:
 
     world_from_body = [ENU_FROM_NED @ ned_from_frd @ FRD_FROM_FLU | enu_from_ned(p_ned)]
-    world_from_cam  = world_from_body @ body_from_cam                       (fixed mount)
+    world_from_cam  = world_from_body @ body_from_cam      (fixed mount: edge.node.frame_cameras)
     world_from_cam  = [ENU_FROM_NED @ ned_from_gimbal @ FRD_FROM_OPTICAL | p + mount] (gimbal)
 """
 
@@ -140,11 +140,6 @@ def ned_quat_from_world_from_body(R_enu_from_flu: ArrayLike) -> F64:
 def world_from_body(xyz_ned_m: ArrayLike, R_enu_from_flu: ArrayLike) -> F64:
     """4x4 body FLU -> world ENU from a NED position and the body-to-world rotation."""
     return make_transform(R_enu_from_flu, enu_from_ned_xyz(xyz_ned_m))
-
-
-def world_from_fixed_camera(world_from_body_T: ArrayLike, body_from_cam: ArrayLike) -> F64:
-    """Extrinsics of a camera bolted to the body: ``world_from_cam = world_from_body @ body_from_cam``."""
-    return np.asarray(world_from_body_T, dtype=np.float64) @ np.asarray(body_from_cam, dtype=np.float64)
 
 
 def gimbal_yaw_in_earth_frame(flags: int) -> bool:

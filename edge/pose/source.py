@@ -3,7 +3,7 @@
     src = MavlinkPoseSource.open("udpin:0.0.0.0:14540")   # PX4 onboard link
     src.start()                                           # background thread, bounded polls
     pose = src.pose_at(t_capture_local_us)                # PoseUnavailableError if not covered
-    world_from_cam = src.camera_at(t_capture_local_us, body_from_cam)
+    world_from_cam = pose.world_from_body @ body_from_cam  # a fixed mount (edge.node.frame_cameras)
 
 The source locks onto the first autopilot that sends a HEARTBEAT (or ``target_system``),
 asks for the rates it needs (MAV_CMD_SET_MESSAGE_INTERVAL, plus REQUEST_DATA_STREAM for
@@ -293,10 +293,6 @@ class MavlinkPoseSource(BackgroundThread):
             raise PoseUnavailableError(str(exc)) from None
         with self._lock:
             return self.buffer.at(t_ap)
-
-    def camera_at(self, t_local_us: int, body_from_cam: ArrayLike) -> NDArray[np.float64]:
-        """``world_from_cam`` of a body-fixed camera at a local capture time."""
-        return convert.world_from_fixed_camera(self.pose_at(t_local_us).world_from_body, body_from_cam)
 
     def gimbal_camera_at(self, t_local_us: int, mount_xyz_body_m: ArrayLike = (0.0, 0.0, 0.0),
                          max_age_us: int = 500_000) -> NDArray[np.float64]:

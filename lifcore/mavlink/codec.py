@@ -8,10 +8,14 @@ What travels, per sender frame (``t_capture_us``, ``frame_seq``):
 * ``LIF_UNCERTAINTY_REQUEST`` -- a coarse mask of the BEV cells it is uncertain about;
 * ``LIF_NODE_STATUS`` -- rates, latency, bytes and reject counters (no frame).
 
-Positions travel as offsets from a reference point carried once per packet
-(``origin_x_cm``, ``origin_y_cm``: the sender's BEV origin in the world frame, rounded
-to 1 cm). Offsets are computed from the *rounded* point, so the rounding adds no error.
-z is the world z (the BEV origin has z = 0).
+Encoders take world-frame values and the sender's BEV origin (``boxes_world``,
+``centres_xy_world_m``, ``origin_xy_world_m``: world ENU metres), and decoders give world-frame
+values back. On the wire, positions travel as offsets from a reference point carried once per
+packet (``origin_x_cm``, ``origin_y_cm``: the origin rounded to 1 cm). Offsets are computed from
+the *rounded* point, so the rounding adds no error. z is the world z (the BEV origin has z = 0).
+Which records a packet can carry is decided in one place, :func:`codable_boxes` and
+:func:`codable_centers` (the encoders refuse exactly the records those reject); callers filter
+with them instead of re-deriving the ranges below.
 
 Box record, 80 bits = 10 bytes, bit-packed little-endian (field 0 in the lowest bits):
 
@@ -28,7 +32,8 @@ yaw      10    2 pi / 1024 (0.35 deg)  [-pi, pi)             reduced modulo 2 pi
 score    8     1/255                   [0, 1]                clamped                  72-79
 =======  ====  ======================  ====================  =======================  ======
 
-x, y are offsets from the packet's reference point, z is world z; codes are
+x, y are offsets from the packet's reference point, z is world z ("refused": the encoders raise
+ValueError, :func:`codable_boxes` says False); codes are
 ``round(value / step)`` (+ half the code range for the signed fields). Maximum errors
 after decoding: 1 cm (positions), 2.5 cm (sizes), 0.18 deg (yaw), 1/510 (score).
 Sizes are clamped rather than refused so that an oversized truck still arrives (as
@@ -50,8 +55,8 @@ record count ``n`` keeps a record ending in zero bytes decodable. A full box pac
 A full centre packet holds 52 centres in 255 payload bytes (5.4 B/centre signed).
 
 A frame that does not fit one packet is split into parts (in the caller's box order);
-every part is self-contained, so a lost packet loses only its own records.
-:class:`FrameAssembler` groups parts per (sender, frame) on the receiver.
+every part is self-contained, so a lost packet loses only its own records. Receivers group
+the parts of a frame with :class:`lifcore.mavlink.collector.PartCollector`.
 
 Decoding never raises: :func:`decode_message` and :class:`LifPacketDecoder` return None
 for a bad message and count the reason in :class:`RejectCounters`.
@@ -60,8 +65,8 @@ for a bad message and count the reason in :class:`RejectCounters`.
 from __future__ import annotations
 
 import math
-from collections import Counter, OrderedDict, deque
-from dataclasses import dataclass, field
+from collections import Counter, deque
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -152,33 +157,40 @@ def _require_finite(values: F64, what: str) -> None:
         raise ValueError(f"{what}{where} is {values[idx]}: NaN and infinite values cannot be sent")
 
 
-def _signed_codes(values_m: F64, bits: int, what: str) -> NDArray[np.int64]:
-    """Offsets in metres -> codes at POS_STEP_M; refuses (ValueError) what the field cannot hold."""
+_BITS = dict(BOX_LAYOUT.fields)  # x, y: 14; z: 10 (the centre layout's x, y are the same 14 bits)
+
+
+def _signed_range_m(bits: int) -> tuple[float, float]:
+    """The values (metres) a signed position field of ``bits`` holds: [-half, half - 1] codes of POS_STEP_M."""
     half = 1 << (bits - 1)
-    q = np.rint(values_m / POS_STEP_M)
-    bad = (q < -half) | (q > half - 1)
-    if np.any(bad):
-        i = int(np.argmax(bad))
-        raise ValueError(f"{what}[{i}] = {values_m[i]:.3f} m is outside the codable range "
-                         f"[{-half * POS_STEP_M:.2f}, {(half - 1) * POS_STEP_M:.2f}] m (offset from the packet's "
-                         "reference point); drop or re-reference it before encoding")
-    return (q + half).astype(np.int64)
+    return -half * POS_STEP_M, (half - 1) * POS_STEP_M
+
+
+def _signed_codes(values_m: F64, bits: int) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Offsets in metres -> (codes at POS_STEP_M, whether each value fits the field). Never raises: a code
+    whose value does not fit (or is not finite) is 0 and marked False."""
+    half = 1 << (bits - 1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        q = np.rint(values_m / POS_STEP_M)
+        ok = np.isfinite(q) & (q >= -half) & (q <= half - 1)
+    return np.where(ok, q + half, 0).astype(np.int64), ok
 
 
 def _signed_values(codes: NDArray[np.int64], bits: int) -> F64:
     return (codes.astype(np.float64) - (1 << (bits - 1))) * POS_STEP_M
 
 
-def _size_codes(values_m: F64, what: str) -> NDArray[np.int64]:
-    if np.any(values_m <= 0):
-        i = int(np.argmax(values_m <= 0))
-        raise ValueError(f"{what}[{i}] = {values_m[i]} m: box sizes must be positive")
+def _size_codes(values_m: F64) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Sizes in metres -> (codes at SIZE_STEP_M, whether each is a finite positive size)."""
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(values_m) & (values_m > 0)
     # documented clamp: a 14 m truck is sent as 12.75 m rather than refused
-    return np.clip(np.rint(values_m / SIZE_STEP_M), 1, 255).astype(np.int64)
+    return np.clip(np.rint(np.where(ok, values_m, SIZE_STEP_M) / SIZE_STEP_M), 1, 255).astype(np.int64), ok
 
 
 def _yaw_codes(yaw_rad: F64) -> NDArray[np.int64]:
-    return np.mod(np.rint(yaw_rad / YAW_STEP_RAD), YAW_STEPS).astype(np.int64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.mod(np.rint(np.where(np.isfinite(yaw_rad), yaw_rad, 0.0) / YAW_STEP_RAD), YAW_STEPS).astype(np.int64)
 
 
 def _yaw_values(codes: NDArray[np.int64]) -> F64:
@@ -187,18 +199,41 @@ def _yaw_values(codes: NDArray[np.int64]) -> F64:
 
 
 def _score_codes(scores: F64) -> NDArray[np.int64]:
-    return np.rint(np.clip(scores, 0.0, 1.0) * SCORE_STEPS).astype(np.int64)
+    return np.rint(np.clip(np.where(np.isfinite(scores), scores, 0.0), 0.0, 1.0) * SCORE_STEPS).astype(np.int64)
 
 
-def _origin_cm(origin_world_xy_m: ArrayLike) -> tuple[int, int]:
-    o = np.asarray(origin_world_xy_m, dtype=np.float64).reshape(-1)
+def _origin_cm(origin_xy_world_m: ArrayLike) -> tuple[int, int]:
+    o = np.asarray(origin_xy_world_m, dtype=np.float64).reshape(-1)
     if o.shape != (2,):
-        raise ValueError(f"origin_world_xy_m must be (x, y) metres, got shape {np.shape(origin_world_xy_m)}")
-    _require_finite(o, "origin_world_xy_m")
+        raise ValueError(f"origin_xy_world_m must be (x, y) metres, got shape {np.shape(origin_xy_world_m)}")
+    _require_finite(o, "origin_xy_world_m")
     cm = np.rint(o / ORIGIN_STEP_M)
     if np.any(cm < INT32_MIN) or np.any(cm > INT32_MAX):
-        raise ValueError(f"origin_world_xy_m = {o.tolist()} m is outside the int32 centimetre range (+-21474 km)")
+        raise ValueError(f"origin_xy_world_m = {o.tolist()} m is outside the int32 centimetre range (+-21474 km)")
     return int(cm[0]), int(cm[1])
+
+
+def _reference(origin_xy_world_m: ArrayLike) -> tuple[int, int, F64]:
+    """(origin_x_cm, origin_y_cm, the reference point in world metres): the origin rounded to 1 cm. Offsets are
+    taken from this rounded point, so rounding the origin adds no error."""
+    ox_cm, oy_cm = _origin_cm(origin_xy_world_m)
+    return ox_cm, oy_cm, np.array([ox_cm, oy_cm], dtype=np.float64) * ORIGIN_STEP_M
+
+
+def _records(values: ArrayLike, cols: int, what: str, layout: str) -> F64:
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        a = a.reshape(0, cols)
+    if a.ndim != 2 or a.shape[1] != cols:
+        raise ValueError(f"{what} must have shape (N, {cols}) {layout}, got {a.shape}")
+    return a
+
+
+def _per_record(values: ArrayLike, n: int, what: str) -> F64:
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    if a.shape != (n,):
+        raise ValueError(f"{what} must have shape ({n},), got {a.shape}")
+    return a
 
 
 def _check_header(t_capture_us: int, frame_seq: int) -> None:
@@ -227,7 +262,7 @@ class PartHeader:
     frame_seq: int
     part_index: int
     part_count: int
-    origin_world_xy_m: tuple[float, float]  # the packet's reference point (sender's BEV origin within 5 mm)
+    origin_xy_world_m: tuple[float, float]  # the packet's reference point (sender's BEV origin within 5 mm)
 
 
 @dataclass(frozen=True)
@@ -249,7 +284,7 @@ class CentersPart:
     """One decoded LIF_CENTERS_2D packet."""
 
     header: PartHeader
-    centers_world_xy_m: F64  # (N, 2) world ENU ground points (on the object-height plane)
+    centres_xy_world_m: F64  # (N, 2) world ENU ground points (on the object-height plane)
     confidences: F64  # (N,)
 
     @property
@@ -264,7 +299,7 @@ class UncertaintyRequest:
     sender_sysid: int
     t_capture_us: int
     frame_seq: int
-    origin_world_xy_m: tuple[float, float]
+    origin_xy_world_m: tuple[float, float]
     cell_m: float
     mask: NDArray[np.bool_]  # (rows, cols)
     threshold: float  # the uncertainty above which cells were marked (informative)
@@ -308,48 +343,115 @@ class NodeStatus:
 Decoded = BoxesPart | CentersPart | UncertaintyRequest | NodeStatus
 
 
+# --- what a packet can carry --------------------------------------------------------------------------------------
+
+Checks = list[tuple[str, NDArray[np.bool_]]]  # (field, which records pass), in the order encoders report them
+
+
+def _box_codes(boxes_world: F64, scores: F64, ref_xy_m: F64) -> tuple[NDArray[np.int64], Checks]:
+    """(N, 8) BOX_LAYOUT codes of world boxes and the checks that decide whether each can be sent.
+
+    The codes of a box that fails a check are meaningless (never packed). Never raises.
+    """
+    x, ok_x = _signed_codes(boxes_world[:, 0] - ref_xy_m[0], _BITS["x"])
+    y, ok_y = _signed_codes(boxes_world[:, 1] - ref_xy_m[1], _BITS["y"])
+    z, ok_z = _signed_codes(boxes_world[:, 2], _BITS["z"])  # world z: the BEV origin has z = 0
+    sizes = [_size_codes(boxes_world[:, k]) for k in (3, 4, 5)]
+    codes = np.stack([x, y, z, *(c for c, _ in sizes), _yaw_codes(boxes_world[:, 6]), _score_codes(scores)], axis=1)
+    checks = [("finite", np.all(np.isfinite(boxes_world), axis=1)), ("score", np.isfinite(scores)), ("x", ok_x),
+              ("y", ok_y), ("z", ok_z), *((name, ok) for name, (_, ok) in zip("lwh", sizes, strict=True))]
+    return codes, checks
+
+
+def _center_codes(centres_xy_world_m: F64, confidences: F64, ref_xy_m: F64) -> tuple[NDArray[np.int64], Checks]:
+    """(N, 3) CENTER_LAYOUT codes of world ground points and the checks that decide whether each can be sent."""
+    x, ok_x = _signed_codes(centres_xy_world_m[:, 0] - ref_xy_m[0], _BITS["x"])
+    y, ok_y = _signed_codes(centres_xy_world_m[:, 1] - ref_xy_m[1], _BITS["y"])
+    codes = np.stack([x, y, _score_codes(confidences)], axis=1)
+    checks = [("finite", np.all(np.isfinite(centres_xy_world_m), axis=1)), ("confidence", np.isfinite(confidences)),
+              ("x", ok_x), ("y", ok_y)]
+    return codes, checks
+
+
+def _all(checks: Checks, n: int) -> NDArray[np.bool_]:
+    ok = np.ones(n, dtype=bool)
+    for _, passed in checks:
+        ok &= passed
+    return ok
+
+
+def _refusal(checks: Checks, values: F64, extra: F64, ref_xy_m: F64, what: str, extra_name: str) -> str | None:
+    """The encoder's error for the first record failing the first failing check (None if all pass)."""
+    for name, passed in checks:
+        if passed.all():
+            continue
+        i = int(np.argmin(passed))
+        if name == "finite":
+            j = int(np.argmin(np.isfinite(values[i])))
+            return f"{what}[{i}, {j}] is {values[i, j]}: NaN and infinite values cannot be sent"
+        if name in ("score", "confidence"):
+            return f"{extra_name}[{i}] is {extra[i]}: NaN and infinite values cannot be sent"
+        if name in ("x", "y"):
+            j = "xy".index(name)
+            lo, hi = _signed_range_m(_BITS[name])
+            offset = values[i, j] - ref_xy_m[j]
+            return (f"{what} {name}[{i}] = {values[i, j]:.3f} m is {offset:.3f} m from the packet's reference point "
+                    f"(the origin rounded to 1 cm), outside the codable [{lo:.2f}, {hi:.2f}] m; leave it out "
+                    "(codable_boxes / codable_centers say which) or send it with a nearer origin")
+        if name == "z":
+            lo, hi = _signed_range_m(_BITS["z"])
+            return f"{what} z[{i}] = {values[i, 2]:.3f} m (world z) is outside the codable [{lo:.2f}, {hi:.2f}] m"
+        j = 3 + "lwh".index(name)
+        return f"{what} {name}[{i}] = {values[i, j]} m: box sizes must be positive"
+    return None
+
+
+def codable_boxes(boxes_world: ArrayLike, scores: ArrayLike, origin_xy_world_m: ArrayLike) -> NDArray[np.bool_]:
+    """Which boxes (N,) :func:`encode_boxes` can send with this origin: exactly those it does not refuse.
+
+    A box is codable when its values and score are finite, its sizes positive, its x, y within
+    [-163.84, 163.82] m of the origin rounded to 1 cm and its world z within [-10.24, 10.22] m (the
+    module table; sizes, yaw and score outside their range are clamped or wrapped, not refused).
+    ``boxes_world`` (N, 7) [x, y, z, l, w, h, yaw] world frame, ``scores`` (N,), ``origin_xy_world_m``
+    the sender's BEV origin (world metres). Raises ValueError for bad shapes or an origin no packet can carry.
+    """
+    b = _records(boxes_world, 7, "boxes_world", "[x, y, z, l, w, h, yaw]")
+    s = _per_record(scores, len(b), "scores")
+    _, _, ref = _reference(origin_xy_world_m)
+    return _all(_box_codes(b, s, ref)[1], len(b))
+
+
+def codable_centers(centres_xy_world_m: ArrayLike, confidences: ArrayLike,
+                    origin_xy_world_m: ArrayLike) -> NDArray[np.bool_]:
+    """Which ground points (N,) :func:`encode_centers_2d` can send with this origin: finite, with their
+    confidence, and within [-163.84, 163.82] m of the origin rounded to 1 cm. Raises ValueError as
+    :func:`codable_boxes` does."""
+    c = _records(centres_xy_world_m, 2, "centres_xy_world_m", "[x, y]")
+    conf = _per_record(confidences, len(c), "confidences")
+    _, _, ref = _reference(origin_xy_world_m)
+    return _all(_center_codes(c, conf, ref)[1], len(c))
+
+
 # --- encoders -----------------------------------------------------------------------------------------------------
 
-def _box_codes(boxes_ref: F64, scores: F64) -> NDArray[np.int64]:
-    return np.stack([
-        _signed_codes(boxes_ref[:, 0], 14, "boxes x"),
-        _signed_codes(boxes_ref[:, 1], 14, "boxes y"),
-        _signed_codes(boxes_ref[:, 2], 10, "boxes z"),
-        _size_codes(boxes_ref[:, 3], "boxes l"),
-        _size_codes(boxes_ref[:, 4], "boxes w"),
-        _size_codes(boxes_ref[:, 5], "boxes h"),
-        _yaw_codes(boxes_ref[:, 6]),
-        _score_codes(scores),
-    ], axis=1) if len(boxes_ref) else np.zeros((0, len(BOX_LAYOUT.fields)), dtype=np.int64)
-
-
-def encode_boxes(boxes_bev: ArrayLike, scores: ArrayLike, origin_world_xy_m: ArrayLike, t_capture_us: int,
+def encode_boxes(boxes_world: ArrayLike, scores: ArrayLike, origin_xy_world_m: ArrayLike, t_capture_us: int,
                  frame_seq: int, fused: bool = False) -> list[Any]:
     """One frame's boxes -> LIF_BOXES_3D (or LIF_FUSED_BOXES if ``fused``) messages, 23 boxes per packet.
 
-    ``boxes_bev``: (N, 7) in the sender's BEV frame (world axes, origin at ``origin_world_xy_m``
-    with z = 0); ``scores``: (N,). Parts keep the given order, so sort by priority first.
-    Raises ValueError naming the field for NaN/inf, non-positive sizes or positions outside the
-    codable range (see the module table for what is clamped instead).
+    ``boxes_world``: (N, 7) [x, y, z, l, w, h, yaw] in the world frame (what the decoder gives back);
+    ``scores``: (N,); ``origin_xy_world_m``: the packet's reference point, the sender's BEV origin (world
+    metres). Parts keep the given order, so sort by priority first. Raises ValueError naming the field
+    for every box :func:`codable_boxes` rejects (NaN/inf, non-positive sizes, positions too far from the
+    origin), for bad shapes and for bad header values.
     """
-    b = np.asarray(boxes_bev, dtype=np.float64)
-    if b.size == 0:
-        b = b.reshape(0, 7)
-    s = np.asarray(scores, dtype=np.float64).reshape(-1)
-    if b.ndim != 2 or b.shape[1] != 7:
-        raise ValueError(f"boxes_bev must have shape (N, 7) [x, y, z, l, w, h, yaw], got {b.shape}")
-    if s.shape != (len(b),):
-        raise ValueError(f"scores must have shape ({len(b)},), got {s.shape}")
-    _require_finite(b, "boxes_bev")
-    _require_finite(s, "scores")
+    b = _records(boxes_world, 7, "boxes_world", "[x, y, z, l, w, h, yaw]")
+    s = _per_record(scores, len(b), "scores")
     _check_header(t_capture_us, frame_seq)
-    ox_cm, oy_cm = _origin_cm(origin_world_xy_m)
-    o = np.asarray(origin_world_xy_m, dtype=np.float64).reshape(2)
-    boxes_ref = b.copy()
-    # re-reference to the rounded origin so that rounding the origin costs nothing
-    boxes_ref[:, 0] += o[0] - ox_cm * ORIGIN_STEP_M
-    boxes_ref[:, 1] += o[1] - oy_cm * ORIGIN_STEP_M
-    codes = _box_codes(boxes_ref, s)
+    ox_cm, oy_cm, ref = _reference(origin_xy_world_m)
+    codes, checks = _box_codes(b, s, ref)
+    refused = _refusal(checks, b, s, ref, "boxes_world", "scores")
+    if refused:
+        raise ValueError(refused)
     mod = mavlink_module()
     cls = mod.MAVLink_lif_fused_boxes_message if fused else mod.MAVLink_lif_boxes_3d_message
     ranges = _split(len(b), MAX_BOXES_PER_PACKET, "boxes")
@@ -358,43 +460,33 @@ def encode_boxes(boxes_bev: ArrayLike, scores: ArrayLike, origin_world_xy_m: Arr
             for k, (start, stop) in enumerate(ranges)]
 
 
-def encode_boxes_3d(boxes_bev: ArrayLike, scores: ArrayLike, origin_world_xy_m: ArrayLike, t_capture_us: int,
+def encode_boxes_3d(boxes_world: ArrayLike, scores: ArrayLike, origin_xy_world_m: ArrayLike, t_capture_us: int,
                     frame_seq: int) -> list[Any]:
     """Boxes shared with peers: :func:`encode_boxes` with ``fused=False``."""
-    return encode_boxes(boxes_bev, scores, origin_world_xy_m, t_capture_us, frame_seq, fused=False)
+    return encode_boxes(boxes_world, scores, origin_xy_world_m, t_capture_us, frame_seq, fused=False)
 
 
-def encode_fused_boxes(boxes_bev: ArrayLike, scores: ArrayLike, origin_world_xy_m: ArrayLike, t_capture_us: int,
+def encode_fused_boxes(boxes_world: ArrayLike, scores: ArrayLike, origin_xy_world_m: ArrayLike, t_capture_us: int,
                        frame_seq: int) -> list[Any]:
     """Fused boxes for the ground station: :func:`encode_boxes` with ``fused=True``."""
-    return encode_boxes(boxes_bev, scores, origin_world_xy_m, t_capture_us, frame_seq, fused=True)
+    return encode_boxes(boxes_world, scores, origin_xy_world_m, t_capture_us, frame_seq, fused=True)
 
 
-def encode_centers_2d(centers_bev_xy_m: ArrayLike, confidences: ArrayLike, origin_world_xy_m: ArrayLike,
+def encode_centers_2d(centres_xy_world_m: ArrayLike, confidences: ArrayLike, origin_xy_world_m: ArrayLike,
                       t_capture_us: int, frame_seq: int) -> list[Any]:
-    """Projected 2D centres (N, 2) in the sender's BEV frame + confidences (N,) -> LIF_CENTERS_2D messages.
+    """Projected 2D centres (N, 2) in the world frame + confidences (N,) -> LIF_CENTERS_2D messages.
 
-    52 centres per packet. Positions outside +-163.84 m are refused (ValueError), confidences clamped.
+    52 centres per packet, positions relative to ``origin_xy_world_m`` on the wire. Raises ValueError for
+    every centre :func:`codable_centers` rejects (confidences are clamped, not refused).
     """
-    c = np.asarray(centers_bev_xy_m, dtype=np.float64)
-    if c.size == 0:
-        c = c.reshape(0, 2)
-    conf = np.asarray(confidences, dtype=np.float64).reshape(-1)
-    if c.ndim != 2 or c.shape[1] != 2:
-        raise ValueError(f"centers_bev_xy_m must have shape (N, 2), got {c.shape}")
-    if conf.shape != (len(c),):
-        raise ValueError(f"confidences must have shape ({len(c)},), got {conf.shape}")
-    _require_finite(c, "centers_bev_xy_m")
-    _require_finite(conf, "confidences")
+    c = _records(centres_xy_world_m, 2, "centres_xy_world_m", "[x, y]")
+    conf = _per_record(confidences, len(c), "confidences")
     _check_header(t_capture_us, frame_seq)
-    ox_cm, oy_cm = _origin_cm(origin_world_xy_m)
-    o = np.asarray(origin_world_xy_m, dtype=np.float64).reshape(2)
-    ref = c + (o - np.array([ox_cm, oy_cm]) * ORIGIN_STEP_M)
-    if len(c):
-        codes = np.stack([_signed_codes(ref[:, 0], 14, "centers x"), _signed_codes(ref[:, 1], 14, "centers y"),
-                          _score_codes(conf)], axis=1)
-    else:
-        codes = np.zeros((0, 3), dtype=np.int64)
+    ox_cm, oy_cm, ref = _reference(origin_xy_world_m)
+    codes, checks = _center_codes(c, conf, ref)
+    refused = _refusal(checks, c, conf, ref, "centres_xy_world_m", "confidences")
+    if refused:
+        raise ValueError(refused)
     cls = mavlink_module().MAVLink_lif_centers_2d_message
     ranges = _split(len(c), MAX_CENTERS_PER_PACKET, "centres")
     return [cls(int(t_capture_us), ox_cm, oy_cm, int(frame_seq), stop - start, k, len(ranges),
@@ -402,9 +494,10 @@ def encode_centers_2d(centers_bev_xy_m: ArrayLike, confidences: ArrayLike, origi
             for k, (start, stop) in enumerate(ranges)]
 
 
-def encode_frame(boxes_bev: ArrayLike, scores: ArrayLike, centers_bev_xy_m: ArrayLike, confidences: ArrayLike,
-                 origin_world_xy_m: ArrayLike, t_capture_us: int, frame_seq: int) -> list[Any]:
-    """Everything a UAV shares with its peers for one frame, by the rule :func:`.sizes.frame_wire_bytes` counts.
+def encode_frame(boxes_world: ArrayLike, scores: ArrayLike, centres_xy_world_m: ArrayLike, confidences: ArrayLike,
+                 origin_xy_world_m: ArrayLike, t_capture_us: int, frame_seq: int) -> list[Any]:
+    """Everything a UAV shares with its peers for one frame (world frame), by the rule
+    :func:`.sizes.frame_wire_bytes` counts.
 
     LIF_BOXES_3D packets if there are boxes, LIF_CENTERS_2D packets if there are centres, and one
     empty LIF_BOXES_3D packet when there are neither (so peers know the frame ran and saw nothing).
@@ -413,9 +506,9 @@ def encode_frame(boxes_bev: ArrayLike, scores: ArrayLike, centers_bev_xy_m: Arra
     n_centers = int(np.asarray(confidences).size)
     msgs = []
     if n_boxes or not n_centers:
-        msgs += encode_boxes_3d(boxes_bev, scores, origin_world_xy_m, t_capture_us, frame_seq)
+        msgs += encode_boxes_3d(boxes_world, scores, origin_xy_world_m, t_capture_us, frame_seq)
     if n_centers:
-        msgs += encode_centers_2d(centers_bev_xy_m, confidences, origin_world_xy_m, t_capture_us, frame_seq)
+        msgs += encode_centers_2d(centres_xy_world_m, confidences, origin_xy_world_m, t_capture_us, frame_seq)
     return msgs
 
 
@@ -489,7 +582,7 @@ def runs_to_mask(data: bytes, rows: int, cols: int) -> NDArray[np.bool_]:
     return flat.reshape(rows, cols)
 
 
-def encode_uncertainty_request(mask: ArrayLike, cell_m: float, origin_world_xy_m: ArrayLike, t_capture_us: int,
+def encode_uncertainty_request(mask: ArrayLike, cell_m: float, origin_xy_world_m: ArrayLike, t_capture_us: int,
                                frame_seq: int, threshold: float = 0.5) -> Any:
     """A coarse (rows, cols) bool mask -> one LIF_UNCERTAINTY_REQUEST (the shorter of bitmap and run lengths).
 
@@ -505,7 +598,7 @@ def encode_uncertainty_request(mask: ArrayLike, cell_m: float, origin_world_xy_m
     if not math.isfinite(threshold):
         raise ValueError(f"threshold must be finite, got {threshold}")
     _check_header(t_capture_us, frame_seq)
-    ox_cm, oy_cm = _origin_cm(origin_world_xy_m)
+    ox_cm, oy_cm = _origin_cm(origin_xy_world_m)
     bitmap = np.packbits(m.ravel(), bitorder="little").tobytes()
     runs = mask_to_runs(m)
     encoding, data = (MASK_ENCODING_RUNS, runs) if len(runs) < len(bitmap) else (MASK_ENCODING_BITMAP, bitmap)
@@ -522,8 +615,8 @@ def request_cells_at(request: UncertaintyRequest, xy_world_m: ArrayLike) -> NDAr
     """Whether each world point (..., 2) lies in a cell the requester marked uncertain (False outside its grid)."""
     p = np.asarray(xy_world_m, dtype=np.float64)
     rows, cols = request.mask.shape
-    col = np.floor((p[..., 0] - request.origin_world_xy_m[0]) / request.cell_m + cols / 2)
-    row = np.floor((p[..., 1] - request.origin_world_xy_m[1]) / request.cell_m + rows / 2)
+    col = np.floor((p[..., 0] - request.origin_xy_world_m[0]) / request.cell_m + cols / 2)
+    row = np.floor((p[..., 1] - request.origin_xy_world_m[1]) / request.cell_m + rows / 2)
     inside = (col >= 0) & (col < cols) & (row >= 0) & (row < rows) & np.isfinite(col) & np.isfinite(row)
     out = np.zeros(p.shape[:-1], dtype=bool)
     out[inside] = request.mask[row[inside].astype(np.int64), col[inside].astype(np.int64)]
@@ -619,7 +712,7 @@ def _part_header(msg: Any, n: int, n_max: int) -> PartHeader:
         raise DecodeError("bad_part", f"{msg.msgname}: part {msg.part_index} of {msg.part_count}")
     return PartHeader(sender_sysid=_sysid(msg), t_capture_us=int(msg.t_capture_us), frame_seq=int(msg.frame_seq),
                       part_index=int(msg.part_index), part_count=int(msg.part_count),
-                      origin_world_xy_m=(msg.origin_x_cm * ORIGIN_STEP_M, msg.origin_y_cm * ORIGIN_STEP_M))
+                      origin_xy_world_m=(msg.origin_x_cm * ORIGIN_STEP_M, msg.origin_y_cm * ORIGIN_STEP_M))
 
 
 def _sysid(msg: Any) -> int:
@@ -645,8 +738,8 @@ def decode_boxes(msg: Any) -> BoxesPart:
     if n and np.any(codes[:, 3:6] == 0):
         raise DecodeError("bad_value", f"{msg.msgname}: a box has a zero size code")
     boxes = np.empty((n, 7), dtype=np.float64)
-    boxes[:, 0] = _signed_values(codes[:, 0], 14) + header.origin_world_xy_m[0]
-    boxes[:, 1] = _signed_values(codes[:, 1], 14) + header.origin_world_xy_m[1]
+    boxes[:, 0] = _signed_values(codes[:, 0], 14) + header.origin_xy_world_m[0]
+    boxes[:, 1] = _signed_values(codes[:, 1], 14) + header.origin_xy_world_m[1]
     boxes[:, 2] = _signed_values(codes[:, 2], 10)
     boxes[:, 3:6] = codes[:, 3:6] * SIZE_STEP_M
     boxes[:, 6] = _yaw_values(codes[:, 6])
@@ -664,8 +757,8 @@ def decode_centers_2d(msg: Any) -> CentersPart:
     if used_bits % 8 and data[used_bits // 8] >> (used_bits % 8):
         raise DecodeError("bad_count", f"{msg.msgname}: non-zero bits after the last record")
     codes = unpack_records(data, n, CENTER_LAYOUT)
-    xy = np.stack([_signed_values(codes[:, 0], 14) + header.origin_world_xy_m[0],
-                   _signed_values(codes[:, 1], 14) + header.origin_world_xy_m[1]], axis=1)
+    xy = np.stack([_signed_values(codes[:, 0], 14) + header.origin_xy_world_m[0],
+                   _signed_values(codes[:, 1], 14) + header.origin_xy_world_m[1]], axis=1)
     return CentersPart(header, xy.reshape(n, 2), codes[:, 2] / SCORE_STEPS)
 
 
@@ -697,7 +790,7 @@ def decode_uncertainty_request(msg: Any) -> UncertaintyRequest:
         raise DecodeError("bad_value", f"{msg.msgname}: unknown encoding {msg.encoding}")
     return UncertaintyRequest(sender_sysid=_sysid(msg), t_capture_us=int(msg.t_capture_us),
                               frame_seq=int(msg.frame_seq),
-                              origin_world_xy_m=(msg.origin_x_cm * ORIGIN_STEP_M, msg.origin_y_cm * ORIGIN_STEP_M),
+                              origin_xy_world_m=(msg.origin_x_cm * ORIGIN_STEP_M, msg.origin_y_cm * ORIGIN_STEP_M),
                               cell_m=msg.cell_cm / 100.0, mask=mask, threshold=msg.uncertainty_threshold / SCORE_STEPS)
 
 
@@ -822,124 +915,6 @@ class LifPacketDecoder:
         if not out and self.counters.total_rejects == rejects_before and self.n_other == n_other:
             self.counters.reject("no_frame", f"{len(data)} bytes without a MAVLink frame")
         return out
-
-
-# --- frame assembly -----------------------------------------------------------------------------------------------
-
-@dataclass
-class AssembledFrame:
-    """The parts of one sender frame received so far (complete when every part arrived)."""
-
-    kind: str  # boxes_3d, fused_boxes or centers_2d
-    sender_sysid: int
-    frame_seq: int
-    t_capture_us: int
-    part_count: int
-    first_arrival_us: int
-    parts: dict[int, BoxesPart | CentersPart] = field(default_factory=dict)
-
-    @property
-    def complete(self) -> bool:
-        return len(self.parts) == self.part_count
-
-    @property
-    def missing_parts(self) -> list[int]:
-        return [k for k in range(self.part_count) if k not in self.parts]
-
-    def age_us(self, now_us: int) -> int:
-        """Time since capture on the synchronised clock."""
-        return int(now_us) - self.t_capture_us
-
-    def boxes(self) -> tuple[F64, F64]:
-        """(boxes_world (N, 7), scores (N,)) of the parts received, in part order."""
-        parts = [self.parts[k] for k in sorted(self.parts) if isinstance(self.parts[k], BoxesPart)]
-        if not parts:
-            return np.zeros((0, 7)), np.zeros(0)
-        return np.concatenate([p.boxes_world for p in parts]), np.concatenate([p.scores for p in parts])
-
-    def centers(self) -> tuple[F64, F64]:
-        """(centers_world_xy_m (N, 2), confidences (N,)) of the parts received, in part order."""
-        parts = [self.parts[k] for k in sorted(self.parts) if isinstance(self.parts[k], CentersPart)]
-        if not parts:
-            return np.zeros((0, 2)), np.zeros(0)
-        return (np.concatenate([p.centers_world_xy_m for p in parts]),
-                np.concatenate([p.confidences for p in parts]))
-
-
-class FrameAssembler:
-    """Groups received parts per (kind, sender, frame_seq, t_capture_us), with bounded memory.
-
-    ``add`` returns the frame when its last part arrives; ``expire`` hands back (and forgets)
-    frames still incomplete ``max_wait_us`` after their first part. At most ``max_frames``
-    frames are pending: beyond that the oldest is dropped (counted in ``evicted``). Duplicate
-    parts, parts of an already completed frame and parts whose part_count disagrees are counted
-    and ignored. Each part is usable alone; waiting is only for callers that want whole frames.
-    """
-
-    def __init__(self, max_frames: int = 64, max_wait_us: int = 500_000, remember_done: int = 256) -> None:
-        if max_frames < 1 or max_wait_us < 0:
-            raise ValueError(f"max_frames must be >= 1 and max_wait_us >= 0, got {max_frames}, {max_wait_us}")
-        self.max_frames = max_frames
-        self.max_wait_us = max_wait_us
-        self._pending: OrderedDict[tuple[str, int, int, int], AssembledFrame] = OrderedDict()
-        self._done: deque[tuple[str, int, int, int]] = deque(maxlen=remember_done)
-        self._done_set: set[tuple[str, int, int, int]] = set()
-        self.duplicates = 0
-        self.inconsistent = 0
-        self.evicted = 0
-        self.late = 0
-
-    def __len__(self) -> int:
-        return len(self._pending)
-
-    def _mark_done(self, key: tuple[str, int, int, int]) -> None:
-        if len(self._done) == self._done.maxlen:
-            self._done_set.discard(self._done[0])
-        self._done.append(key)
-        self._done_set.add(key)
-
-    def add(self, part: BoxesPart | CentersPart, now_us: int) -> AssembledFrame | None:
-        """Add one decoded part received at ``now_us`` (receiver clock); the frame if this part completed it."""
-        h = part.header
-        key = (part.kind, h.sender_sysid, h.frame_seq, h.t_capture_us)
-        if key in self._done_set:
-            self.late += 1
-            return None
-        frame = self._pending.get(key)
-        if frame is None:
-            frame = AssembledFrame(part.kind, h.sender_sysid, h.frame_seq, h.t_capture_us, h.part_count, int(now_us))
-            self._pending[key] = frame
-            while len(self._pending) > self.max_frames:
-                self._pending.popitem(last=False)
-                self.evicted += 1
-        elif frame.part_count != h.part_count:
-            self.inconsistent += 1
-            return None
-        if h.part_index in frame.parts:
-            self.duplicates += 1
-            return None
-        frame.parts[h.part_index] = part
-        if frame.complete:
-            del self._pending[key]
-            self._mark_done(key)
-            return frame
-        return None
-
-    def expire(self, now_us: int) -> list[AssembledFrame]:
-        """Incomplete frames whose first part came more than ``max_wait_us`` ago, oldest first (then forgotten)."""
-        out = []
-        for key in list(self._pending):
-            frame = self._pending[key]
-            if int(now_us) - frame.first_arrival_us <= self.max_wait_us:
-                break  # insertion order is arrival order
-            out.append(self._pending.pop(key))
-            self._mark_done(key)
-        return out
-
-
-def split_counts(n: int, per_packet: int) -> list[int]:
-    """Records per part when ``n`` records are split ``per_packet`` at a time (one empty part for 0)."""
-    return [stop - start for start, stop in _split(n, per_packet, "records")]
 
 
 def packets_for(n_boxes: int = 0, n_centers: int = 0) -> tuple[int, int]:

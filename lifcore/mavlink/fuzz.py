@@ -83,11 +83,12 @@ def valid_frames(rng: np.random.Generator, n: int = 64) -> list[bytes]:
         t_us = int(rng.integers(0, 2**63))
         seq = int(rng.integers(0, 65536))
         if kind in (0, 1):
-            boxes = np.column_stack([rng.uniform(-150, 150, (k, 2)), rng.uniform(-5, 5, k),
-                                     rng.uniform(0.5, 12, (k, 3)), rng.uniform(-4, 4, k)])
+            boxes = np.column_stack([rng.uniform(-150, 150, (k, 2)) + origin, rng.uniform(-5, 5, k),
+                                     rng.uniform(0.5, 12, (k, 3)), rng.uniform(-4, 4, k)])  # world frame
             msgs = codec.encode_boxes(boxes, rng.uniform(0, 1, k), origin, t_us, seq, fused=kind == 1)
         elif kind == 2:
-            msgs = codec.encode_centers_2d(rng.uniform(-150, 150, (k, 2)), rng.uniform(0, 1, k), origin, t_us, seq)
+            centers = rng.uniform(-150, 150, (k, 2)) + origin
+            msgs = codec.encode_centers_2d(centers, rng.uniform(0, 1, k), origin, t_us, seq)
         elif kind == 3:
             shape = (int(rng.integers(1, 40)), int(rng.integers(1, 40)))
             msgs = [codec.encode_uncertainty_request(rng.random(shape) < rng.random(), 6.4, origin, t_us, seq)]

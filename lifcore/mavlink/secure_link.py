@@ -277,7 +277,7 @@ class FrameVerifier:
         self.counters[reason] += 1
         return reason
 
-    def _crc_ok(self, frame: bytes, header_len: int, sig_len: int, msg_id: int) -> bool:
+    def _crc_ok(self, frame: bytes, sig_len: int, msg_id: int) -> bool:
         crc_extra = self.dialect.mavlink_map[msg_id].crc_extra
         crc = self.dialect.x25crc(frame[1 : len(frame) - sig_len - CRC_LEN])
         crc.accumulate(bytes([crc_extra]))
@@ -291,7 +291,7 @@ class FrameVerifier:
         known = self.dialect.mavlink_map
         if frame[0] == MAGIC_V1:
             msg_id = frame[5]
-            if msg_id in self.accept_unsigned_ids and msg_id in known and self._crc_ok(frame, HEADER_LEN_V1, 0, msg_id):
+            if msg_id in self.accept_unsigned_ids and msg_id in known and self._crc_ok(frame, 0, msg_id):
                 self.counters["accepted"] += 1
                 return None
             return self._reject("unsigned")
@@ -303,7 +303,7 @@ class FrameVerifier:
             return self._reject("malformed")
         msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         is_known = msg_id in known
-        if is_known and not self._crc_ok(frame, HEADER_LEN_V2, sig_len, msg_id):
+        if is_known and not self._crc_ok(frame, sig_len, msg_id):
             return self._reject("crc")
         if not signed:
             if is_known and msg_id in self.accept_unsigned_ids:
@@ -452,16 +452,6 @@ class SecureLink:
                     return msgs
             if time.monotonic() >= t_end:
                 return []
-
-    def recv_match(self, msg_type: str, timeout_s: float) -> Any | None:
-        """The first accepted message of type ``msg_type`` within ``timeout_s``, or None."""
-        t_end = time.monotonic() + max(0.0, timeout_s)
-        while True:  # bounded by t_end
-            for m in self.recv(max(0.0, t_end - time.monotonic())):
-                if m.get_type() == msg_type:
-                    return m
-            if time.monotonic() >= t_end:
-                return None
 
     def counters(self) -> dict[str, int]:
         """Accepted and rejected frames by reason, plus bytes, for the node status."""

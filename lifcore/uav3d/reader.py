@@ -281,6 +281,10 @@ class Uav3dDataset:
         for i in range(len(self)):
             yield self[i]
 
+    def scene_name_of(self, i: int) -> str:
+        """The scene of sample ``i`` (``"scene_0001"``), without building the sample."""
+        return self._entries[i][1]
+
     @property
     def sample_tokens(self) -> list[str]:
         """Tokens of the samples in dataset order."""

@@ -19,7 +19,7 @@ import time
 from collections.abc import Mapping, Sequence
 
 from lifcore.background import BackgroundThread
-from sim_link.radio.model import LinkModel, LinkParams, link_rng
+from lifcore.link_model import LinkModel, LinkParams, link_rng
 
 MAX_DATAGRAM = 65535
 MAX_WAIT_S = 0.05

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lifcore.background import BackgroundThread
+from lifcore.clock import now_us
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink.transport import UdpTransport
 from lifcore.uav3d.layout import scene_aliases
@@ -93,7 +94,7 @@ class ReplaySwarm(BackgroundThread):
         origin: GeoOrigin = DEFAULT_ORIGIN,
     ) -> None:
         self._t0 = time.monotonic()
-        boot_unix_us = time.time_ns() // 1000
+        boot_unix_us = now_us()
         self.vehicles: list[ReplayVehicle] = []
         for tr in tracks:
             local = "127.0.0.1" if host in ("127.0.0.1", "localhost") else "0.0.0.0"

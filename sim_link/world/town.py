@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -141,7 +142,35 @@ def _split(rng: np.random.Generator, a: float, b: float, min_len: float, max_len
 
 
 def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_frames: int, dt_s: float) -> Town:
-    """Lay out roads, blocks, buildings, trees and cars around the formation path (grid frame)."""
+    """Lay out roads, blocks, buildings, trees and cars around the formation path (grid frame).
+
+    The steps in order (each draws from ``rng`` in turn, so a seed gives one town): the road grid, the blocks
+    between its roads, what stands on each block, the kerbs of each road (street trees, parked cars), the
+    moving cars, the car colours.
+    """
+    extent, roads = _road_grid(rng, cfg, path_x)
+    xroads = [r for r in roads if r.axis == 0]
+    yroads = [r for r in roads if r.axis == 1]
+    blocks = _blocks(rng, cfg, xroads, yroads)
+    site = _Site(rng, cfg)
+    for b in blocks:
+        site.fill_block(b)
+    for r in roads:
+        site.line_kerbs(r, yroads if r.axis == 0 else xroads, extent, path_x)
+    parked = _in_region(_boxes_from_rows(site.parked), path_x, cfg.car_margin_m)
+    moving, vel = _moving_cars(rng, cfg, roads, xroads, yroads, path_x, n_frames, dt_s)
+    parked_colour = _car_colours(rng, len(parked))
+    return Town(
+        extent=extent, roads=roads, blocks=blocks, buildings=site.buildings, canopies=site.canopies,
+        trunks=site.trunks, lot_bays=site.lot_bays, parked=parked, parked_colour=parked_colour,
+        moving_start=moving, moving_vel=vel, moving_colour=_car_colours(rng, len(moving)),
+    )
+
+
+def _road_grid(rng: np.random.Generator, cfg, path_x: tuple[float, float]
+               ) -> tuple[tuple[float, float, float, float], list[Road]]:
+    """The built area (x0, y0, x1, y1) around the path and its roads: those along x (the main road at y = 0,
+    always two lanes each way), then those along y (shifted together by up to 20 m)."""
     bx0, bx1 = path_x[0] - cfg.town_margin_m, path_x[1] + cfg.town_margin_m
     by0, by1 = -cfg.town_margin_m, cfg.town_margin_m
     xs = road_positions(rng, bx0, bx1, cfg.block_pitch_range_m)
@@ -154,9 +183,11 @@ def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_fra
         roads.append(Road(0, y, 2 if (main or rng.random() < 0.25) else 1, bool(rng.random() < cfg.parking_road_prob)))
     for x in xs:
         roads.append(Road(1, x, 2 if rng.random() < 0.25 else 1, bool(rng.random() < cfg.parking_road_prob)))
-    xroads = [r for r in roads if r.axis == 0]
-    yroads = [r for r in roads if r.axis == 1]
+    return (bx0, by0, bx1, by1), roads
 
+
+def _blocks(rng: np.random.Generator, cfg, xroads: list[Road], yroads: list[Road]) -> list[Block]:
+    """The blocks between neighbouring roads (inside their sidewalks), each of a random kind; slivers dropped."""
     kinds = np.array(["dense", "houses", "park", "lot", "plaza"])
     kind_p = np.asarray(cfg.block_kind_p, np.float64)
     kind_p = kind_p / kind_p.sum()
@@ -167,13 +198,24 @@ def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_fra
                       cb.center_m - cb.half_width_m, rb.center_m - rb.half_width_m, str(rng.choice(kinds, p=kind_p)))
             if b.x1 - b.x0 > 8 and b.y1 - b.y0 > 8:
                 blocks.append(b)
+    return blocks
 
-    buildings, canopies, trunks = Solids(), Solids(), Solids()
-    lot_bays: list[tuple[F64, F64]] = []
-    parked: list[list[float]] = []
-    tree_xy: list[tuple[float, float, float]] = []
 
-    def add_tree(x: float, y: float, r: float | None = None) -> None:
+@dataclass
+class _Site:
+    """What :func:`build_town` places on its blocks and kerbs, as it places it (grid frame)."""
+
+    rng: np.random.Generator
+    cfg: Any
+    buildings: Solids = field(default_factory=Solids)
+    canopies: Solids = field(default_factory=Solids)
+    trunks: Solids = field(default_factory=Solids)
+    lot_bays: list[tuple[F64, F64]] = field(default_factory=list)
+    parked: list[list[float]] = field(default_factory=list)  # [x, y, z, l, w, h, yaw] rows
+
+    def add_tree(self, x: float, y: float, r: float | None = None) -> None:
+        """An octagonal canopy (radius ``r``, random if None) on a square trunk."""
+        rng, cfg = self.rng, self.cfg
         r = rng.uniform(*cfg.canopy_radius_range_m) if r is None else r
         base = rng.uniform(*cfg.canopy_base_range_m)
         top = base + rng.uniform(1.0, 1.6) * r
@@ -182,14 +224,15 @@ def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_fra
         c, s = np.cos(rot), np.sin(rot)
         unit = np.array([[c, -s], [s, c]]) @ _octagon().T
         ring = lambda k: (k * r * unit.T) + [x, y]  # noqa: E731
-        canopies.add(ring(1.0), ring(0.6), base, top, _face_colours(green, green * 1.1, 8))
+        self.canopies.add(ring(1.0), ring(0.6), base, top, _face_colours(green, green * 1.1, 8))
         tw = 0.35
         trunk = np.array([40, 62, 92], np.float64)
         sq = _rect(x - tw / 2, y - tw / 2, x + tw / 2, y + tw / 2)
-        trunks.add(sq, sq, 0.0, base + 0.3, _face_colours(trunk, trunk, 4))
-        tree_xy.append((x, y, r))
+        self.trunks.add(sq, sq, 0.0, base + 0.3, _face_colours(trunk, trunk, 4))
 
-    def add_building(x0: float, y0: float, x1: float, y1: float, hmin: float, hmax: float) -> None:
+    def add_building(self, x0: float, y0: float, x1: float, y1: float, hmin: float, hmax: float) -> None:
+        """A box on the footprint (now and then a tower), or a podium with a tower on it when tall and wide."""
+        rng, cfg = self.rng, self.cfg
         h = float(np.clip(rng.uniform(hmin, hmax) * (1.6 if rng.random() < cfg.tower_prob else 1.0), 3.0,
                           cfg.building_max_m))
         wall = WALL_PALETTE_BGR[rng.integers(len(WALL_PALETTE_BGR))] * rng.uniform(0.85, 1.1)
@@ -198,44 +241,49 @@ def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_fra
         if h > 18 and rng.random() < 0.4 and min(x1 - x0, y1 - y0) > 14:
             # podium + tower: two convex solids
             hp = rng.uniform(4, 8)
-            buildings.add(fp, fp, 0.0, hp, _face_colours(wall, roof, 4))
+            self.buildings.add(fp, fp, 0.0, hp, _face_colours(wall, roof, 4))
             m = rng.uniform(0.15, 0.3)
             dx, dy = (x1 - x0) * m, (y1 - y0) * m
             t = _rect(x0 + dx, y0 + dy, x1 - dx, y1 - dy)
-            buildings.add(t, t, hp, h, _face_colours(wall * 0.95, roof, 4))
+            self.buildings.add(t, t, hp, h, _face_colours(wall * 0.95, roof, 4))
         else:
-            buildings.add(fp, fp, 0.0, h, _face_colours(wall, roof, 4))
+            self.buildings.add(fp, fp, 0.0, h, _face_colours(wall, roof, 4))
 
-    for b in blocks:
+    def fill_block(self, b: Block) -> None:
+        """What stands on a block of each kind: buildings, houses and yards, trees, a parking lot."""
+        rng, cfg = self.rng, self.cfg
         if b.kind == "dense":
             for xa, xb in _split(rng, b.x0, b.x1, 18, 35):
                 for ya, yb in _split(rng, b.y0, b.y1, 18, 35):
                     sb = rng.uniform(0.5, 3.0, 4)
                     if rng.random() < 0.1:  # an empty lot: a courtyard with a tree
-                        add_tree((xa + xb) / 2, (ya + yb) / 2)
+                        self.add_tree((xa + xb) / 2, (ya + yb) / 2)
                         continue
-                    add_building(xa + sb[0], ya + sb[1], xb - sb[2], yb - sb[3], *cfg.building_height_range_m)
+                    self.add_building(xa + sb[0], ya + sb[1], xb - sb[2], yb - sb[3], *cfg.building_height_range_m)
         elif b.kind == "houses":
             for xa, xb in _split(rng, b.x0, b.x1, 14, 22):
                 for ya, yb in _split(rng, b.y0, b.y1, 14, 22):
                     cx, cy = (xa + xb) / 2, (ya + yb) / 2
                     hw, hh = (xb - xa) * rng.uniform(0.25, 0.36), (yb - ya) * rng.uniform(0.25, 0.36)
-                    add_building(cx - hw, cy - hh, cx + hw, cy + hh, 4.0, 9.0)
+                    self.add_building(cx - hw, cy - hh, cx + hw, cy + hh, 4.0, 9.0)
                     if rng.random() < cfg.yard_tree_prob:
-                        add_tree(xa + 2.5 + rng.uniform(0, 2), yb - 2.5 - rng.uniform(0, 2), rng.uniform(2.0, 3.5))
+                        self.add_tree(xa + 2.5 + rng.uniform(0, 2), yb - 2.5 - rng.uniform(0, 2), rng.uniform(2.0, 3.5))
         elif b.kind == "park":
             n = int((b.x1 - b.x0) * (b.y1 - b.y0) * cfg.park_tree_density_per_m2)
             for _ in range(n):
-                add_tree(rng.uniform(b.x0 + 3, b.x1 - 3), rng.uniform(b.y0 + 3, b.y1 - 3))
+                self.add_tree(rng.uniform(b.x0 + 3, b.x1 - 3), rng.uniform(b.y0 + 3, b.y1 - 3))
         elif b.kind == "lot":
-            _parking_lot(rng, cfg, b, parked, lot_bays, add_tree)
+            _parking_lot(rng, cfg, b, self.parked, self.lot_bays, self.add_tree)
         elif b.kind == "plaza":
             for _ in range(int(rng.integers(2, 7))):
-                add_tree(rng.uniform(b.x0 + 3, b.x1 - 3), rng.uniform(b.y0 + 3, b.y1 - 3))
+                self.add_tree(rng.uniform(b.x0 + 3, b.x1 - 3), rng.uniform(b.y0 + 3, b.y1 - 3))
 
-    # street trees along the kerbs, parked cars on the parking strips
-    for r in roads:
-        cross = yroads if r.axis == 0 else xroads
+    def line_kerbs(self, r: Road, cross: list[Road], extent: tuple[float, float, float, float],
+                   path_x: tuple[float, float]) -> None:
+        """Both kerbs of a road, side by side: street trees (fewer far from the path), then the cars parked on
+        its parking strips (if it has them), none near a crossing road."""
+        rng, cfg = self.rng, self.cfg
+        bx0, by0, bx1, by1 = extent
         lo, hi = (bx0, bx1) if r.axis == 0 else (by0, by1)
         for side in (-1.0, 1.0):
             off = side * (r.half_carriage_m + 0.9)
@@ -246,7 +294,7 @@ def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_fra
                 p_tree = cfg.street_tree_prob * (cfg.far_tree_factor if far else 1.0)
                 if not _near_crossing(s, cross, 4.0) and rng.random() < p_tree:
                     x, y = (s, r.center_m + off) if r.axis == 0 else (r.center_m + off, s)
-                    add_tree(x, y)
+                    self.add_tree(x, y)
                 s += rng.uniform(*cfg.street_tree_spacing_m)
             if not r.parking:
                 continue
@@ -261,18 +309,8 @@ def build_town(rng: np.random.Generator, cfg, path_x: tuple[float, float], n_fra
                     yaw += rng.normal(0, np.deg2rad(2.0))
                     lat = rng.normal(0, 0.15)
                     x, y = (s, r.center_m + off + lat) if r.axis == 0 else (r.center_m + off + lat, s)
-                    parked.append([x, y, *_car_size(rng, L), yaw])
+                    self.parked.append([x, y, *_car_size(rng, L), yaw])
                 s += L + rng.uniform(1.0, 3.0)
-
-    parked_arr = _boxes_from_rows(parked)
-    parked_arr = _in_region(parked_arr, path_x, cfg.car_margin_m)
-    moving, vel = _moving_cars(rng, cfg, roads, xroads, yroads, path_x, n_frames, dt_s)
-    colours = lambda n: _car_colours(rng, n)  # noqa: E731
-    return Town(
-        extent=(bx0, by0, bx1, by1), roads=roads, blocks=blocks, buildings=buildings, canopies=canopies,
-        trunks=trunks, lot_bays=lot_bays, parked=parked_arr, parked_colour=colours(len(parked_arr)),
-        moving_start=moving, moving_vel=vel, moving_colour=colours(len(moving)),
-    )
 
 
 def _octagon() -> F64:

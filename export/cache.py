@@ -1,0 +1,87 @@
+"""The stage-1 cache: every UAV frame of a split after the frozen encoder, kept once and replayed.
+
+Entry per (scene, frame, UAV): the ego's BEV features F (float16), its decoded boxes and projected
+2D centres in the world frame (:class:`edge.results.FrameResults`), its stage-1 targets and the
+keyframe's GT boxes. Stage 2 trains on it, and every benchmark replays it through the node's steps
+(:mod:`export.replay`) as often as it needs, without running the encoder again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from edge.results import FrameResults, single_agent_results
+from export.config import TrainConfig
+from export.data import SampleStream, build_examples, collate, grid_of
+from export.models import LifEncoder
+from lifcore.boxes import YAW
+from lifcore.rotations import wrap_angle
+
+
+@dataclass
+class CacheEntry:
+    """Stage-1 outputs and targets of one UAV frame."""
+
+    key: tuple[str, int, int]  # (scene name, frame index, uav index)
+    origin_xy_world_m: np.ndarray
+    bev_feat: np.ndarray  # (C, H, W) float16
+    results: FrameResults
+    targets: dict[str, np.ndarray]
+    gt_boxes_world: np.ndarray
+
+
+@torch.no_grad()
+def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: bool = True,
+                examples: list[dict] | None = None, batch_size: int = 4, stream: SampleStream | None = None) -> dict:
+    """Run the frozen encoder over a split's examples: {(scene name, frame, uav): CacheEntry}.
+
+    ``examples`` are stage 1's (:func:`export.train.build_examples`); built here if not given.
+    """
+    from tqdm import tqdm
+
+    from lifcore.camera import Camera
+    from lifcore.uav3d.layout import scene_name
+
+    if examples is None:
+        examples = build_examples(cfg, split, progress=progress, stream=stream)
+    is_torch = isinstance(encoder, torch.nn.Module)  # or any callable with its signature (an ONNX session)
+    device = next(encoder.parameters()).device if is_torch else torch.device("cpu")
+    grid = grid_of(cfg.data)
+    w, h = cfg.model.image_width_px, cfg.model.image_height_px
+    if is_torch:
+        encoder.eval()
+    cache: dict[tuple[str, int, int], CacheEntry] = {}
+    for i in tqdm(range(0, len(examples), batch_size), desc=f"stage-1 cache ({split})", unit="batch",
+                  disable=not progress):
+        chunk = examples[i : i + batch_size]
+        batch = collate(chunk, device)
+        f, heat, reg, h2, r2 = encoder(batch["images"], batch["sample_grid"], batch["sample_count"])
+        for j, ex in enumerate(chunk):
+            cams = [Camera(K, T, w, h) for K, T in zip(ex["cam_K"], ex["cam_world_from_cam"], strict=True)]
+            res = single_agent_results(heat[j].cpu().numpy(), reg[j].cpu().numpy(), h2[j].cpu().numpy(),
+                                       r2[j].cpu().numpy(), cams, grid, ex["origin_xy"])
+            scene, frame, u = (int(v) for v in ex["key"])
+            key = (scene_name(scene), frame, u)
+            targets = {k: ex[k] for k in ("heatmap", "bev_cells", "bev_reg", "bev_mask")}
+            cache[key] = CacheEntry(key, ex["origin_xy"], f[j].cpu().numpy().astype(np.float16), res, targets,
+                                    ex["gt_boxes_world"])
+    return cache
+
+
+def perturb_pose(boxes_world: np.ndarray, centres_xy: np.ndarray, about_xy: np.ndarray, rng: np.random.Generator,
+                 sigma_m: float, sigma_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Apply one random rigid 2D error (Gaussian x, y, yaw) about a peer's position to all it sends."""
+    dx, dy = rng.normal(0.0, sigma_m, 2) if sigma_m > 0 else (0.0, 0.0)
+    th = np.deg2rad(rng.normal(0.0, sigma_deg)) if sigma_deg > 0 else 0.0
+    c, s = np.cos(th), np.sin(th)
+    R = np.array([[c, -s], [s, c]])
+    b = boxes_world.copy()
+    b[:, :2] = (b[:, :2] - about_xy) @ R.T + about_xy + [dx, dy]
+    b[:, YAW] = wrap_angle(b[:, YAW] + th)
+    p = (centres_xy - about_xy) @ R.T + about_xy + [dx, dy]
+    return b, p
+
+
