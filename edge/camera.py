@@ -36,6 +36,9 @@ from lifcore.clock import now_us
 from lifcore.errors import LifError
 from lifcore.transforms import invert_transform
 from lifcore.typed_toml import read_toml
+from lifcore.uav3d import rig as uav3d_rig
+from lifcore.uav3d.layout import scene_aliases
+from lifcore.uav3d.reader import Uav3dDataset, build_sample
 from lifcore.uav3d.records import CAMERA_NAMES, Sample
 
 F64 = NDArray[np.float64]
@@ -136,11 +139,9 @@ class Rig:
     @classmethod
     def uav3d_default(cls) -> Rig:
         """The UAV3D 5-camera rig (:mod:`lifcore.uav3d.rig`): 800 x 450, HFOV 90°, side cameras 45° down."""
-        from lifcore.uav3d import rig
-
-        K = rig.native_intrinsics()
-        w, h = rig.NATIVE_SIZE_PX
-        return cls(tuple(RigCamera(n, w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2], rig.body_from_cam(n))
+        K = uav3d_rig.native_intrinsics()
+        w, h = uav3d_rig.NATIVE_SIZE_PX
+        return cls(tuple(RigCamera(n, w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2], uav3d_rig.body_from_cam(n))
                          for n in CAMERA_NAMES))
 
     @classmethod
@@ -228,9 +229,6 @@ class ReplayCameraSource:
 
     def __init__(self, dataset_root: str | Path, split: str, scene: str, uav_index: int,
                  pose_source: TriggerSource | None = None) -> None:
-        from lifcore.uav3d.layout import scene_aliases
-        from lifcore.uav3d.reader import Uav3dDataset, build_sample
-
         root = Path(dataset_root)
         if not str(dataset_root):
             raise CameraSourceError("no replay dataset given (camera.dataset): set it to a UAV3D-format folder")

@@ -14,8 +14,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from edge.camera import CameraSourceError, OpenCvCameraSource, ReplayCameraSource, Rig
 from edge.config import EdgeConfig
+from edge.model_files import ModelFileError, read_metadata
+from lifcore.box_coding import REG_CHANNELS
 from lifcore.errors import LifError
+from lifcore.mavlink.secure_link import KeyFileError, load_key
+from lifcore.uav3d.records import CAMERA_NAMES
 
 # metadata that the encoder and the fusion model must share (edge.model_files / export.onnx_export)
 SHARED_METADATA = ("bev_grid", "image_width_px", "image_height_px", "n_cameras")
@@ -36,8 +41,6 @@ class StartupError(LifError, RuntimeError):
 
 
 def _model_meta(path: Path, what: str, role: str) -> dict[str, Any]:
-    from edge.model_files import ModelFileError, read_metadata
-
     if not path.is_file():
         why = f"no folder {path.parent}" if not path.parent.is_dir() else f"no such file in {path.parent}"
         raise StartupError(what, f"{path} not found ({why})",
@@ -62,9 +65,6 @@ def _describe(meta: dict[str, Any]) -> str:
 
 def check_models(cfg: EdgeConfig) -> list[str]:
     """The model files exist, are LIF exports of this format, have the right roles and agree on grid and image size."""
-    from lifcore.box_coding import REG_CHANNELS
-    from lifcore.uav3d.records import CAMERA_NAMES
-
     enc_path = cfg.models.encoder_path
     enc = _model_meta(enc_path, "encoder model", "encoder")
     if enc.get("n_cameras") != len(CAMERA_NAMES):
@@ -93,8 +93,6 @@ def check_models(cfg: EdgeConfig) -> list[str]:
 
 def check_key(cfg: EdgeConfig) -> list[str]:
     """The signing key file is set (unless ``radio.accept_unsigned``), readable only by us, and 32 bytes."""
-    from lifcore.mavlink.secure_link import KeyFileError, load_key
-
     path = cfg.radio.key_file
     keygen = "create one with `lif mavlink keygen /etc/lif/swarm.key`, copy the same file to every vehicle and " \
              "the ground station (owner: the service user, mode 0600) and set radio.key_file"
@@ -145,8 +143,6 @@ def check_paths(cfg: EdgeConfig) -> list[str]:
 
 def check_camera(cfg: EdgeConfig) -> list[str]:
     """Replay: the dataset, split, scene and UAV exist. OpenCV: 5 devices given, all open, calibration valid."""
-    from edge.camera import CameraSourceError, OpenCvCameraSource, ReplayCameraSource, Rig
-
     c = cfg.camera
     if c.source == "replay":
         if not c.dataset:
@@ -163,7 +159,6 @@ def check_camera(cfg: EdgeConfig) -> list[str]:
                                "node.uav_index (`lif data info DIR` lists what a dataset holds)") from None
         return [f"camera replay {c.dataset} {c.split}/{src.scene_name} UAV {cfg.node.uav_index} "
                 f"({len(src.frame_indices)} frames)"]
-    from lifcore.uav3d.records import CAMERA_NAMES
 
     if len(c.devices) != len(CAMERA_NAMES):
         raise StartupError("camera", f"camera.devices lists {len(c.devices)} devices; the node needs "

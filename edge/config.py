@@ -26,6 +26,7 @@ from typing import Any, get_type_hints
 
 from edge.exchange import RANKINGS, ExchangeConfig
 from lifcore.errors import LifError
+from lifcore.mavlink.transport import parse_link_url
 from lifcore.typed_toml import build, coerce, read_toml
 
 CAMERA_SOURCES = ("replay", "opencv")
@@ -44,8 +45,6 @@ def _check(ok: bool, key: str, msg: str) -> None:
 def _check_url(url: str, key: str, allow_empty: bool = False) -> None:
     if allow_empty and url == "":
         return
-    from lifcore.mavlink.transport import parse_link_url
-
     try:
         parse_link_url(url)
     except ValueError as exc:

@@ -21,10 +21,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from edge.camera import CameraFrame
+from edge.camera import CameraFrame, OpenCvCameraSource, ReplayCameraSource, Rig
+from edge.checks import run_startup_checks, wait_for_autopilot
 from edge.config import EdgeConfig
+from edge.detector import LifOnnxDetector
 from edge.node import EdgeNode, FrameRecord
+from edge.pose.buffer import PoseUnavailableError
+from edge.pose.source import MavlinkPoseSource
 from lifcore.clock import now_us
+from lifcore.mavlink.secure_link import SecureLink, TimestampStore, load_key
+from lifcore.mavlink.transport import open_transport
 
 POSE_WAIT_US = 300_000  # a capture time the pose buffer does not cover yet: wait this long for telemetry
 IDLE_POLL_S = 0.01
@@ -46,16 +52,11 @@ class RunSummary:
 
 def build_detector(cfg: EdgeConfig) -> Any:
     """The config's detector: the ONNX pair of ``models`` (``fusion = ""``: late fusion)."""
-    from edge.detector import LifOnnxDetector
-
     return LifOnnxDetector(cfg.models.dir, cfg.models.encoder, cfg.models.fusion, cfg.models.threads)
 
 
 def open_link(url: str, cfg: EdgeConfig) -> Any:
     """A signed link for the node on ``url`` (key, link id, system/component id and timestamp store of ``cfg``)."""
-    from lifcore.mavlink.secure_link import SecureLink, TimestampStore, load_key
-    from lifcore.mavlink.transport import open_transport
-
     key = load_key(cfg.radio.key_file) if cfg.radio.key_file else bytes(32)
     store = TimestampStore(cfg.radio.state_file) if cfg.radio.state_file else None
     accept = ALL_LIF_MESSAGE_IDS if cfg.radio.accept_unsigned else ()
@@ -65,8 +66,6 @@ def open_link(url: str, cfg: EdgeConfig) -> Any:
 
 def open_camera(cfg: EdgeConfig, pose_source: Any) -> Any:
     """The config's camera source (replay: the dataset at the autopilot's CAMERA_TRIGGERs; opencv: 5 devices)."""
-    from edge.camera import OpenCvCameraSource, ReplayCameraSource, Rig
-
     c = cfg.camera
     if c.source == "replay":
         return ReplayCameraSource(c.dataset, c.split, c.scene, cfg.node.uav_index, pose_source)
@@ -89,9 +88,6 @@ class NodeRunner:
 
     def start(self) -> None:
         """Checks, then models, links, autopilot and camera. Raises StartupError (or ConfigError) on a failure."""
-        from edge.checks import run_startup_checks, wait_for_autopilot
-        from edge.pose.source import MavlinkPoseSource
-
         cfg = self.cfg
         lines = run_startup_checks(cfg)
         for line in lines:
@@ -113,8 +109,6 @@ class NodeRunner:
                  f"autopilot {cfg.autopilot.url}, camera {cfg.camera.source}")
 
     def _pose(self, frame: CameraFrame) -> Any:
-        from edge.pose.buffer import PoseUnavailableError
-
         try:
             return self.pose_source.pose_at(frame.t_capture_us).world_from_body
         except PoseUnavailableError:

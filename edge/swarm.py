@@ -32,6 +32,7 @@ from edge.node import EdgeNode, FrameRecord
 from lifcore.link_model import LinkModel, LinkParams, link_rng
 from lifcore.mavlink.secure_link import SecureLink
 from lifcore.metrics.detection import EgoKey, in_bev_range, protocol_view, score_by_ego
+from lifcore.uav3d.reader import Uav3dDataset
 
 F64 = NDArray[np.float64]
 DEFAULT_MODELS = Path(__file__).resolve().parent / "models" / "default"
@@ -153,7 +154,7 @@ class SimClock:
         return self.t_us
 
 
-def _deliver(nodes: Sequence[EdgeNode], transports: Sequence[MemoryTransport]) -> None:
+def deliver(nodes: Sequence[EdgeNode], transports: Sequence[MemoryTransport]) -> None:
     for node, t in zip(nodes, transports, strict=True):
         while True:  # bounded: nothing is sent while delivering, and recv pops
             data = t.recv(0.0)
@@ -197,11 +198,11 @@ class Lockstep:
         self.clock.t_us = t
         states = [n.perceive(f.camera, f.world_from_body) for n, f in zip(self.nodes, frames, strict=True)]
         self.clock.t_us = t + self.timing.request_wait_ms * 1000
-        _deliver(self.nodes, self.transports)
+        deliver(self.nodes, self.transports)
         for n, st in zip(self.nodes, states, strict=True):
             n.answer(st)
         self.clock.t_us = t + self.timing.deadline_ms * 1000
-        _deliver(self.nodes, self.transports)
+        deliver(self.nodes, self.transports)
         return [n.finish(st) for n, st in zip(self.nodes, states, strict=True)]
 
     def close(self) -> list[dict[str, int]]:
@@ -276,8 +277,6 @@ def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: 
               exchange: ExchangeConfig | None = None, scenes: int | None = None, frames: int | None = None,
               threads: int = 2, progress: bool = True, link: LinkParams | None = None, seed: int = 0) -> SwarmRun:
     """Play ``scenes`` scenes (all by default) of a UAV3D-format split through one ONNX node per UAV."""
-    from lifcore.uav3d.reader import Uav3dDataset
-
     ds = Uav3dDataset(dataset, split)
     scene_names = ds.scene_names[:scenes] if scenes else ds.scene_names
     n_uavs = len(ds[0].uavs)

@@ -36,6 +36,7 @@ from export.train import lr_at, optimise, resume, save_checkpoint, seeded
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid, stack_slot_grids
 from lifcore.camera import Camera
+from lifcore.uav3d.layout import scene_name
 
 Key = tuple[str, int, int]
 EARLY_CKPT = "early.pt"
@@ -136,8 +137,6 @@ def early_fusion(encoder: LifEncoder, examples: list[dict], cfg: TrainConfig,
                  progress: bool = True) -> dict[Key, tuple[np.ndarray, np.ndarray]]:
     """Every ego's boxes (world frame) from all cameras of its keyframe in one BEV."""
     from tqdm import tqdm
-
-    from lifcore.uav3d.layout import scene_name
 
     grid = grid_of(cfg.data)
     out: dict[Key, tuple[np.ndarray, np.ndarray]] = {}

@@ -18,7 +18,9 @@ from export.config import TrainConfig
 from export.data import SampleStream, build_examples, collate, grid_of
 from export.models import LifEncoder
 from lifcore.boxes import YAW
+from lifcore.camera import Camera
 from lifcore.rotations import wrap_angle
+from lifcore.uav3d.layout import scene_name
 
 
 @dataclass
@@ -41,9 +43,6 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
     ``examples`` are stage 1's (:func:`export.train.build_examples`); built here if not given.
     """
     from tqdm import tqdm
-
-    from lifcore.camera import Camera
-    from lifcore.uav3d.layout import scene_name
 
     if examples is None:
         examples = build_examples(cfg, split, progress=progress, stream=stream)

@@ -29,6 +29,8 @@ from lifcore.bev_sampling import stack_slot_grids
 from lifcore.box_coding import N_REG, encode_targets, encode_targets_2d
 from lifcore.boxes import box_corners
 from lifcore.camera import CAR_HEIGHT_PRIOR_M, in_image
+from lifcore.uav3d import layout
+from lifcore.uav3d.reader import Uav3dDataset
 from lifcore.uav3d.records import Sample
 
 F32 = NDArray[np.float32]
@@ -147,8 +149,6 @@ def iter_samples(cfg: DataConfig, split: str, scenes: list[int] | None = None,
         yield from stream(cfg.seed, scenes if scenes is not None else cfg.scenes, n_frames,
                                   (cfg.render_width_px, cfg.render_height_px), split=split)
     else:
-        from lifcore.uav3d.reader import Uav3dDataset
-
         ds = Uav3dDataset(cfg.dataset_dir, split)
         names = None if scenes is None else {f"scene_{s:04d}" for s in scenes}
         for i in range(len(ds)):
@@ -163,14 +163,10 @@ def split_scenes(cfg: DataConfig, split: str) -> list[int]:
     ``eval_scenes`` numbers of their split (1, 3, 5, 21, ... for val), so the evaluation
     set does not shrink with a small training preset.
     """
-    from lifcore.uav3d import layout
-
     if cfg.source == "stream":
         if split == "train":
             return [s for s in range(cfg.scenes) if layout.split_of_scene(s) == split]
         return layout.first_scenes_of_split(split, cfg.eval_scenes)
-    from lifcore.uav3d.reader import Uav3dDataset
-
     return [layout.scene_number_of(n) for n in Uav3dDataset(cfg.dataset_dir, split).scene_names]
 
 

@@ -53,7 +53,15 @@ from edge.model_files import (  # the format facts the edge reads; re-exported f
     read_metadata,
     sha256_of,
 )
+from edge.preprocess import slot_geometry
+from edge.results import FEATURE_STRIDE, Thresholds, single_agent_results
+from lifcore import __version__
+from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE
+from lifcore.box_coding import REG_CHANNELS, decode, decode_2d, local_maxima
+from lifcore.boxes import YAW
 from lifcore.errors import LifError
+from lifcore.raster import BOBEV_LAYOUTS, bobev_channels, received_rasters
+from lifcore.uav3d.layout import first_scenes_of_split
 
 if TYPE_CHECKING:
     from export.config import TrainConfig
@@ -96,7 +104,7 @@ def load_run(folder: str | Path) -> RunWeights:
     """
     import torch
 
-    from export.config import load_config
+    from export.config import load_config  # lazy: export.config and export.models import torch
     from export.models import FUSION_VARIANTS, LifEncoder, LifFusion
 
     folder = Path(folder)
@@ -142,11 +150,8 @@ def model_metadata(cfg: TrainConfig, role: str, variant: str | None = None, use_
                    use_bobev: bool | None = None, precision: str = "fp32",
                    bobev_layout: str | None = None) -> dict[str, Any]:
     """The metadata of one exported model, as Python values (see the module docstring)."""
-    from edge.results import FEATURE_STRIDE, Thresholds
-    from export.config import config_to_dict
+    from export.config import config_to_dict  # lazy: export.config and export.data import torch
     from export.data import grid_of
-    from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE
-    from lifcore.box_coding import REG_CHANNELS
 
     g = grid_of(cfg.data)
     if len(DEFAULT_HEIGHTS_M) != cfg.model.n_heights:
@@ -187,8 +192,7 @@ def set_metadata(model: onnx.ModelProto, meta: dict[str, Any]) -> None:
 
 def example_feeds(cfg: TrainConfig, bobev_layout: str = "offset") -> tuple[Feeds, Feeds]:
     """Zero inputs of the right shapes for the encoder and the fusion models (tracing only)."""
-    from export.data import grid_of
-    from lifcore.raster import bobev_channels
+    from export.data import grid_of  # lazy: export.data imports torch
 
     m, (H, W) = cfg.model, grid_of(cfg.data).shape
     n, d = m.n_cameras, m.n_heights
@@ -264,8 +268,6 @@ def _compact_zero_constants(model: onnx.ModelProto, min_elements: int = 64) -> N
 
 
 def _save_checked(model: onnx.ModelProto, path: Path, meta: dict[str, Any]) -> Path:
-    from lifcore import __version__
-
     _compact_zero_constants(model)
     set_metadata(model, meta)
     model.producer_name, model.producer_version = "lif", __version__
@@ -315,8 +317,7 @@ def real_samples(cfg: TrainConfig, n_samples: int, stream: SampleStream | None =
     or the first ones on disk."""
     import dataclasses
 
-    from export.data import iter_samples
-    from lifcore.uav3d.layout import first_scenes_of_split
+    from export.data import iter_samples  # lazy: export.data imports torch
 
     if cfg.data.source == "stream":
         yield from iter_samples(dataclasses.replace(cfg.data, n_frames=1), "train",
@@ -332,12 +333,9 @@ def frame_inputs(encoder: LifEncoder, cfg: TrainConfig, sample: Sample) -> Frame
     """Encoder and fusion inputs of every UAV of ``sample``; F comes from the torch ``encoder``."""
     import torch
 
-    from edge.preprocess import slot_geometry
-    from edge.results import single_agent_results
-    from export.cache import CacheEntry
+    from export.cache import CacheEntry  # lazy: export.cache, .data and .replay import torch
     from export.data import grid_of, uav_example
     from export.replay import received_pass
-    from lifcore.raster import BOBEV_LAYOUTS, received_rasters
 
     grid = grid_of(cfg.data)
     wh = (cfg.model.image_width_px, cfg.model.image_height_px)
@@ -389,9 +387,6 @@ def _decoded(outs: dict[str, np.ndarray], grid: BevGrid) -> list[tuple[np.ndarra
     """What the edge decodes from a model's outputs, with the heatmap each set came from:
     [(BEV boxes with scores (M, 8), heatmap (H, W), threshold)] then, for an encoder, the
     2D detections (K, 5) of each camera with its heatmap (h, w) and threshold."""
-    from edge.results import FEATURE_STRIDE, Thresholds
-    from lifcore.box_coding import decode, decode_2d
-
     t = Thresholds()
     hm = outs["heatmap"][0, 0]
     boxes, scores = decode(hm, outs["reg"][0], grid, t.box_score, t.max_boxes)
@@ -431,8 +426,6 @@ def peak_flips(hm_ref: np.ndarray, hm_got: np.ndarray, threshold: float, atol: f
     not the other: (at a decision boundary, elsewhere). At a boundary means the cell is within
     ``2 atol`` of the threshold or of its largest neighbour, where outputs equal to ``atol`` may
     decide either way (an untrained head is nearly flat, so such ties are common there)."""
-    from lifcore.box_coding import local_maxima
-
     def peaks(h: np.ndarray) -> np.ndarray:
         return local_maxima(h) & (h >= threshold)
 
@@ -495,8 +488,6 @@ def run_model(model: Any, feeds: Feeds) -> dict[str, np.ndarray]:
 def compare(name: str, reference: Any, tested: Any, cases: Sequence[Feeds], grid: BevGrid,
             atol: float = PARITY_ATOL) -> Parity:
     """Run two models (torch modules or onnxruntime sessions) on ``cases``; compare outputs and decoded boxes."""
-    from lifcore.boxes import YAW
-
     p = Parity(name, atol)
     nb, nc = [0, 0], [0, 0]
     for feeds in cases:
@@ -626,7 +617,7 @@ def export_run(weights: str | Path, out: str | Path, opset: int = DEFAULT_OPSET,
         raise ValueError(f"opset {opset} is too old: GridSample needs 16 and we export at >= {DEFAULT_OPSET}")
     if int8 and calib_frames < 1:
         raise ValueError(f"calib_frames must be >= 1, got {calib_frames}")
-    from export.data import grid_of
+    from export.data import grid_of  # lazy: export.data imports torch
 
     run = load_run(weights)
     out = Path(out)

@@ -22,6 +22,8 @@ from numpy.typing import NDArray
 
 from edge.detector import LifDetector, grid_from_metadata
 from edge.model_files import ENCODER_FILE, ENCODER_INPUTS, FUSION_INPUTS, read_metadata
+from export.data import grid_of
+from export.onnx_export import load_run
 
 
 class TorchRunner:
@@ -63,9 +65,6 @@ def torch_detector(weights: str | Path, model_dir: str | Path, threads: int = 2,
     checkpoint or fusion variant, :class:`~edge.model_files.ModelFileError` for a bad encoder file, and
     ValueError when the weights and the ONNX models are not of one run (grid, image size or cameras differ).
     """
-    from export.data import grid_of
-    from export.onnx_export import load_run
-
     meta: dict[str, Any] = read_metadata(Path(model_dir) / ENCODER_FILE)
     run = load_run(weights)
     if variant not in run.fusions:

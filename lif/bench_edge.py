@@ -4,14 +4,14 @@
                    [--dataset data/val10 --split val] [--frames 30] [--warmup 3] [--threads 2]
                    [--backends ort-fp32,ort-int8,torch] [--json FILE]
 
-What one iteration measures (the node's steps of :mod:`edge.node`, without the radio): for the ego
-(UAV 0) of one keyframe of 5 UAVs, ``perceive`` (image resize, sampling geometry, encoder, decode and
-2D projection) -> ``request`` (:func:`edge.exchange.build_request`) -> ``select`` (:func:`edge.exchange.select_answer`
-against a request built from UAV 1's heatmap, then :func:`edge.exchange.answer_messages` encodes it) ->
-``fuse`` (VPE + BoBEV rasters, the fusion network, decode). Signing and sending are not included.
-The peers' data the ego fuses (what UAVs 1-4 answer the ego's request, :func:`edge.exchange.select_answer`
-with no byte budget) and UAV 1's heatmap are computed once with the FP32 ONNX detector, so every
-backend fuses the same inputs.
+What one iteration measures: the ego's node (UAV 0 of one keyframe of 5 UAVs, an :class:`~edge.node.EdgeNode`
+in a :class:`~edge.swarm.Lockstep` with the other four) through its steps -- ``perceive`` (image resize,
+sampling geometry, encoder, decode and 2D projection, then its request built, signed and sent), ``receive``
+(verifying and decoding the peers' signed requests and answers), ``select`` (its answer to their requests
+under the budget, encoded, signed, sent) and ``finish`` (VPE + BoBEV rasters, the fusion network, decode,
+the report to the ground station). Only the ego's calls are timed. The peers' nodes replay their FP32 ONNX
+detections of that keyframe (:class:`~edge.detector.RecordedDetector`), so every backend receives the
+same peer data through the real message path.
 
 Backends (the same :class:`~edge.detector.LifDetector` numpy code; only the two network runners differ):
 ``ort-fp32`` (``encoder.onnx`` + ``fusion_full.onnx``), ``ort-int8`` (their ``_int8`` files), ``torch``
@@ -31,7 +31,9 @@ achieved GFLOP/s = (encoder + fusion GFLOP) / (encoder + fusion median seconds),
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.metadata
+import itertools
 import json
 import os
 import resource
@@ -48,12 +50,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.camera import CameraFrame
-from edge.detector import LifDetector, LifOnnxDetector
-from edge.exchange import ExchangeConfig, answer_messages, build_request, select_answer
-from edge.inbox import PeerData
+from edge.detector import LifDetector, LifOnnxDetector, Perception, RecordedDetector
+from edge.exchange import ExchangeConfig
 from edge.model_files import ENCODER_FILE, fusion_file, int8_file
 from edge.node import frame_cameras
 from edge.preprocess import frame_geometry, slot_geometry
+from edge.results import FrameResults
+from edge.swarm import Lockstep, deliver
 
 F64 = NDArray[np.float64]
 
@@ -65,11 +68,12 @@ FUSION_VARIANT = "full"
 ORT_FILES = {"ort-fp32": (ENCODER_FILE, fusion_file(FUSION_VARIANT)),
              "ort-int8": (int8_file(ENCODER_FILE), int8_file(fusion_file(FUSION_VARIANT)))}
 # per-stage latency keys, in frame order (LifDetector.perceive, then the exchange, then LifDetector.fuse)
-STAGES = ("images", "geometry", "encoder", "decode", "request", "select", "rasterise", "fusion", "fused_decode")
+STAGES = ("images", "geometry", "encoder", "decode", "request", "receive", "select", "rasterise", "fusion",
+          "fused_decode")
 FRAME = "frame"  # the whole UAV frame, cameras to fused boxes
 PEAK_GFLOPS_FP32 = 240.0  # DESIGN §7: torch fp32 matmul on the reference machine's 2 cores, GFLOP/s
 TARGET_HZ = 10.0  # DESIGN §7: a full UAV frame at >= 10 Hz on 2 CPU cores
-EGO, REQUESTER = 0, 1  # the measured UAV; the peer whose request the ego answers
+EGO = 0  # the measured UAV; the others are its peers
 SYNTH_SEED, SYNTH_SCENE, SYNTH_SIZE_PX = 0, 1, (400, 225)  # the default keyframe: val scene 1, frame 0
 TORCH_MISSING = "torch not installed"
 # environment that changes how the thread pools behave (OMP_WAIT_POLICY=PASSIVE stops OpenMP's spin-waiting,
@@ -140,49 +144,43 @@ def _pose(frame: CameraFrame) -> F64:
     return np.asarray(frame.gt_world_from_body, dtype=np.float64)
 
 
-def prepare_inputs(frames: Sequence[CameraFrame], model_dir: str | Path, threads: int,
-                   exchange: ExchangeConfig) -> dict[str, np.ndarray]:
-    """The arrays every worker reads: the ego's frame, the peers' answers, the requester's heatmap.
+def prepare_inputs(frames: Sequence[CameraFrame], model_dir: str | Path, threads: int) -> dict[str, np.ndarray]:
+    """The arrays every worker reads: the ego's frame, and every peer's FP32 detections and pose.
 
-    Runs the FP32 ONNX detector once on every UAV: the ego's own request (from its FP32 heatmap) is
-    what UAVs 1.. answer (:func:`edge.exchange.select_answer`, no byte budget); their selected boxes and
-    centres, concatenated, are the ego's peer data. Raises ValueError for fewer than 2 UAVs.
+    Runs the FP32 ONNX detector once on every UAV; in :func:`measure` the peers' nodes replay those
+    detections (:class:`~edge.detector.RecordedDetector`) so the ego's node hears their requests and
+    answers, exactly as in a swarm. Raises ValueError for fewer than 2 UAVs.
     """
-    from lifcore.mavlink import codec
-
     if len(frames) < 2:
         raise ValueError(f"the keyframe has {len(frames)} UAV(s); the benchmark needs an ego and a peer")
     det = LifOnnxDetector(model_dir, *ORT_FILES["ort-fp32"], threads=threads)
-    perceptions = []
-    for f in frames:
-        pose = _pose(f)
-        perceptions.append(det.perceive(f.images_bgr, frame_cameras(f, pose), pose[:2, 3]))
-    ego_frame, ego = frames[EGO], perceptions[EGO]
-    msg, _ = build_request(ego.results.heatmap, det.grid, ego.origin_xy_world_m, ego_frame.t_capture_us, 0, exchange)
-    ego_request = [codec.decode_uncertainty_request(msg)]
-    boxes, b_scores, centres, c_scores = [], [], [], []
-    for u, p in enumerate(perceptions):
-        if u == EGO:
-            continue
-        _, u_map = build_request(p.results.heatmap, det.grid, p.origin_xy_world_m, frames[u].t_capture_us, 0,
-                                 exchange)
-        sel = select_answer(p.results, u_map, det.grid, p.origin_xy_world_m, ego_request, exchange, None)
-        bi, ci = np.asarray(sel.box_indices, np.int64), np.asarray(sel.centre_indices, np.int64)
-        boxes.append(p.results.boxes_world[bi])
-        b_scores.append(p.results.box_scores[bi])
-        centres.append(p.results.centres_xy_world_m[ci])
-        c_scores.append(p.results.centre_scores[ci])
-    req = perceptions[REQUESTER]
-    return {
+    ego_frame = frames[EGO]
+    out: dict[str, np.ndarray] = {
         "images": np.stack(ego_frame.images_bgr), "K": ego_frame.K, "body_from_cam": ego_frame.body_from_cam,
         "world_from_body": _pose(ego_frame), "t_capture_us": np.array(ego_frame.t_capture_us, np.int64),
-        "peer_boxes_world": np.concatenate(boxes).reshape(-1, 7), "peer_box_scores": np.concatenate(b_scores),
-        "peer_centres_xy_world_m": np.concatenate(centres).reshape(-1, 2),
-        "peer_centre_confidences": np.concatenate(c_scores),
-        "peer_counts": np.array([[len(b), len(c)] for b, c in zip(b_scores, c_scores, strict=True)], np.int64),
-        "requester_heatmap": req.results.heatmap, "requester_origin_xy_world_m": req.origin_xy_world_m,
-        "requester_t_capture_us": np.array(frames[REQUESTER].t_capture_us, np.int64),
-    }
+        "peers": np.array([u for u in range(len(frames)) if u != EGO], np.int64)}
+    for u, f in enumerate(frames):
+        if u == EGO:
+            continue
+        pose = _pose(f)
+        r = det.perceive(f.images_bgr, frame_cameras(f, pose), pose[:2, 3]).results
+        out.update({f"peer{u}_world_from_body": pose, f"peer{u}_boxes_world": r.boxes_world,
+                    f"peer{u}_box_scores": r.box_scores, f"peer{u}_centres_xy_world_m": r.centres_xy_world_m,
+                    f"peer{u}_centre_scores": r.centre_scores, f"peer{u}_centre_camera": r.centre_camera,
+                    f"peer{u}_heatmap": r.heatmap})
+    return out
+
+
+def peer_detectors(inputs: dict[str, np.ndarray], meta: dict[str, Any]) -> list[tuple[RecordedDetector, F64]]:
+    """Every peer's node detector (its recorded FP32 detections, replayed every frame) and its pose."""
+    out = []
+    for u in inputs["peers"].tolist():
+        pose = np.asarray(inputs[f"peer{u}_world_from_body"], np.float64)
+        r = FrameResults(*(inputs[f"peer{u}_{k}"] for k in ("boxes_world", "box_scores", "centres_xy_world_m",
+                                                            "centre_scores", "centre_camera", "heatmap")))
+        perception = Perception(r, pose[:2, 3].copy())
+        out.append((RecordedDetector(meta, itertools.repeat(perception), None, f"peer{u}"), pose))
+    return out
 
 
 def slot_rows(inputs: dict[str, np.ndarray], meta: dict[str, Any]) -> int:
@@ -324,47 +322,60 @@ def others_cores(start: tuple[float, float | None, float], end: tuple[float, flo
 
 def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup: int,
             exchange: ExchangeConfig, progress: Callable[[], None] | None = None) -> dict[str, Any]:
-    """Run the ego's full UAV frame ``warmup + frames`` times; latencies (ms) per stage of the last ``frames``.
+    """Run the ego's node through ``warmup + frames`` frames; latencies (ms) per stage of the last ``frames``.
 
-    Returns {"samples_ms": {stage: [ms per frame]}, "fused_boxes": boxes of the last frame, "fused_method",
+    The ego is an :class:`~edge.node.EdgeNode` with ``det`` in a :class:`~edge.swarm.Lockstep` with the peers'
+    nodes (:func:`peer_detectors`): each frame it perceives and sends its request, receives the peers'
+    requests, answers them, receives their answers and fuses -- the node's own steps, signing and decoding
+    included. Only the ego's calls are timed. Returns {"samples_ms": {stage: [ms per frame]}, "fused_boxes":
+    boxes of the last frame, "fused_method", "peer_boxes", "peer_centres" (received in the last frame),
     "others_cores": cores other processes used meanwhile (:func:`others_cores`)}.
     """
-    from lifcore.mavlink import codec
-
     frame = _frame_from_inputs(inputs)
     pose = np.asarray(inputs["world_from_body"], dtype=np.float64)
-    origin = pose[:2, 3].copy()
-    peers = PeerData(inputs["peer_boxes_world"], inputs["peer_box_scores"], inputs["peer_centres_xy_world_m"],
-                     inputs["peer_centre_confidences"], tuple(range(1, 1 + len(inputs["peer_counts"]))))
-    msg, _ = build_request(inputs["requester_heatmap"], det.grid, inputs["requester_origin_xy_world_m"],
-                           int(inputs["requester_t_capture_us"]), 0, exchange)
-    requests = [codec.decode_uncertainty_request(msg)]  # as the ego's inbox holds UAV 1's request
+    peers = peer_detectors(inputs, det.meta)
+    swarm = Lockstep([det, *(d for d, _ in peers)], exchange)
+    ego, others = swarm.nodes[0], swarm.nodes[1:]
+    mine, theirs = swarm.transports[:1], swarm.transports[1:]
+    empty = CameraFrame(0, 0, (), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), "peer")
     samples: dict[str, list[float]] = {s: [] for s in (*STAGES, FRAME)}
-    fused = None
+    rec = None
     start = _cpu_snapshot()
     for i in range(warmup + frames):
         if i == warmup:
             start = _cpu_snapshot()
-        t_frame = time.perf_counter()
-        perception = det.perceive(frame.images_bgr, frame_cameras(frame, pose), origin)
+        t_us = int(inputs["t_capture_us"]) + i * 100_000  # a new frame every 100 ms (replay protection)
+        swarm.clock.t_us = t_us
         t0 = time.perf_counter()
-        _, u = build_request(perception.results.heatmap, det.grid, origin, frame.t_capture_us, i % 65536, exchange)
-        t_request = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        sel = select_answer(perception.results, u, det.grid, origin, requests, exchange, None)  # no byte budget
-        answer_messages(perception.results, sel, origin, frame.t_capture_us, i % 65536)
-        t_select = (time.perf_counter() - t0) * 1e3
-        fused = det.fuse(perception, peers)
-        t_total = (time.perf_counter() - t_frame) * 1e3
-        if i >= warmup:
-            lat = {**perception.latency_ms, "request": t_request, "select": t_select, **fused.latency_ms,
-                   FRAME: t_total}
+        st = ego.perceive(dataclasses.replace(frame, t_capture_us=t_us, frame_index=i), pose)
+        t_ego = time.perf_counter() - t0
+        peer_states = [n.perceive(dataclasses.replace(empty, t_capture_us=t_us, frame_index=i), p)
+                       for n, (_, p) in zip(others, peers, strict=True)]
+        t_receive = 0.0
+        for wait_ms, step in ((swarm.timing.request_wait_ms, "answer"), (swarm.timing.deadline_ms, "finish")):
+            swarm.clock.t_us = t_us + wait_ms * 1000
+            t0 = time.perf_counter()
+            deliver([ego], mine)
+            t_receive += time.perf_counter() - t0
+            deliver(others, theirs)
+            t0 = time.perf_counter()
+            out = getattr(ego, step)(st)
+            t_ego += time.perf_counter() - t0
+            for n, ps in zip(others, peer_states, strict=True):
+                getattr(n, step)(ps)
+            if step == "finish":
+                rec = out
+        deliver(others, theirs)  # the ego's answer, before the next frame
+        if i >= warmup and rec is not None:
+            lat = {**rec.latency_ms, "receive": t_receive * 1e3, FRAME: (t_ego + t_receive) * 1e3}
             for s in samples:
                 samples[s].append(float(lat.get(s, 0.0)))
         if progress is not None:
             progress()
-    return {"samples_ms": samples, "fused_boxes": len(fused.scores) if fused else 0,
-            "fused_method": fused.method if fused else "", "others_cores": others_cores(start, _cpu_snapshot())}
+    swarm.close()
+    return {"samples_ms": samples, "fused_boxes": len(rec.fused_scores) if rec else 0,
+            "fused_method": rec.method if rec else "", "peer_boxes": rec.peer_boxes if rec else 0,
+            "peer_centres": rec.peer_centres if rec else 0, "others_cores": others_cores(start, _cpu_snapshot())}
 
 
 def peak_rss_mib() -> float:
@@ -465,8 +476,14 @@ def summarise(raw: dict[str, Any], gflop: dict[str, Any]) -> dict[str, Any]:
     gflops = gflop["total"] / net_s if net_s > 0 else None
     return {**frame, "hz": 1e3 / frame["median_ms"], "stages": stages, **row, "gflops_per_s": gflops,
             "pct_of_peak": 100.0 * gflops / PEAK_GFLOPS_FP32 if gflops else None, "frames": len(s[FRAME]),
-            "fused_boxes": raw.get("fused_boxes"), "load_s": raw.get("load_s"), "load_avg_1m": raw.get("load_avg_1m"),
+            "fused_boxes": raw.get("fused_boxes"), "peer_boxes": raw.get("peer_boxes"),
+            "peer_centres": raw.get("peer_centres"), "load_s": raw.get("load_s"), "load_avg_1m": raw.get("load_avg_1m"),
             "others_cores": raw.get("others_cores")}
+
+
+def _received(doc: dict[str, Any]) -> str:
+    rows = [r for r in doc["backends"].values() if r.get("peer_boxes") is not None]
+    return f"{rows[0]['peer_boxes']} boxes, {rows[0]['peer_centres']} centres" if rows else "nothing (no backend ran)"
 
 
 def _version(dist: str) -> str | None:
@@ -508,19 +525,18 @@ def run_bench(backends: Sequence[str], model_dir: str | Path = DEFAULT_MODELS, w
     if frames < 1 or warmup < 0 or threads < 1:
         raise ValueError(f"need frames >= 1, warmup >= 0, threads >= 1 (got {frames}, {warmup}, {threads})")
     fr, source = dataset_frames(dataset, split) if dataset else synthetic_frames()
-    exchange = ExchangeConfig()
-    inputs = prepare_inputs(fr, model_dir, threads, exchange)
+    inputs = prepare_inputs(fr, model_dir, threads)
     meta = read_metadata(Path(model_dir) / ENCODER_FILE)
     gflop = model_gflop(model_dir, slot_rows(inputs, meta))
     h, w = inputs["images"].shape[1:3]
     doc: dict[str, Any] = {
         "machine": machine_info(),
-        "inputs": {**source, "uavs": len(fr), "ego_uav": EGO, "requester_uav": REQUESTER,
+        "inputs": {**source, "uavs": len(fr), "ego_uav": EGO,
                    "cameras": int(inputs["images"].shape[0]), "image_size_px": [int(w), int(h)],
                    "model_input_px": [int(meta["image_width_px"]), int(meta["image_height_px"])],
-                   "peer_boxes": len(inputs["peer_box_scores"]),
-                   "peer_centres": len(inputs["peer_centre_confidences"]),
-                   "peer_counts": {str(u + 1): [int(b), int(c)] for u, (b, c) in enumerate(inputs["peer_counts"])},
+                   "peer_detections": {str(u): [len(inputs[f"peer{u}_box_scores"]),
+                                                len(inputs[f"peer{u}_centre_scores"])]
+                                       for u in inputs["peers"].tolist()},
                    "frames": frames, "warmup": warmup, "threads": threads, "fusion_variant": FUSION_VARIANT},
         "gflop": gflop, "backends": {}, "ratios": {},
     }
@@ -569,8 +585,8 @@ def format_table(doc: dict[str, Any]) -> str:
         f"-> networks >= {floor_ms:.0f} ms",
         f"inputs: {i['source']} {i['scene']} frame {i['frame_index']}, UAV {i['ego_uav']} of {i['uavs']}, "
         f"{i['cameras']} cameras {i['image_size_px'][0]}x{i['image_size_px'][1]} -> "
-        f"{i['model_input_px'][0]}x{i['model_input_px'][1]}; peers sent {i['peer_boxes']} boxes, "
-        f"{i['peer_centres']} centres",
+        f"{i['model_input_px'][0]}x{i['model_input_px'][1]}; the ego's node received "
+        f"{_received(doc)} from {len(i['peer_detections'])} peers' nodes each frame",
         f"machine: {m['cpu']}, {m['usable_cores']}/{m['cores']} cores, onnxruntime {m['onnxruntime']}, "
         f"torch {m['torch'] or '-'}, load average {_f(m['load_avg_1m'], '.2f')} at the start",
     ]

@@ -87,10 +87,11 @@ def model_card(weights: Path, table: dict[str, dict[str, float]], reproduce: str
         f"`config.toml` (a copy of `export/configs/{cfg.name}.toml`). Stage 1: {cfg.stage1.steps} steps x batch "
         f"{cfg.stage1.batch_size}, AdamW lr {cfg.stage1.lr}, cosine. Stage 2: LIF full {cfg.stage2.steps} steps, "
         f"the ablations {cfg.stage2_steps('vpe')}, x batch {cfg.stage2.batch_size} on the cached stage-1 outputs of "
-        "every train UAV, peer dropout "
-        f"{cfg.augment.peer_dropout}, pose noise {cfg.augment.pose_noise_m} m / {cfg.augment.pose_noise_deg} deg, "
-        f"latency (previous frame) {cfg.augment.latency_prob}; its inputs are what the node's exchange delivers "
-        "(requests, uncertainty-driven selection, the codec's quantisation). Stage-1 augmentation: "
+        "every train UAV; its inputs are what every UAV's node receives in a lockstep run of the nodes over them "
+        "(`export.replay.received_pass`: requests, uncertainty-driven selection, the codec, signed links), each "
+        f"packet lost with p = {cfg.augment.peer_dropout}, pose noise {cfg.augment.pose_noise_m} m / "
+        f"{cfg.augment.pose_noise_deg} deg, a peer's previous keyframe's view with p = {cfg.augment.latency_prob}. "
+        "Stage-1 augmentation: "
         f"{cfg.stage1_augment}. Baselines: Early fusion {cfg.baselines.early_steps} keyframes, Intermediate "
         f"{cfg.baselines.intermediate_steps} steps (`export/baselines.py`).",
     ]

@@ -34,7 +34,7 @@ SceneSource = Callable[..., Iterable[SynthFrame]]
 
 def default_scene_source() -> SceneSource:
     """The synthetic world's ``generate_scene``; ImportError when the world is not in this build."""
-    from sim_link.world.scene import generate_scene
+    from sim_link.world.scene import generate_scene  # lazy: sim_link.world.scene imports cv2
 
     return generate_scene
 

@@ -13,7 +13,7 @@ from edge.config import TimingConfig
 from edge.detector import BoxDetectorAdapter
 from edge.exchange import ExchangeConfig
 from edge.node import EdgeNode
-from edge.swarm import SWARM_KEY, MemoryBus, SimClock, _deliver
+from edge.swarm import SWARM_KEY, MemoryBus, SimClock, deliver
 from lifcore.bev_grid import BevGrid
 from lifcore.mavlink import codec
 from lifcore.mavlink.secure_link import REJECT_REASONS, SecureLink
@@ -54,12 +54,12 @@ def _swarm(detectors, exchange=None):
 def _lockstep(nodes, transports, clock, t_us, poses):
     clock.t_us = t_us
     states = [n.perceive(_frame(t_us), p) for n, p in zip(nodes, poses, strict=True)]
-    _deliver(nodes, transports)
+    deliver(nodes, transports)
     for n, s in zip(nodes, states, strict=True):
         n.answer(s)
-    _deliver(nodes, transports)
+    deliver(nodes, transports)
     recs = [n.finish(s) for n, s in zip(nodes, states, strict=True)]
-    _deliver(nodes, transports)
+    deliver(nodes, transports)
     return recs
 
 
@@ -98,7 +98,7 @@ def test_stale_and_future_peer_frames_are_dropped_not_fused():
     nodes[1].answer(old)
     ahead = nodes[1].perceive(_frame(T0_US + 2_000_000), _pose(0, 0))  # 2 s ahead of the clock
     nodes[1].answer(ahead)
-    _deliver(nodes, transports)
+    deliver(nodes, transports)
     assert nodes[0].inbox.counters["stale"] > 0 and nodes[0].inbox.counters["future"] > 0
     st_ = nodes[0].perceive(_frame(T0_US), _pose(0, 0))
     rec = nodes[0].finish(st_)

@@ -30,6 +30,7 @@ from edge.pose.buffer import Pose, PoseBuffer, PoseUnavailableError
 from edge.pose.clock import ClockSync
 from lifcore.background import BackgroundThread
 from lifcore.geodesy import GeoOrigin, enu_from_geodetic
+from lifcore.mavlink.bindings import mavlink_module
 from lifcore.mavlink.secure_link import FrameSplitter
 from lifcore.mavlink.transport import Transport, open_transport
 from lifcore.rotations import enu_from_ned_xyz
@@ -77,8 +78,6 @@ class MavlinkPoseSource(BackgroundThread):
         clock_ns: Callable[[], int] = _now_ns,
     ) -> None:
         if dialect is None:
-            from lifcore.mavlink.bindings import mavlink_module
-
             dialect = mavlink_module()
         self.dialect = dialect
         self.transport = transport

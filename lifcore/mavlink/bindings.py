@@ -30,7 +30,7 @@ def mavlink_module() -> ModuleType:
     Imported once (about 0.25 s) on first use.
     """
     try:
-        from lifcore.mavlink.generated import lif
+        from lifcore.mavlink.generated import lif  # lazy: 0.25 s, and `lif mavlink generate` must run without it
     except ImportError as exc:  # pragma: no cover - only when the committed bindings were deleted
         raise ImportError(f"LIF MAVLink bindings missing in {GENERATED_DIR / (MODULE_NAME + '.py')}: "
                           "run `lif mavlink generate`") from exc

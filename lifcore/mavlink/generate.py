@@ -21,6 +21,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from lifcore.errors import LifError
+from lifcore.mavlink.sizes import check_payload_sizes
 
 DIALECT_XML = Path(__file__).with_name("lif.xml")
 GENERATED_DIR = Path(__file__).with_name("generated")
@@ -83,8 +84,6 @@ def generate_bindings(out_dir: str | os.PathLike[str] = GENERATED_DIR, xml_path:
     """
     from pymavlink import __version__ as pymavlink_version
     from pymavlink.generator import mavgen
-
-    from lifcore.mavlink.sizes import check_payload_sizes
 
     xml_path = Path(xml_path)
     out_dir = Path(out_dir)

@@ -37,6 +37,7 @@ from types import ModuleType
 from typing import Any
 
 from lifcore.errors import LifError
+from lifcore.mavlink.bindings import mavlink_module
 from lifcore.mavlink.transport import Transport, open_transport
 
 MAGIC_V1 = 0xFE
@@ -332,8 +333,6 @@ class FrameVerifier:
 
 def default_dialect() -> ModuleType:
     """The LIF dialect (common.xml + LIF messages) from :mod:`lifcore.mavlink.bindings`."""
-    from lifcore.mavlink.bindings import mavlink_module
-
     return mavlink_module()
 
 

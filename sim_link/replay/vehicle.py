@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin, geodetic_from_enu
+from lifcore.mavlink.bindings import mavlink_module
 from lifcore.mavlink.secure_link import FrameSplitter
 from lifcore.mavlink.transport import Transport
 from lifcore.rotations import FLU_FROM_FRD, NED_FROM_ENU, frd_attitude_from_enu, matrix_to_quat, ned_from_enu_xyz
@@ -85,8 +86,6 @@ class ReplayVehicle:
         dialect: ModuleType | None = None,
     ) -> None:
         if dialect is None:
-            from lifcore.mavlink.bindings import mavlink_module
-
             dialect = mavlink_module()
         if speed < 0 or not math.isfinite(speed):
             raise ValueError(f"replay speed must be finite and >= 0, got {speed}")
