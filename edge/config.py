@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from edge.exchange import RANKINGS, ExchangeConfig
+from edge.model_files import SHIPPED_MODELS
 from lifcore.errors import LifError
 from lifcore.mavlink.transport import parse_link_url
 from lifcore.typed_toml import build, coerce, read_toml
@@ -77,7 +78,7 @@ class NodeConfig:
 class ModelsConfig:
     """The exported ONNX models (``lif export``): a folder and two file names in it."""
 
-    dir: str = "edge/models/default"
+    dir: str = str(SHIPPED_MODELS)  # the models installed with the package, wherever it runs from
     encoder: str = "encoder.onnx"
     fusion: str = "fusion_full.onnx"  # "" = a box-only node that late-fuses
     threads: int = 2  # onnxruntime intra-op threads

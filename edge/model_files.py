@@ -20,6 +20,7 @@ from lifcore.errors import LifError
 # 3: 9 regression channels (yaw axis + direction bin), the fusion's BoBEV layout in its metadata
 LIF_FORMAT_VERSION = "3"
 ENCODER_FILE = "encoder.onnx"
+SHIPPED_MODELS = Path(__file__).resolve().parent / "models" / "default"  # `lif export` of the shipped weights
 MANIFEST_FILE = "manifest.json"
 
 ENCODER_INPUTS = ("images", "sample_grid", "sample_count")

@@ -27,7 +27,7 @@ from edge.camera import CameraFrame, ReplayCameraSource
 from edge.config import TimingConfig
 from edge.detector import BoxDetectorAdapter, Detector, LifOnnxDetector, encoder_boxes
 from edge.exchange import ExchangeConfig
-from edge.model_files import fusion_file, int8_file
+from edge.model_files import SHIPPED_MODELS, fusion_file, int8_file
 from edge.node import EdgeNode, FrameRecord
 from lifcore.link_model import LinkModel, LinkParams, link_rng
 from lifcore.mavlink.secure_link import SecureLink
@@ -35,7 +35,7 @@ from lifcore.metrics.detection import EgoKey, in_bev_range, protocol_view, score
 from lifcore.uav3d.reader import Uav3dDataset
 
 F64 = NDArray[np.float64]
-DEFAULT_MODELS = Path(__file__).resolve().parent / "models" / "default"
+DEFAULT_MODELS = SHIPPED_MODELS
 SWARM_KEY = bytes(range(32))  # in-memory links only; a real swarm loads its key file
 HETEROGENEOUS = "full,full-int8,bobev,vpe-int8,boxes-int8"
 

@@ -31,7 +31,7 @@ from edge.config import (
     parse_overrides,
 )
 from edge.exchange import ExchangeConfig
-from edge.model_files import LIF_FORMAT_VERSION
+from edge.model_files import LIF_FORMAT_VERSION, SHIPPED_MODELS
 from edge.pose.source import MavlinkPoseSource
 from lifcore.box_coding import REG_CHANNELS
 from lifcore.mavlink.secure_link import generate_key_file
@@ -51,7 +51,7 @@ def _flat(cfg: EdgeConfig) -> dict[str, object]:
 def test_defaults_and_derived_values():
     cfg = load_config()
     assert cfg == EdgeConfig()
-    assert cfg.node.system_id == 1 and cfg.models.encoder_path == Path("edge/models/default/encoder.onnx")
+    assert cfg.node.system_id == 1 and cfg.models.encoder_path == SHIPPED_MODELS / "encoder.onnx"
     assert cfg.exchange == ExchangeConfig()  # the [exchange] table is edge.exchange's own dataclass
     assert cfg.link_id == 0 and load_config(None, {"node.uav_index": "3"}).link_id == 3
     assert load_config(None, {"node.uav_index": "3", "radio.link_id": "9"}).link_id == 9
