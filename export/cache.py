@@ -40,7 +40,7 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
                 examples: list[dict] | None = None, batch_size: int = 4, stream: SampleStream | None = None) -> dict:
     """Run the frozen encoder over a split's examples: {(scene name, frame, uav): CacheEntry}.
 
-    ``examples`` are stage 1's (:func:`export.train.build_examples`); built here if not given.
+    ``examples`` are stage 1's (:func:`export.data.build_examples`); built here if not given.
     """
     from tqdm import tqdm
 
