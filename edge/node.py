@@ -85,6 +85,11 @@ class FrameRecord:
     bytes_in: int = 0  # radio bytes received since the previous frame (framing and signatures included)
     drops: dict[str, int] = field(default_factory=dict)  # cumulative: rejected packets, dropped messages, frames
 
+    @property
+    def bytes_to_peers(self) -> int:
+        """Signed bytes this frame sent the peers: its request and its answer (not the ground-station report)."""
+        return self.bytes_out.get("request", 0) + self.bytes_out.get("answer", 0)
+
     def log_line(self) -> str:
         """The record as one JSON line (no box arrays: counts only)."""
         return json.dumps({
@@ -237,12 +242,14 @@ class EdgeNode:
 
     def _report(self, st: FrameState, fused: Fused) -> None:
         origin = st.perception.origin_xy_world_m
-        keep = codec.codable_boxes(fused.boxes_world, fused.scores, origin)
-        if not keep.all():  # a box the codec cannot carry (far outside the grid, NaN): send the rest
+        try:
+            msgs = codec.encode_fused_boxes(fused.boxes_world, fused.scores, origin, st.t_capture_us, st.frame_seq)
+        except ValueError:  # a box the codec cannot carry (far outside the grid, NaN): send the rest
+            keep = codec.codable_boxes(fused.boxes_world, fused.scores, origin)
             self.counters["gcs_encode_errors"] += 1
             self.counters["gcs_dropped_boxes:ValueError"] += int((~keep).sum())
-        msgs = codec.encode_fused_boxes(fused.boxes_world[keep], fused.scores[keep], origin, st.t_capture_us,
-                                        st.frame_seq)
+            msgs = codec.encode_fused_boxes(fused.boxes_world[keep], fused.scores[keep], origin, st.t_capture_us,
+                                            st.frame_seq)
         self._send(self.gcs_link or self.link, msgs, "gcs", st)
 
     def _record(self, st: FrameState, fused: Fused, peers: PeerData) -> FrameRecord:

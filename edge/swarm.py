@@ -31,6 +31,7 @@ from edge.model_files import SHIPPED_MODELS, fusion_file, int8_file
 from edge.node import EdgeNode, FrameRecord
 from lifcore.link_model import LinkModel, LinkParams, link_rng
 from lifcore.mavlink.secure_link import SecureLink
+from lifcore.mavlink.transport import CaptureTransport
 from lifcore.metrics.detection import EgoKey, in_bev_range, protocol_view, score_by_ego
 from lifcore.uav3d.reader import Uav3dDataset
 
@@ -125,25 +126,6 @@ class MemoryTransport:
         self.pending.clear()
 
 
-class CountingSink:
-    """A transport that only counts what is sent (the ground-station side of a lockstep node)."""
-
-    is_datagram = True
-
-    def __init__(self) -> None:
-        self.bytes_sent = 0
-
-    def send(self, data: bytes) -> bool:
-        self.bytes_sent += len(data)
-        return True
-
-    def recv(self, timeout_s: float) -> bytes:
-        return b""
-
-    def close(self) -> None:
-        pass
-
-
 class SimClock:
     """The swarm's synchronised clock in lockstep: the current keyframe's time, µs."""
 
@@ -188,22 +170,40 @@ class Lockstep:
         self.clock = SimClock()
         self.bus = MemoryBus(self.clock, link, seed)
         self.transports = [self.bus.endpoint() for _ in detectors]
-        self.nodes = [EdgeNode(d, SecureLink(t, SWARM_KEY, u, u + 1, 191), exchange, self.timing,
-                               gcs_link=SecureLink(CountingSink(), SWARM_KEY, u, u + 1, 191), clock_us=self.clock)
+        self.nodes = [EdgeNode(d, SecureLink(t, SWARM_KEY, u, u + 1, 191), exchange, self.timing, clock_us=self.clock,
+                               gcs_link=SecureLink(CaptureTransport(keep=False), SWARM_KEY, u, u + 1, 191))
                       for u, (d, t) in enumerate(zip(detectors, self.transports, strict=True))]
+        # wall seconds each node spent in the last step: in its own steps, and receiving (``lif bench edge``)
+        self.step_s = [0.0] * len(self.nodes)
+        self.receive_s = [0.0] * len(self.nodes)
+
+    def _receive(self) -> None:
+        for u, (node, t) in enumerate(zip(self.nodes, self.transports, strict=True)):
+            t0 = time.perf_counter()
+            deliver([node], [t])
+            self.receive_s[u] += time.perf_counter() - t0
 
     def step(self, frames: Sequence[SwarmFrame]) -> list[FrameRecord]:
         """One keyframe, every UAV's frame (in the detectors' order); returns their records."""
+        self.step_s = [0.0] * len(self.nodes)
+        self.receive_s = [0.0] * len(self.nodes)
         t = frames[0].camera.t_capture_us
         self.clock.t_us = t
-        states = [n.perceive(f.camera, f.world_from_body) for n, f in zip(self.nodes, frames, strict=True)]
+        states = [self._timed(u, n.perceive, f.camera, f.world_from_body)
+                  for u, (n, f) in enumerate(zip(self.nodes, frames, strict=True))]
         self.clock.t_us = t + self.timing.request_wait_ms * 1000
-        deliver(self.nodes, self.transports)
-        for n, st in zip(self.nodes, states, strict=True):
-            n.answer(st)
+        self._receive()
+        for u, (n, st) in enumerate(zip(self.nodes, states, strict=True)):
+            self._timed(u, n.answer, st)
         self.clock.t_us = t + self.timing.deadline_ms * 1000
-        deliver(self.nodes, self.transports)
-        return [n.finish(st) for n, st in zip(self.nodes, states, strict=True)]
+        self._receive()
+        return [self._timed(u, n.finish, st) for u, (n, st) in enumerate(zip(self.nodes, states, strict=True))]
+
+    def _timed(self, u: int, call: Callable[..., Any], *args: Any) -> Any:
+        t0 = time.perf_counter()
+        out = call(*args)
+        self.step_s[u] += time.perf_counter() - t0
+        return out
 
     def close(self) -> list[dict[str, int]]:
         """Close the nodes; every node's counters (its own, ``inbox_*``, ``link_*``)."""
@@ -300,16 +300,22 @@ def run_swarm(dataset: str | Path, split: str, specs: Sequence[str], model_dir: 
     return run
 
 
+def protocol_views(run: SwarmRun, fused: bool = True) -> dict[EgoKey, tuple[np.ndarray, np.ndarray]]:
+    """Every record's fused (or single-agent) boxes and scores as the protocol scores them (in the ego's range)."""
+    return {k: protocol_view(r.fused_boxes_world if fused else r.single_boxes_world,
+                             r.fused_scores if fused else r.single_scores, run.origins[k])
+            for k, r in run.records.items()}
+
+
 def score_run(run: SwarmRun) -> dict[str, Any]:
     """mAP/NDS of every UAV's single-agent and fused outputs, per UAV and over the swarm (every UAV as ego)."""
     n = len(run.specs)
-    single = {k: protocol_view(r.single_boxes_world, r.single_scores, run.origins[k]) for k, r in run.records.items()}
-    fused = {k: protocol_view(r.fused_boxes_world, r.fused_scores, run.origins[k]) for k, r in run.records.items()}
+    single, fused = protocol_views(run, fused=False), protocol_views(run)
     out: dict[str, Any] = {"uavs": [], "swarm": {}}
     for u, spec in enumerate(run.specs):
         keys = [k for k in run.records if k[2] == u]
         recs = [run.records[k] for k in keys]
-        peer_bytes = [r.bytes_out.get("request", 0) + r.bytes_out.get("answer", 0) for r in recs]
+        peer_bytes = [r.bytes_to_peers for r in recs]
         out["uavs"].append({
             "uav": u, "detector": spec,
             "single": score_by_ego(run.gts, {k: single[k] for k in keys}, n),

@@ -25,12 +25,12 @@ from edge.detector import Fused, Perception, RecordedDetector, Runner, late_fuse
 from edge.exchange import ExchangeConfig
 from edge.inbox import PeerData
 from edge.results import FrameResults
-from edge.swarm import Scene, SwarmFrame, SwarmRun, run_lockstep
+from edge.swarm import Scene, SwarmFrame, SwarmRun, protocol_views, run_lockstep
 from export.cache import CacheEntry, perturb_pose
 from export.config import FusionAugment
 from lifcore.link_model import LinkParams
 from lifcore.mavlink.sizes import paper_bytes
-from lifcore.metrics.detection import protocol_view, score_by_ego
+from lifcore.metrics.detection import score_by_ego
 
 Key = tuple[str, int, int]
 KEYFRAME_US = 500_000  # UAV3D keyframes are 0.5 s apart
@@ -101,16 +101,11 @@ def score_replay(run: SwarmRun) -> dict[str, Any]:
     ``wire_bytes`` (signed MAVLink bytes a UAV sends its peers per frame, request + answer) and
     ``paper_bytes`` (the paper's formula for what it sent)."""
     n = 1 + max(k[2] for k in run.records)
-    fused = {k: protocol_view(r.fused_boxes_world, r.fused_scores, run.origins[k]) for k, r in run.records.items()}
-    single = {k: protocol_view(r.single_boxes_world, r.single_scores, run.origins[k])
-              for k, r in run.records.items()}
     recs = list(run.records.values())
-    return {"fused": score_by_ego(run.gts, fused, n), "single": score_by_ego(run.gts, single, n),
-            "wire_bytes": float(np.mean([r.bytes_out.get("request", 0) + r.bytes_out.get("answer", 0)
-                                         for r in recs])),
-            "paper_bytes": float(np.mean([paper_bytes(r.sent_centres, r.sent_boxes) for r in recs])),
-            "sent_boxes": float(np.mean([r.sent_boxes for r in recs])),
-            "sent_centres": float(np.mean([r.sent_centres for r in recs]))}
+    return {"fused": score_by_ego(run.gts, protocol_views(run), n),
+            "single": score_by_ego(run.gts, protocol_views(run, fused=False), n),
+            "wire_bytes": float(np.mean([r.bytes_to_peers for r in recs])),
+            "paper_bytes": float(np.mean([paper_bytes(r.sent_centres, r.sent_boxes) for r in recs]))}
 
 
 class CapturingDetector(RecordedDetector):

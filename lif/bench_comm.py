@@ -46,13 +46,12 @@ from export.cache import CacheEntry, build_cache, perturb_pose
 from export.config import load_config
 from export.data import cached_examples, grid_of
 from export.models import LifEncoder
-from export.replay import replay, score_replay
+from export.replay import KEYFRAME_US, replay, score_replay
 from lifcore.link_model import LinkParams
 from lifcore.metrics.detection import in_bev_range, protocol_view, score_by_ego
 from sim_link.synth import stream_samples
 
 Key = tuple[str, int, int]
-KEYFRAME_S = 0.5
 BUDGETS = (500, 1000, 2000, 4000, 0)  # bytes per agent-frame; 0 = no limit
 FEATURE_CELL_B = 64 * 2 + 4  # one BEV cell of F at float16 + its index
 BOX_ONLY = dict(min_centre_score=1.01)  # centres are never sent (scores are <= 1)
@@ -71,10 +70,6 @@ class Setup:
     bobev_layout: dict[str, str] = field(default_factory=dict)  # variant -> its fusion model's BoBEV layout
     meta: dict[str, Any] = field(default_factory=dict)  # the encoder's export metadata (grid, thresholds)
 
-    @property
-    def frames(self) -> list[tuple[str, int]]:
-        return sorted({(k[0], k[1]) for k in self.cache})
-
 
 def gt_velocities(cfg: Any, scenes: Sequence[int]) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
     """Per (scene, keyframe): GT car centres (N, 2) and their velocities (N, 2) in m/s, from the stream's
@@ -90,7 +85,7 @@ def gt_velocities(cfg: Any, scenes: Sequence[int]) -> dict[tuple[str, int], tupl
         pos = [{t: b[:2] for t, b in zip(s.instance_tokens, s.boxes_world, strict=True)} for s in samples]
         for k, s in enumerate(samples):
             a, b = max(0, k - 1), min(len(samples) - 1, k + 1)
-            dt = (b - a) * KEYFRAME_S
+            dt = (b - a) * KEYFRAME_US / 1e6
             v = np.zeros((len(s.boxes_world), 2))
             for i, t in enumerate(s.instance_tokens):
                 if dt > 0 and t in pos[a] and t in pos[b]:

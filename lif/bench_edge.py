@@ -56,7 +56,7 @@ from edge.model_files import ENCODER_FILE, fusion_file, int8_file
 from edge.node import frame_cameras
 from edge.preprocess import frame_geometry, slot_geometry
 from edge.results import FrameResults
-from edge.swarm import Lockstep, deliver
+from edge.swarm import Lockstep, SwarmFrame
 
 F64 = NDArray[np.float64]
 
@@ -335,8 +335,6 @@ def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup
     pose = np.asarray(inputs["world_from_body"], dtype=np.float64)
     peers = peer_detectors(inputs, det.meta)
     swarm = Lockstep([det, *(d for d, _ in peers)], exchange)
-    ego, others = swarm.nodes[0], swarm.nodes[1:]
-    mine, theirs = swarm.transports[:1], swarm.transports[1:]
     empty = CameraFrame(0, 0, (), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), "peer")
     samples: dict[str, list[float]] = {s: [] for s in (*STAGES, FRAME)}
     rec = None
@@ -345,29 +343,13 @@ def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup
         if i == warmup:
             start = _cpu_snapshot()
         t_us = int(inputs["t_capture_us"]) + i * 100_000  # a new frame every 100 ms (replay protection)
-        swarm.clock.t_us = t_us
-        t0 = time.perf_counter()
-        st = ego.perceive(dataclasses.replace(frame, t_capture_us=t_us, frame_index=i), pose)
-        t_ego = time.perf_counter() - t0
-        peer_states = [n.perceive(dataclasses.replace(empty, t_capture_us=t_us, frame_index=i), p)
-                       for n, (_, p) in zip(others, peers, strict=True)]
-        t_receive = 0.0
-        for wait_ms, step in ((swarm.timing.request_wait_ms, "answer"), (swarm.timing.deadline_ms, "finish")):
-            swarm.clock.t_us = t_us + wait_ms * 1000
-            t0 = time.perf_counter()
-            deliver([ego], mine)
-            t_receive += time.perf_counter() - t0
-            deliver(others, theirs)
-            t0 = time.perf_counter()
-            out = getattr(ego, step)(st)
-            t_ego += time.perf_counter() - t0
-            for n, ps in zip(others, peer_states, strict=True):
-                getattr(n, step)(ps)
-            if step == "finish":
-                rec = out
-        deliver(others, theirs)  # the ego's answer, before the next frame
-        if i >= warmup and rec is not None:
-            lat = {**rec.latency_ms, "receive": t_receive * 1e3, FRAME: (t_ego + t_receive) * 1e3}
+        frames_i = [SwarmFrame(dataclasses.replace(frame, t_capture_us=t_us, frame_index=i), pose, np.zeros((0, 7)))]
+        frames_i += [SwarmFrame(dataclasses.replace(empty, t_capture_us=t_us, frame_index=i), p, np.zeros((0, 7)))
+                     for _, p in peers]
+        rec = swarm.step(frames_i)[0]
+        if i >= warmup:
+            lat = {**rec.latency_ms, "receive": swarm.receive_s[0] * 1e3,
+                   FRAME: (swarm.step_s[0] + swarm.receive_s[0]) * 1e3}
             for s in samples:
                 samples[s].append(float(lat.get(s, 0.0)))
         if progress is not None:

@@ -41,6 +41,7 @@ from tqdm import tqdm
 from edge.exchange import ExchangeConfig
 from edge.model_files import FUSION_INPUTS
 from edge.results import decode_boxes_world
+from edge.swarm import protocol_views
 from export.baselines import EARLY_CKPT, INTERMEDIATE_CKPT, IntermediateFusion, early_fusion, peer_features
 from export.cache import build_cache
 from export.config import load_config
@@ -138,10 +139,9 @@ def run(weights: Path, split: str = "val", config: Path | None = None, cache_dir
     for row, module, layout, parts in sharing:
         runner = TorchRunner(module, FUSION_INPUTS) if module is not None else None
         run_ = replay(cache, meta, runner, layout, row, ExchangeConfig(**parts), progress=progress)
-        preds[row] = {k: protocol_view(r.fused_boxes_world, r.fused_scores, run_.origins[k])
-                      for k, r in run_.records.items()}
+        preds[row] = protocol_views(run_)
         recs = list(run_.records.values())
-        bytes_per[row] = float(np.mean([r.bytes_out.get("request", 0) + r.bytes_out.get("answer", 0) for r in recs]))
+        bytes_per[row] = float(np.mean([r.bytes_to_peers for r in recs]))
         paper[row] = _paper_log2(np.array([paper_bytes(r.sent_centres, r.sent_boxes) for r in recs], np.float64))
     table: dict[str, dict[str, float]] = {}
     for method, by_key in preds.items():

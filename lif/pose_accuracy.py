@@ -17,29 +17,11 @@ import numpy as np
 
 from edge.pose.buffer import PoseBuffer
 from edge.pose.source import MavlinkPoseSource
+from lifcore.mavlink.transport import CaptureTransport
 from lifcore.rotations import rot_x, rot_y, rot_z, rotation_angle_between
 from lifcore.transforms import make_transform
 from sim_link.replay.trajectory import Trajectory
 from sim_link.replay.vehicle import ReplayVehicle
-
-
-class CaptureTransport:
-    """A transport that keeps what is sent and never receives."""
-
-    is_datagram = True
-
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def send(self, data: bytes) -> bool:
-        self.sent.append(bytes(data))
-        return True
-
-    def recv(self, timeout_s: float) -> bytes:
-        return b""
-
-    def close(self) -> None:
-        pass
 
 
 def turning_trajectory(duration_s: float = 20.0, radius_m: float = 40.0, speed_m_s: float = 10.0,

@@ -15,7 +15,7 @@ from gcs.store import GcsStore
 from lifcore.mavlink import codec
 from lifcore.mavlink.bindings import new_mavlink
 from lifcore.mavlink.secure_link import SecureLink, generate_key_file, load_key
-from lifcore.mavlink.transport import UdpTransport
+from lifcore.mavlink.transport import CaptureTransport, UdpTransport
 from tests.net_helpers import free_udp_port
 
 KEY = bytes(range(32))
@@ -82,29 +82,10 @@ def test_three_uavs_merge_into_tracks_and_intruders_store_nothing(tmp_path):
         station.store.close()
 
 
-class _Sink:
-    """An in-memory datagram transport: what is sent is kept in ``sent``."""
-
-    is_datagram = True
-
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def send(self, data: bytes) -> bool:
-        self.sent.append(bytes(data))
-        return True
-
-    def recv(self, timeout_s: float) -> bytes:
-        return b""
-
-    def close(self) -> None:
-        pass
-
-
 def _signed_parts(sysid: int, boxes: np.ndarray, t_us: int, seq: int, order: list[int], copies: int) -> list[bytes]:
     """The LIF_FUSED_BOXES parts ``order`` of one frame, each as ``copies`` signed datagrams, signed in that order
     (a signed link refuses older timestamps than it has seen, so parts arrive in the order they were signed)."""
-    sink = _Sink()
+    sink = CaptureTransport()
     link = SecureLink(sink, KEY, 0, sysid, 191)
     msgs = codec.encode_fused_boxes(boxes, np.full(len(boxes), 0.8), (0.0, 0.0), t_us, seq)
     for k in order:
@@ -119,7 +100,7 @@ def test_parts_in_any_order_duplicated_or_lost_give_the_frame_of_what_arrived():
                              np.tile([0.8, 4.5, 1.9, 1.6, 0.0], (50, 1))])  # 50 cars 10 m apart: 3 parts (23, 23, 4)
 
     def run(order: list[int], copies: int) -> tuple[GroundStation, list]:
-        station = GroundStation(SecureLink(_Sink(), KEY, 250, 255, 190), clock_us=lambda: T0 + 50_000)
+        station = GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), clock_us=lambda: T0 + 50_000)
         for datagram in _signed_parts(3, boxes, T0, 7, order, copies):
             station.receive(datagram)
         return station, station.close_due(force=True)

@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lif.pose_accuracy import CaptureTransport
 from lifcore.geodesy import DEFAULT_ORIGIN, enu_from_geodetic
 from lifcore.mavlink.bindings import mavlink_module
+from lifcore.mavlink.transport import CaptureTransport
 from lifcore.rotations import frd_attitude_from_enu, quat_to_matrix, rot_x, rot_y, rot_z, rotation_angle_between
 from lifcore.transforms import make_transform
 from lifcore.uav3d.records import Sample, UavView

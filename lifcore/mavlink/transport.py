@@ -98,6 +98,30 @@ class Transport(Protocol):
     def is_datagram(self) -> bool: ...
 
 
+class CaptureTransport:
+    """A datagram transport in memory that never receives: it counts what is sent (``bytes_sent``) and, with
+    ``keep``, keeps it in ``sent`` (tests, the pose-accuracy measurement, a lockstep node's ground-station side)."""
+
+    is_datagram = True
+
+    def __init__(self, keep: bool = True) -> None:
+        self.keep = keep
+        self.sent: list[bytes] = []
+        self.bytes_sent = 0
+
+    def send(self, data: bytes) -> bool:
+        self.bytes_sent += len(data)
+        if self.keep:
+            self.sent.append(bytes(data))
+        return True
+
+    def recv(self, timeout_s: float) -> bytes:
+        return b""
+
+    def close(self) -> None:
+        pass
+
+
 class UdpTransport:
     """A UDP socket: fixed peer (udpout) or the last peer heard (udpin)."""
 
