@@ -19,7 +19,7 @@ from edge.config import EdgeConfig
 from edge.model_files import ModelFileError, read_metadata
 from lifcore.box_coding import REG_CHANNELS
 from lifcore.errors import LifError
-from lifcore.mavlink.secure_link import KeyFileError, load_key
+from lifcore.mavlink.secure_link import KeyFileError, StateFileError, TimestampStore, load_key
 from lifcore.uav3d.records import CAMERA_NAMES
 
 # metadata that the encoder and the fusion model must share (edge.model_files / export.onnx_export)
@@ -127,7 +127,7 @@ def _check_writable_file(path: str, what: str, key: str) -> str:
 
 
 def check_paths(cfg: EdgeConfig) -> list[str]:
-    """The per-frame log and the signing timestamp store can be written, when set."""
+    """The per-frame log and the signing state file can be written (and the state file read), when set."""
     out = []
     if cfg.node.log_path:
         out.append(_check_writable_file(cfg.node.log_path, "frame log", "node.log_path"))
@@ -135,6 +135,10 @@ def check_paths(cfg: EdgeConfig) -> list[str]:
         out.append(_check_writable_file(cfg.node.predictions_path, "predictions log", "node.predictions_path"))
     if cfg.radio.state_file:
         out.append(_check_writable_file(cfg.radio.state_file, "signing state", "radio.state_file"))
+        try:  # what a restart resumes from (sending timestamp, receive marks): corrupt is an error, not a reset
+            TimestampStore(cfg.radio.state_file)
+        except StateFileError as exc:
+            raise StartupError("signing state", exc.detail, exc.fix) from None
     return out
 
 

@@ -9,7 +9,8 @@ it closes when every UAV heard recently has reported, or ``frame_wait_ms`` after
 A frame older than the last committed instant is late: counted, stored nowhere. Every packet goes
 through the hardened signed receive path: forged, unsigned, replayed and malformed packets are
 counted and nothing they carried reaches the store. After a crash (even ``kill -9``) the station
-resumes from the store's last committed frame and tracker state.
+resumes from the store's last committed frame and tracker state, and from the signing marks stored
+with it: a datagram captured before the restart and sent again is rejected as a replay.
 """
 
 from __future__ import annotations
@@ -149,6 +150,9 @@ class GroundStation:
                 _, self.last_t_us, tracker_state = last
                 self.aggregator.tracker = Tracker.from_state(tracker_state)
                 self.counters["resumed"] += 1
+            # MAVLink keeps the last timestamp per stream; ours outlive the process, or replays of frames
+            # captured before a restart would pass as new streams within the 60 s window
+            link.verifier.restore_streams(store.signing_streams())
 
     def _grow_rcvbuf(self) -> int | None:
         """Ask for :data:`RCVBUF_BYTES` of receive buffer on a UDP link; the size granted (None: not UDP)."""
@@ -254,8 +258,13 @@ class GroundStation:
         if self.store is not None:
             objs = [ObjectRow(o.track_id, *o.box_world.tolist(), float(o.score), tuple(o.seen_by),
                               *o.velocity_xy_m_s.tolist()) for o in agg.objects]
+            # the signing marks go in the same transaction: every message and status in it was accepted before
+            # now, so its timestamp is <= its stream's mark. A crash between commits loses only frames accepted
+            # since the last one, whose rows were lost with them: a replay of those stores them once, not twice.
+            marks = self.link.verifier.unsaved_streams()
             self.store.commit_frame(slot.rows(), slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
-                                    self.statuses)
+                                    self.statuses, marks)
+            self.link.verifier.mark_saved(marks)
             self.statuses = []
         self.last_t_us = slot.t_us
         self.last_frame = agg
@@ -326,6 +335,17 @@ class GroundStation:
         while time.monotonic() < t_end and not stop():  # bounded by t_end
             self.step(min(0.05, max(0.0, t_end - time.monotonic())))
         self.close_due(force=True)
+        self.save_signing_streams()
         if self.live is not None:
             self.publish()
+
+    def save_signing_streams(self) -> None:
+        """Store the signing marks that moved since the last commit (at shutdown: heartbeats and the like commit
+        nothing else, and a clean restart should not accept their replays either)."""
+        if self.store is None:
+            return
+        marks = self.link.verifier.unsaved_streams()
+        if marks:
+            self.store.save_signing_streams(marks)
+            self.link.verifier.mark_saved(marks)
 

@@ -11,6 +11,10 @@ Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from
   box centre x, y, z, size l, w, h with l along the heading, yaw radians counter-clockwise from +x (east)),
   ``seen_by`` (JSON list of sysids), velocity ``vx``, ``vy`` m/s (v2; 0 for v1 rows).
 - ``uav_status``: LIF_NODE_STATUS reports, the NodeStatus fields as a JSON object (``frame_id`` from v2).
+- ``signing_streams`` (v3): the receiver's MAVLink signing high-water mark per (``link_id``, ``sysid``, ``compid``)
+  stream, ``timestamp_10us`` in 10 µs units since 2015-01-01 (the signing clock). Written in the same transaction
+  as the frame those messages admitted, and on shutdown; a restarted station resumes them, so a frame at or
+  before its stream's mark is rejected as a replay (and a known stream gets no 60 s new-stream window again).
 
 Durability: ``journal_mode=WAL`` + ``synchronous=FULL``: when :meth:`GcsStore.commit_frame` returns, the frame,
 its objects, messages and statuses are on disk (the WAL is fsynced at every COMMIT) and survive a kill -9 or a
@@ -115,8 +119,19 @@ CREATE INDEX messages_frame ON messages (frame_id);
 CREATE INDEX uav_status_frame ON uav_status (frame_id);
 """
 
+# v3: the signed link's per-stream timestamps, so that a restart does not accept replays of what it stored.
+_V3 = """
+CREATE TABLE signing_streams (
+    link_id INTEGER NOT NULL CHECK (link_id BETWEEN 0 AND 255),
+    sysid INTEGER NOT NULL CHECK (sysid BETWEEN 0 AND 255),
+    compid INTEGER NOT NULL CHECK (compid BETWEEN 0 AND 255),
+    timestamp_10us INTEGER NOT NULL CHECK (timestamp_10us >= 0),
+    PRIMARY KEY (link_id, sysid, compid)
+);
+"""
+
 # Ordered: MIGRATIONS[i] upgrades a db at version i to version i + 1 (version 0 = empty file). Append only.
-MIGRATIONS: list[str] = [_V1, _V2]
+MIGRATIONS: list[str] = [_V1, _V2, _V3]
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -318,6 +333,29 @@ class FrameRecord:
 
 # --- the store ------------------------------------------------------------------------------------------------------
 
+# a stream's mark only grows: a late or repeated write of an older mark never lowers it
+_UPSERT_STREAM = ("INSERT INTO signing_streams (link_id, sysid, compid, timestamp_10us) VALUES (?, ?, ?, ?) "
+                  "ON CONFLICT (link_id, sysid, compid) DO UPDATE SET "
+                  "timestamp_10us = MAX(timestamp_10us, excluded.timestamp_10us)")
+_MAX_SIGNING_TIMESTAMP = (1 << 48) - 1  # 6 bytes in a MAVLink 2 signature block
+
+
+def _stream_rows(streams: Mapping[tuple[int, int, int], int] | None) -> list[tuple[int, int, int, int]]:
+    """Checked (link_id, sysid, compid, timestamp_10us) rows of a marks mapping (StoreError on a bad entry)."""
+    if not streams:
+        return []
+    if not isinstance(streams, Mapping):
+        raise StoreError(f"signing streams must be a mapping, got {type(streams).__name__}")
+    rows = []
+    for key, ts in streams.items():
+        if not (isinstance(key, tuple) and len(key) == 3):
+            raise StoreError(f"signing stream key must be (link_id, sysid, compid), got {key!r}")
+        link_id, sysid, compid = (_int(v, f"signing stream {name}", 0, 255)
+                                  for v, name in zip(key, ("link_id", "sysid", "compid"), strict=True))
+        rows.append((link_id, sysid, compid, _int(ts, "signing stream timestamp_10us", 0, _MAX_SIGNING_TIMESTAMP)))
+    return rows
+
+
 def _statements(script: str) -> Iterator[str]:
     """The complete SQL statements of a script, in order (``executescript`` would COMMIT our transaction)."""
     buf = ""
@@ -408,11 +446,15 @@ class GcsStore:
 
     def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
                      uavs: Sequence[int], tracker_state: dict[str, Any],
-                     statuses: Sequence[StatusRow] = ()) -> int:
+                     statuses: Sequence[StatusRow] = (),
+                     streams: Mapping[tuple[int, int, int], int] | None = None) -> int:
         """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
 
-        When this returns, everything is durable; on any error nothing of the frame is stored (StoreError).
+        ``streams``: signing marks {(link_id, sysid, compid): timestamp_10us} written in the same transaction (each
+        stream keeps the larger of the stored and the given mark). When this returns, everything is durable; on any
+        error nothing of the frame is stored (StoreError).
         """
+        stream_rows = _stream_rows(streams)
         t = _int(t_us, "frame t_us")
         uav_list = list(_sysids(uavs, "frame uavs"))
         if not isinstance(tracker_state, Mapping):
@@ -450,6 +492,8 @@ class GcsStore:
                 conn.executemany("INSERT INTO uav_status (frame_id, t_rx_us, sysid, status) VALUES (?, ?, ?, ?)",
                                  [(frame_id, s.t_rx_us, s.sysid, j) for s, j in zip(statuses, status_json,
                                                                                     strict=True)])
+                if stream_rows:
+                    conn.executemany(_UPSERT_STREAM, stream_rows)
                 conn.execute("COMMIT")
             except sqlite3.Error as exc:
                 if conn.in_transaction:
@@ -461,7 +505,33 @@ class GcsStore:
                 raise
         return frame_id
 
+    def save_signing_streams(self, streams: Mapping[tuple[int, int, int], int]) -> None:
+        """Store signing marks {(link_id, sysid, compid): timestamp_10us} on their own (at shutdown); per stream the
+        larger of the stored and the given mark is kept. Durable when this returns."""
+        rows = _stream_rows(streams)
+        if not rows:
+            return
+        with self._lock:
+            conn = self._connection()
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                conn.executemany(_UPSERT_STREAM, rows)
+                conn.execute("COMMIT")
+            except sqlite3.Error as exc:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise StoreError(f"{self.path}: signing marks not stored: {exc}") from exc
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+
     # -- reading --
+
+    def signing_streams(self) -> dict[tuple[int, int, int], int]:
+        """The stored signing marks: {(link_id, sysid, compid): timestamp_10us}."""
+        rows = self._query("SELECT link_id, sysid, compid, timestamp_10us FROM signing_streams")
+        return {(int(r[0]), int(r[1]), int(r[2])): int(r[3]) for r in rows}
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         with self._lock:

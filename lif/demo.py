@@ -330,6 +330,7 @@ class Ports:
 
 def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int) -> dict[str, Any]:
     """Run everything, stop everything, return the report (also written to OUT/report.json)."""
+    from gcs.web import write_token_file
     from lifcore.mavlink.secure_link import generate_key_file
 
     t_start = time.monotonic()
@@ -337,6 +338,9 @@ def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int
     ensure_dataset(dataset, frames)
     key = out / "swarm.key"
     generate_key_file(key, overwrite=True)
+    token_file = out / "live.token"  # the live page's token: the station reads it, the screenshot uses it
+    token_file.unlink(missing_ok=True)
+    live_token = write_token_file(token_file)
     ports = Ports.free()
     sup = Supervisor(logs)
     playback_s = frames * 0.5 / speed
@@ -347,14 +351,15 @@ def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int
         gcs = sup.start("gcs", ["gcs", "run", "--listen", f"udpout:127.0.0.1:{ports.gcs}", "--key", str(key),
                                 "--db", str(out / "gcs.sqlite"), "--http-port", str(http_port), "--dataset",
                                 str(dataset), "--scene", str(DEMO_SCENE), "--duration", str(budget_s + 15),
-                                "--sse-stream-s", "1"])
+                                "--sse-stream-s", "1", "--http-token-file", str(token_file)])
         nodes = [sup.start(f"uav{u}", node_args(u, logs, dataset, key, ports, budget_s)) for u in range(N_UAVS)]
         _wait_for(lambda: all("ready:" in n.log.read_text(errors="replace") for n in nodes), 90, sup,
                   "the nodes to load their models")
         replay = sup.start("replay", ["sim", "replay", "--dataset", str(dataset), "--scene", str(DEMO_SCENE),
                                       "--base-port", str(ports.autopilot_base), "--speed", str(speed), "--duration",
                                       str(playback_s + 3)])
-        live_capture = _follow_replay(sup, replay, logs, frames * N_UAVS, playback_s, ports, http_port, out)
+        live_capture = _follow_replay(sup, replay, logs, frames * N_UAVS, playback_s, ports, http_port, out,
+                                      live_token)
         for n in nodes:
             sup.stop(n)
         time.sleep(1.0)  # the GCS closes its last instant
@@ -396,7 +401,7 @@ def node_args(u: int, logs: Path, dataset: Path, key: Path, ports: Ports, budget
 
 
 def _follow_replay(sup: Supervisor, replay: Child, logs: Path, expected: int, playback_s: float, ports: Ports,
-                   http_port: int, out: Path) -> dict[str, Any] | None:
+                   http_port: int, out: Path, live_token: str) -> dict[str, Any] | None:
     """Watch the nodes' logs until the replay is over and their frames are in (a progress bar); meanwhile the
     intruder sends once the first frames are done, and the live page is captured mid-replay."""
     from tqdm import tqdm
@@ -415,7 +420,7 @@ def _follow_replay(sup: Supervisor, replay: Child, logs: Path, expected: int, pl
             _send_intruder(ports.intruder)
             sent_intruder = True
         if live_capture is None and http_port and done >= 3 * N_UAVS:  # mid-replay: objects, trails, GT
-            live_capture = _capture_live(f"http://127.0.0.1:{http_port}/", out)
+            live_capture = _capture_live(f"http://127.0.0.1:{http_port}/?token={live_token}", out)
         if replay.proc.poll() is not None and (done >= expected or time.monotonic() > t_end - 25):
             time.sleep(2.0)  # the last frames' deadlines
             break

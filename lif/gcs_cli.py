@@ -7,7 +7,7 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,6 +16,9 @@ from gcs import store as gstore
 from gcs.station import FRAME_WAIT_MS
 from lif.errors import CliError
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
+
+if TYPE_CHECKING:
+    from gcs.web import LiveServer
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +31,15 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--key", default="", help="32-byte signing key file of the swarm (lif mavlink keygen)")
     p.add_argument("--db", default="out/gcs.sqlite", help="SQLite store (created, or resumed)")
     p.add_argument("--http-port", type=int, default=8765, help="port of the live page (0 = none)")
-    p.add_argument("--http-host", default="127.0.0.1")
+    p.add_argument("--http-host", default="127.0.0.1",
+                   help="address of the live page (default loopback only; to reach it from elsewhere use an SSH "
+                        "tunnel or a TLS reverse proxy: README, live page, 'Who may see it')")
+    p.add_argument("--http-token-file", default="", metavar="FILE",
+                   help="the live page's access token, one line (mode 0600; created with a fresh token if missing); "
+                        "default: a new token each start, printed with the URL")
+    p.add_argument("--http-allow-host", action="append", default=[], metavar="NAME",
+                   help="one more Host name the live page answers to, e.g. a reverse proxy's public name "
+                        "(repeatable; loopback names and the bound address always are)")
     p.add_argument("--sse-stream-s", type=float, default=30.0,
                    help="seconds an SSE stream lasts before the page reconnects (headless screenshots want ~1)")
     p.add_argument("--duration", type=float, default=0.0, help="seconds to run (0 = until SIGTERM/SIGINT)")
@@ -59,6 +70,29 @@ def gt_provider(dataset: str, split: str, scene: str) -> Any:
     return gt_at
 
 
+def _start_live(args: argparse.Namespace) -> LiveServer:
+    """The live page's server, started, its URL printed (with the token unless it came from a file)."""
+    from gcs.web import LiveServer, read_token_file, write_token_file
+
+    token = None
+    if args.http_token_file:
+        path = Path(args.http_token_file)
+        token = read_token_file(path) if path.exists() else write_token_file(path)
+    try:
+        live = LiveServer(args.http_host, args.http_port, token=token, allowed_hosts=args.http_allow_host,
+                          max_stream_s=args.sse_stream_s).start()
+    except ValueError as exc:
+        raise CliError(f"--http-allow-host: {exc}") from None
+    except OSError as exc:
+        raise CliError(f"cannot serve the live page on {args.http_host}:{args.http_port}: "
+                       f"{exc.strerror or exc}") from None
+    # a token from a file stays out of the console (it may be logged); a fresh one must be shown to be used
+    where = (live.page_url if token is None
+             else f"{live.url} (token in {args.http_token_file}: open {live.url}?token=TOKEN)")
+    print(f"lif gcs: live page at {where}", file=sys.stderr, flush=True)
+    return live
+
+
 def _run(args: argparse.Namespace) -> int:
     from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
     from gcs.store import GcsStore
@@ -77,14 +111,12 @@ def _run(args: argparse.Namespace) -> int:
         link = SecureLink(open_transport(args.listen), key, 250, GCS_SYSID, GCS_COMPID)
     except (OSError, ValueError) as exc:
         raise CliError(f"cannot open {args.listen}: {exc}") from None
+    try:
+        live = _start_live(args) if args.http_port else None
+    except BaseException:
+        link.close()
+        raise
     store = GcsStore(args.db)
-    live = None
-    if args.http_port:
-        from gcs.web import LiveServer
-
-        live = LiveServer(args.http_host, args.http_port, max_stream_s=args.sse_stream_s)
-        live.start()
-        print(f"lif gcs: live page at {live.url}", file=sys.stderr, flush=True)
     gt = gt_provider(args.dataset, args.split, args.scene) if args.dataset and args.scene else None
     station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt)
     if station.counters["resumed"]:

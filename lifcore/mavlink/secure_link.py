@@ -10,7 +10,10 @@ Every frame is checked here, from its raw bytes, *before* pymavlink parses it:
    a mismatch -> ``bad_signature``. Nothing is stored for such a frame, so a forged frame
    with a future timestamp cannot lock out the genuine sender (pymavlink gap b);
 5. timestamp: must increase per (link_id, sysid, compid) stream; a new stream is accepted
-   if at most 60 s behind our timestamp -> else ``replay``;
+   if at most 60 s behind our timestamp -> else ``replay``. The per-stream marks survive a
+   restart where the owner persists them (:meth:`FrameVerifier.restore_streams`; the edge
+   node's state file, the ground station's store): a stream seen before the restart gets no
+   new-stream window again, so frames captured before it are ``replay``;
 6. an authentic frame whose id our dialect does not know -> ``unknown_id`` (pymavlink
    would return it as ``UNKNOWN_<id>`` with no signature check at all: gap a);
 7. only then does pymavlink decode it (with its own signing off: the check was ours).
@@ -19,19 +22,21 @@ Keys are 32 bytes in a file only the owner may read (:func:`load_key`,
 :func:`generate_key_file`). The sending timestamp (10 µs units since 2015-01-01) is
 persisted by :class:`TimestampStore` *ahead* of use, so a restart or a crash never
 sends a timestamp the receivers have already seen, even on a computer whose clock
-restarts from an old value.
+restarts from an old value. The same file keeps the receiver's per-stream marks
+(written every :data:`STREAMS_SAVE_PERIOD_S` of traffic and on close).
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import os
 import secrets
 import stat
 import struct
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -51,12 +56,27 @@ KEY_LEN = 32
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z
 TIMESTAMP_UNITS_PER_S = 100_000  # 10 µs units
 NEW_STREAM_WINDOW = 60 * TIMESTAMP_UNITS_PER_S  # a new stream may be at most 60 s behind
+MAX_TIMESTAMP = (1 << 48) - 1  # the signature block carries 6 bytes of timestamp
+STATE_FILE_VERSION = 1
+STREAMS_SAVE_PERIOD_S = 1.0  # a link with a state file writes its receive marks at most this often (and on close)
+
+Stream = tuple[int, int, int]  # (link_id, sysid, compid): what MAVLink keeps one timestamp for
 
 REJECT_REASONS: tuple[str, ...] = ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed")
 
 
 class KeyFileError(LifError, ValueError):
     """A signing key file is missing, malformed or readable by others."""
+
+
+class StateFileError(LifError, ValueError):
+    """A signing state file (:class:`TimestampStore`) cannot be read or is corrupt: ``detail`` says what, ``fix``
+    what to do."""
+
+    def __init__(self, detail: str, fix: str) -> None:
+        super().__init__(f"{detail}; {fix}")
+        self.detail = detail
+        self.fix = fix
 
 
 # --- keys ------------------------------------------------------------------------
@@ -123,50 +143,116 @@ def signing_timestamp_from_unix(unix_s: float) -> int:
 
 
 class TimestampStore:
-    """The sender's signing timestamp, persisted ahead of use in a small state file.
+    """A link's signing state in one small file: the sending timestamp, persisted ahead of use, and the
+    receiver's per-stream high-water marks.
 
     :meth:`reserve_through` is called before a timestamp is used; it writes a value
-    ``reserve_units`` ahead (atomically: temporary file, fsync, rename), so files are
-    written rarely and a restart resumes beyond anything already sent.
+    ``reserve_units`` ahead, so the file is written rarely and a restart resumes beyond anything
+    already sent. :meth:`save_streams` records the last timestamp accepted per (link_id, sysid,
+    compid) stream, which :class:`SecureLink` restores at start so that replays of frames from
+    before a restart are rejected.
+
+    The file is JSON ``{"version": 1, "send_timestamp": N, "streams": [[link_id, sysid, compid, T], ...]}``
+    (timestamps in 10 µs units since 2015-01-01); a bare integer (the format before streams were
+    kept) reads as the sending timestamp. Writes are atomic (temporary file, fsync, rename) and
+    merge with the file (per value the larger wins), so two links sharing one file (a node's radio
+    and GCS links) never lower each other's values.
     """
 
     def __init__(self, path: str | os.PathLike[str], reserve_units: int = 10 * TIMESTAMP_UNITS_PER_S) -> None:
         self.path = Path(path)
         self.reserve_units = int(reserve_units)
-        self._reserved = self.load()
+        self._reserved, self._streams = self._read()
+
+    def _corrupt(self, why: str) -> StateFileError:
+        return StateFileError(f"signing state file {self.path} is corrupt: {why}",
+                              "restore it, or delete it to start afresh (sending then falls back to the clock, "
+                              "receiving to MAVLink's 60 s window for streams it does not know)")
+
+    def _read(self) -> tuple[int, dict[Stream, int]]:
+        """(sending timestamp, per-stream marks) in the file; (0, {}) when there is none yet."""
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return 0, {}
+        except (OSError, UnicodeDecodeError) as exc:
+            raise StateFileError(f"signing state file {self.path} cannot be read: {exc}",
+                                 "give the user the node runs as read and write access to it") from None
+        try:
+            data = json.loads(text)
+        except ValueError:
+            raise self._corrupt(f"neither JSON nor an integer: {text[:40]!r}") from None
+        if type(data) is int:  # the older format: the sending timestamp alone (type(): a bool is not one)
+            send, entries = data, []
+        elif isinstance(data, dict) and data.get("version") == STATE_FILE_VERSION:
+            send, entries = data.get("send_timestamp", 0), data.get("streams", [])
+        else:
+            raise self._corrupt(f"expected a version {STATE_FILE_VERSION} object, got {text[:40]!r}")
+        if type(send) is not int or not 0 <= send <= MAX_TIMESTAMP:
+            what = "a negative value" if type(send) is int and send < 0 else "a bad sending timestamp"
+            raise self._corrupt(f"it holds {what} {send!r}")
+        if not isinstance(entries, list):
+            raise self._corrupt(f"streams must be a list, got {type(entries).__name__}")
+        streams: dict[Stream, int] = {}
+        for e in entries:
+            if not (isinstance(e, list) and len(e) == 4 and all(type(v) is int for v in e)
+                    and all(0 <= v <= 255 for v in e[:3]) and 0 <= e[3] <= MAX_TIMESTAMP):
+                raise self._corrupt(f"bad stream entry {e!r} (want [link_id, sysid, compid, timestamp])")
+            stream = (e[0], e[1], e[2])
+            streams[stream] = max(e[3], streams.get(stream, 0))
+        return send, streams
 
     def load(self) -> int:
-        """The persisted timestamp, 0 when there is no file yet; ValueError names a corrupt file."""
-        try:
-            text = self.path.read_text().strip()
-        except FileNotFoundError:
-            return 0
-        try:
-            value = int(text)
-        except ValueError:
-            raise ValueError(f"signing timestamp file {self.path} is corrupt: {text[:40]!r}") from None
-        if value < 0:
-            raise ValueError(f"signing timestamp file {self.path} holds a negative value {value}")
-        return value
+        """The persisted sending timestamp, 0 when there is no file yet; StateFileError names a corrupt file."""
+        return self._read()[0]
+
+    def load_streams(self) -> dict[Stream, int]:
+        """The persisted receive marks per stream ({} when there is no file yet)."""
+        return self._read()[1]
 
     @property
     def reserved(self) -> int:
         return self._reserved
+
+    @property
+    def streams(self) -> dict[Stream, int]:
+        """The receive marks loaded at start and saved since (a copy)."""
+        return dict(self._streams)
 
     def reserve_through(self, timestamp: int) -> None:
         """Make sure the file holds a value > ``timestamp`` before that timestamp goes out."""
         if timestamp < self._reserved:
             return
         value = timestamp + self.reserve_units
+        self._write(value)
+        self._reserved = value  # only once it is on disk: a failed write is retried by the next send
+
+    def save_streams(self, marks: Mapping[Stream, int]) -> None:
+        """Record receive marks (per stream the larger of the file's and these is kept); one fsynced write."""
+        for stream, ts in marks.items():
+            if ts > self._streams.get(stream, -1):
+                self._streams[stream] = int(ts)
+        self._write(self._reserved)
+
+    def _write(self, reserved: int) -> None:
+        try:
+            send, streams = self._read()
+        except StateFileError:  # ours in memory holds at least what was loaded: write it over
+            send, streams = 0, {}
+        for stream, ts in self._streams.items():
+            if ts > streams.get(stream, -1):
+                streams[stream] = ts
+        self._streams = streams
+        text = json.dumps({"version": STATE_FILE_VERSION, "send_timestamp": max(send, reserved),
+                           "streams": [[*k, v] for k, v in sorted(streams.items())]}, separators=(",", ":"))
         tmp = self.path.with_name(self.path.name + ".tmp")
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         try:
-            os.write(fd, f"{value}\n".encode())
+            os.write(fd, text.encode() + b"\n")
             os.fsync(fd)
         finally:
             os.close(fd)
         os.replace(tmp, self.path)
-        self._reserved = value
 
 
 # --- frames --------------------------------------------------------------------------
@@ -270,7 +356,8 @@ class FrameVerifier:
         self.dialect = dialect
         self.timestamp_ref = timestamp_ref
         self.accept_unsigned_ids = frozenset(accept_unsigned_ids)
-        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self.stream_timestamps: dict[Stream, int] = {}
+        self._unsaved: set[Stream] = set()  # streams whose mark moved since the owner last persisted them
         self.max_accepted_timestamp = 0
         self.counters: dict[str, int] = {"accepted": 0, **{r: 0 for r in REJECT_REASONS}}
 
@@ -324,11 +411,37 @@ class FrameVerifier:
         elif timestamp + NEW_STREAM_WINDOW < max(self.timestamp_ref(), self.max_accepted_timestamp):
             return self._reject("replay")
         self.stream_timestamps[stream] = timestamp
+        self._unsaved.add(stream)
         self.max_accepted_timestamp = max(self.max_accepted_timestamp, timestamp)
         if not is_known:  # authentic, but we cannot decode it (closes pymavlink gap a)
             return self._reject("unknown_id")
         self.counters["accepted"] += 1
         return None
+
+    # --- persistence: the owner keeps the marks across restarts (MAVLink: per (link id, sysid, compid) stream)
+
+    def restore_streams(self, marks: Mapping[Stream, int]) -> None:
+        """Resume the streams of an earlier run: a frame at or before its stream's mark is a ``replay``, and
+        those streams get no new-stream window. Per stream the larger of ours and ``marks`` is kept."""
+        for stream, ts in marks.items():
+            if ts > self.stream_timestamps.get(stream, -1):
+                self.stream_timestamps[stream] = ts
+            self.max_accepted_timestamp = max(self.max_accepted_timestamp, ts)
+
+    @property
+    def has_unsaved(self) -> bool:
+        """Whether a mark moved since :meth:`mark_saved` (cheap: checked per datagram)."""
+        return bool(self._unsaved)
+
+    def unsaved_streams(self) -> dict[Stream, int]:
+        """The marks that moved since :meth:`mark_saved` (what a persister must write; a copy)."""
+        return {s: self.stream_timestamps[s] for s in self._unsaved}
+
+    def mark_saved(self, saved: Mapping[Stream, int]) -> None:
+        """Note that ``saved`` is durable; a stream that moved on since stays unsaved."""
+        for s, ts in saved.items():
+            if self.stream_timestamps.get(s) == ts:
+                self._unsaved.discard(s)
 
 
 def default_dialect() -> ModuleType:
@@ -387,9 +500,13 @@ class SecureLink:
         # the decoder never sees our key: every signature was checked by the verifier
         self._decoder: Any = self.dialect.MAVLink(None, 0, 0)
         self.verifier = FrameVerifier(key, self.dialect, self._timestamp_ref, accept_unsigned_ids)
+        if timestamp_store is not None:  # replays of what the last run accepted stay replays
+            self.verifier.restore_streams(timestamp_store.streams)
         self.splitter = FrameSplitter(datagram=transport.is_datagram)
         self.bytes_received = 0
         self.decode_errors = 0
+        self.state_save_errors = 0
+        self._next_streams_save = 0.0
 
     @classmethod
     def open(
@@ -438,7 +555,34 @@ class SecureLink:
                 msg._signed = True
                 msg._link_id = frame[-13]
             out.append(msg)
+        if self.timestamp_store is not None and self.verifier.has_unsaved:
+            self.save_streams()
         return out
+
+    def save_streams(self, force: bool = False) -> None:
+        """Write the receive marks that moved to the state file, when :data:`STREAMS_SAVE_PERIOD_S` has passed
+        since the last write (always with ``force``); a no-op without a state file.
+
+        Not per frame (an fsync each would cost more than the frame): a crash (kill -9, power loss) loses the
+        marks of at most the last period of traffic, so those frames -- and only those -- could be accepted
+        once more after the restart (the node's inbox still drops them once older than ``timing.max_age_ms``).
+        A write error is counted (``state_save_errors``) and retried at the next period, never raised.
+        """
+        if self.timestamp_store is None:
+            return
+        now = time.monotonic()
+        if not force and now < self._next_streams_save:
+            return
+        self._next_streams_save = now + STREAMS_SAVE_PERIOD_S
+        marks = self.verifier.unsaved_streams()
+        if not marks:
+            return
+        try:
+            self.timestamp_store.save_streams(marks)
+        except OSError:  # a full or read-only disk must not stop the node; the marks stay unsaved
+            self.state_save_errors += 1
+            return
+        self.verifier.mark_saved(marks)
 
     def recv(self, timeout_s: float) -> list[Any]:
         """Accepted messages received within ``timeout_s`` (returns as soon as there are some)."""
@@ -458,7 +602,11 @@ class SecureLink:
         c["malformed"] += self.splitter.malformed
         c["bytes_received"] = self.bytes_received
         c["bytes_sent"] = self._sink.bytes_sent
+        if self.timestamp_store is not None:
+            c["state_save_errors"] = self.state_save_errors
         return c
 
     def close(self) -> None:
+        """Persist the receive marks (with a state file), then close the transport."""
+        self.save_streams(force=True)
         self.transport.close()
