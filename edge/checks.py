@@ -112,6 +112,22 @@ def check_key(cfg: EdgeConfig) -> list[str]:
     return [f"signing key {path} (32 bytes, link id {cfg.link_id}){extra}"]
 
 
+def check_autopilot_key(cfg: EdgeConfig) -> list[str]:
+    """``autopilot.key_file``, when set, is a readable 32-byte key only we may read (unset: nothing to check)."""
+    path = cfg.autopilot.key_file
+    if not path:
+        return []  # an unsigned link: the pose source logs the source it locks to
+    fix = ("use the key the autopilot signs this link with (PX4: MAV_SIGN_CFG and the key it was given; "
+           f"ArduPilot: the key set up by the GCS), stored as 64 hex characters, mode 0600: `chmod 600 {path}`")
+    try:
+        load_key(path)
+    except KeyFileError as exc:
+        raise StartupError("autopilot signing key", str(exc), fix) from None
+    except OSError as exc:
+        raise StartupError("autopilot signing key", f"{path} cannot be read: {exc.strerror or exc}", fix) from None
+    return [f"autopilot link: signed, key {path}; unsigned and forged frames are dropped"]
+
+
 def _check_writable_file(path: str, what: str, key: str) -> str:
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
@@ -200,7 +216,8 @@ def wait_for_autopilot(pose_source: Any, timeout_s: float, url: str = "") -> str
         heard = pose_source.autopilot is not None
         span = pose_source.buffer.span_us
         if heard and span is not None:
-            synced = "clock synced" if pose_source.clock.synced else "clock not synced yet"
+            clock = pose_source.clock
+            synced = f"clock from {clock.source}" if clock.synced else "clock not synced yet"
             return (f"autopilot system {pose_source.target_system} (MAV_AUTOPILOT {pose_source.autopilot}) on "
                     f"{url or 'its link'}: pose telemetry in, {synced} ({time.monotonic() - t0:.1f} s)")
         left = t_end - time.monotonic()
@@ -235,6 +252,6 @@ def run_startup_checks(cfg: EdgeConfig) -> list[str]:
     Raises the first StartupError.
     """
     out: list[str] = []
-    for check in (check_models, check_key, check_paths, check_camera):
+    for check in (check_models, check_key, check_autopilot_key, check_paths, check_camera):
         out.extend(check(cfg))
     return out

@@ -26,6 +26,8 @@ from typing import Any, get_type_hints
 
 from edge.exchange import RANKINGS, ExchangeConfig
 from edge.model_files import SHIPPED_MODELS
+from edge.pose.gates import DEFAULT_MAX_ACCEL_M_S2, DEFAULT_MAX_SPEED_M_S
+from edge.pose.source import DEFAULT_MAX_POSE_AGE_MS
 from lifcore.errors import LifError
 from lifcore.mavlink.transport import parse_link_url
 from lifcore.typed_toml import build, coerce, read_toml
@@ -100,14 +102,21 @@ class ModelsConfig:
 
 @dataclass(frozen=True)
 class AutopilotConfig:
-    """The autopilot link (pose telemetry, CAMERA_TRIGGER, TIMESYNC)."""
+    """The autopilot link (pose telemetry, CAMERA_TRIGGER, TIMESYNC) and how far its telemetry is trusted."""
 
     url: str = "udpin:0.0.0.0:14540"
     silent_timeout_s: float = 5.0  # no HEARTBEAT + pose within this at startup: error
+    max_pose_age_ms: int = DEFAULT_MAX_POSE_AGE_MS  # pose of telemetry that arrived longer before the capture: dropped
+    max_speed_m_s: float = DEFAULT_MAX_SPEED_M_S  # motion gates (edge.pose.gates): multirotor defaults
+    max_accel_m_s2: float = DEFAULT_MAX_ACCEL_M_S2
+    key_file: str = ""  # the autopilot link's MAVLink 2 signing key; "" = the link is not signed
 
     def __post_init__(self) -> None:
         _check_url(self.url, "autopilot.url")
         _check(self.silent_timeout_s > 0, "autopilot.silent_timeout_s", f"must be > 0, got {self.silent_timeout_s}")
+        _check(self.max_pose_age_ms > 0, "autopilot.max_pose_age_ms", f"must be > 0, got {self.max_pose_age_ms}")
+        _check(self.max_speed_m_s > 0, "autopilot.max_speed_m_s", f"must be > 0, got {self.max_speed_m_s}")
+        _check(self.max_accel_m_s2 > 0, "autopilot.max_accel_m_s2", f"must be > 0, got {self.max_accel_m_s2}")
 
 
 @dataclass(frozen=True)
@@ -179,6 +188,8 @@ def _check_exchange(x: ExchangeConfig) -> None:
     _check(x.request_factor >= 1, "exchange.request_factor", f"must be >= 1, got {x.request_factor}")
     _check(x.budget_bytes >= 0, "exchange.budget_bytes", f"must be >= 0 (0 = no limit), got {x.budget_bytes}")
     _check(x.ranking in RANKINGS, "exchange.ranking", f"must be one of {RANKINGS}, got {x.ranking!r}")
+    _check(x.centre_box_radius_m >= 0.0, "exchange.centre_box_radius_m",
+           f"must be >= 0 (0 = send every centre), got {x.centre_box_radius_m}")
 
 
 @dataclass(frozen=True)

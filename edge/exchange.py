@@ -76,6 +76,9 @@ class ExchangeConfig:
     ranking: str = "uncertainty"  # or "objectness" (Where2comm-style: the peer's own score only)
     min_box_score: float = 0.2  # what is ever shared (stage 2 was trained on these thresholds)
     min_centre_score: float = 0.2
+    # a projected 2D centre within this of a box the answer also sends is not sent (0: send every centre):
+    # the box already says that a car is there, and where, to the codec's 2 cm
+    centre_box_radius_m: float = 0.0
 
 
 # --- the request -----------------------------------------------------------------------------------------------------
@@ -190,6 +193,12 @@ def _asked(xy_world: F64, requests: Sequence[codec.UncertaintyRequest]) -> NDArr
     return asked
 
 
+def _near_any(xy: F64, others_xy: F64, radius_m: float) -> NDArray[np.bool_]:
+    """Whether each of ``xy`` (N, 2) lies within ``radius_m`` of any of ``others_xy`` (M, 2) (N, M <= 255 x 10)."""
+    d2 = ((xy[:, None, :] - others_xy[None, :, :]) ** 2).sum(axis=-1)
+    return np.any(d2 <= radius_m * radius_m, axis=1)
+
+
 def _largest_prefix(is_box: NDArray[np.bool_], limit: int | None) -> tuple[int, int]:
     """(items k, wire bytes) of the longest ranked prefix whose frame fits ``limit``; (0, 0) if none does.
 
@@ -227,11 +236,12 @@ def select_answer(results: FrameResults, own_uncertainty: ArrayLike, grid: BevGr
     may take (None, or ``cfg.budget_bytes <= 0``: no limit).
 
     Candidates are boxes with score >= ``min_box_score`` and centres with confidence >= ``min_centre_score``
-    that the codec can carry (others are skipped and counted). Value per item: ``"uncertainty"`` -- whether any
-    request marks its xy, times 1 - U at its own BEV cell (items of value 0 are not sent; no request at all
-    falls back to objectness); ``"objectness"`` -- its score. Items go in decreasing value (ties: boxes first,
-    then index order) while the frame's wire bytes stay within the budget. Raises ValueError for an unknown
-    ranking or an uncertainty map that does not match the grid.
+    that the codec can carry (others are skipped and counted); with ``centre_box_radius_m > 0``, a centre
+    within that distance of a candidate box is dropped (it says nothing the box does not). Value per item:
+    ``"uncertainty"`` -- whether any request marks its xy, times 1 - U at its own BEV cell (items of value 0
+    are not sent; no request at all falls back to objectness); ``"objectness"`` -- its score. Items go in
+    decreasing value (ties: boxes first, then index order) while the frame's wire bytes stay within the budget.
+    Raises ValueError for an unknown ranking or an uncertainty map that does not match the grid.
     """
     if cfg.ranking not in RANKINGS:
         raise ValueError(f"ExchangeConfig.ranking must be one of {RANKINGS}, got {cfg.ranking!r}")
@@ -269,6 +279,13 @@ def select_answer(results: FrameResults, own_uncertainty: ArrayLike, grid: BevGr
         value, is_box, index = value[keep], is_box[keep], index[keep]
     else:
         value = scores
+    if cfg.centre_box_radius_m > 0 and is_box.any() and not is_box.all():
+        # against every ranked box, before the budget cut, so that a larger budget still never sends fewer
+        # items; a car's box and centre lie in the same or the next cell (about the same value), so a tight
+        # budget rarely keeps a centre whose box it cut
+        drop = np.zeros(len(index), dtype=bool)
+        drop[~is_box] = _near_any(centres[index[~is_box]], boxes[index[is_box], :2], cfg.centre_box_radius_m)
+        value, is_box, index = value[~drop], is_box[~drop], index[~drop]
     order = np.lexsort((index, ~is_box, -value))  # primary: value desc; then boxes first; then index
     is_box, index = is_box[order], index[order]
     # never more records than one frame's 255 parts carry (keeps the ranked prefix)

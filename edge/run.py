@@ -7,8 +7,9 @@ autopilot link (a HEARTBEAT and pose telemetry within ``autopilot.silent_timeout
 stopped (SIGTERM/SIGINT, ``--duration``, ``--frames`` or ``timing.frame_timeout_s`` without a frame):
 receive from the radio, turn camera frames into :meth:`EdgeNode.process` calls with the pose at
 their capture time, and send LIF_NODE_STATUS every ``node.status_period_s``. A frame whose pose is
-not available within :data:`POSE_WAIT_US` is dropped and counted; when frames queue up, only the
-newest is processed (the rest are counted as ``busy``).
+not available within :data:`POSE_WAIT_US` is dropped and counted (``no_pose``); one whose pose would
+be older than ``autopilot.max_pose_age_ms`` is dropped at once (``stale_pose``); when frames queue
+up, only the newest is processed (the rest are counted as ``busy``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from edge.checks import run_startup_checks, wait_for_autopilot
 from edge.config import EdgeConfig
 from edge.detector import LifOnnxDetector
 from edge.node import EdgeNode, FrameRecord
-from edge.pose.buffer import PoseUnavailableError
+from edge.pose.buffer import PoseTooOldError, PoseUnavailableError
+from edge.pose.gates import MotionLimits
 from edge.pose.source import MavlinkPoseSource
 from lifcore.clock import now_us
 from lifcore.mavlink.secure_link import SecureLink, TimestampStore, load_key
@@ -48,6 +50,7 @@ class RunSummary:
     inbox: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
     reason: str = ""
+    autopilot: dict[str, Any] = field(default_factory=dict)  # the pose source's status (clock, lock, rejects)
 
 
 def build_detector(cfg: EdgeConfig) -> Any:
@@ -62,6 +65,26 @@ def open_link(url: str, cfg: EdgeConfig) -> Any:
     accept = ALL_LIF_MESSAGE_IDS if cfg.radio.accept_unsigned else ()
     return SecureLink(open_transport(url), key, cfg.link_id, cfg.node.system_id, cfg.node.component_id,
                       timestamp_store=store, accept_unsigned_ids=accept)
+
+
+def open_pose_source(cfg: EdgeConfig, log: Callable[[str], None] | None = None) -> MavlinkPoseSource:
+    """The autopilot link of ``cfg.autopilot``: its URL, age limit, motion gates and signing key (if any)."""
+    a = cfg.autopilot
+    key = load_key(a.key_file) if a.key_file else None
+    return MavlinkPoseSource.open(a.url, max_pose_age_ms=a.max_pose_age_ms,
+                                  limits=MotionLimits(a.max_speed_m_s, a.max_accel_m_s2),
+                                  key=key, link_id=cfg.link_id, log=log)
+
+
+def frame_pose(pose_source: Any, t_capture_us: int) -> tuple[Any, str | None]:
+    """``(world_from_body, None)`` at a capture time; ``(None, "stale_pose")`` to drop the frame now (its pose
+    would be older than ``autopilot.max_pose_age_ms``); ``(None, None)`` when the telemetry may still come."""
+    try:
+        return pose_source.pose_at(t_capture_us).world_from_body, None
+    except PoseTooOldError:
+        return None, "stale_pose"
+    except PoseUnavailableError:
+        return None, None
 
 
 def open_camera(cfg: EdgeConfig, pose_source: Any) -> Any:
@@ -98,7 +121,7 @@ class NodeRunner:
         self.node = EdgeNode(detector, link, cfg.exchange, cfg.timing, gcs, log_path=cfg.node.log_path or None,
                              predictions_path=cfg.node.predictions_path or None)
         self.node.send_status()  # the radio (emulator, router) learns where this node is
-        self.pose_source = MavlinkPoseSource.open(cfg.autopilot.url)
+        self.pose_source = open_pose_source(cfg, self.log)
         self.pose_source.start()
         self.log(f"ready: models loaded, waiting for the autopilot on {cfg.autopilot.url}")
         lines.append(wait_for_autopilot(self.pose_source, cfg.autopilot.silent_timeout_s, cfg.autopilot.url))
@@ -107,12 +130,6 @@ class NodeRunner:
         self.summary.startup = lines
         self.log(f"node {cfg.node.system_id} ({detector.name}) running: radio {cfg.radio.url}, "
                  f"autopilot {cfg.autopilot.url}, camera {cfg.camera.source}")
-
-    def _pose(self, frame: CameraFrame) -> Any:
-        try:
-            return self.pose_source.pose_at(frame.t_capture_us).world_from_body
-        except PoseUnavailableError:
-            return None
 
     def run(self, duration_s: float | None = None, max_frames: int | None = None) -> RunSummary:
         """Serve until stopped; returns the summary (the node stays open until :meth:`close`)."""
@@ -142,7 +159,7 @@ class NodeRunner:
                 node.drop_frame("busy")
             if pending:
                 frame = pending[0]
-                pose = self._pose(frame)
+                pose, drop = frame_pose(self.pose_source, frame.t_capture_us)
                 if pose is not None:
                     pending.pop(0)
                     rec = node.process(frame, pose)
@@ -150,9 +167,9 @@ class NodeRunner:
                     last_frame = time.monotonic()
                     if self.on_frame is not None:
                         self.on_frame(rec)
-                elif now_us() - frame.t_capture_us > POSE_WAIT_US:
+                elif drop is not None or now_us() - frame.t_capture_us > POSE_WAIT_US:
                     pending.pop(0)
-                    node.drop_frame("no_pose")
+                    node.drop_frame(drop or "no_pose")
             if time.monotonic() >= next_status:
                 next_status += cfg.node.status_period_s
                 node.send_status()
@@ -161,6 +178,7 @@ class NodeRunner:
         self.summary.dropped = {k[8:]: v for k, v in node.counters.items() if k.startswith("dropped_")}
         self.summary.link = node.link.counters()
         self.summary.inbox = dict(node.inbox.counters)
+        self.summary.autopilot = self.pose_source.status()
         return self.summary
 
     def close(self) -> None:

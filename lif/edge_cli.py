@@ -52,6 +52,10 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     print(f"lif edge: {s.frames} frames in {s.wall_s:.1f} s ({s.reason}); dropped {s.dropped or 'none'}; "
           f"link {s.link}; inbox {s.inbox}", file=sys.stderr)
+    ap = s.autopilot
+    rejects = {k: v for k, v in ap.items() if k.startswith("rejected_") or k in ("foreign_source", "pose_too_old")}
+    print(f"lif edge: autopilot clock {ap.get('clock_source')}, locked to {ap.get('locked_source')}; "
+          f"rejected {rejects or 'none'}", file=sys.stderr)
     return 0
 
 

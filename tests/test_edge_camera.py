@@ -17,6 +17,7 @@ from edge.camera import (
     ReplayCameraSource,
     Rig,
 )
+from edge.pose.gates import MotionLimits
 from edge.pose.source import CAMERA_TRIGGER_QUEUE, MavlinkPoseSource
 from lifcore.uav3d import rig as uav3d_rig
 from lifcore.uav3d.reader import Uav3dDataset
@@ -183,7 +184,8 @@ def test_replay_over_mavlink_frames_at_camera_triggers_with_the_pose(dataset):
     samples = scene_samples(Uav3dDataset(dataset, "val"), SCENE)
     tracks = tracks_from_samples(samples)
     port = _free_udp_port()
-    pose = MavlinkPoseSource.open(f"udpin:127.0.0.1:{port}")
+    # the fake UAVs jump between random poses (hundreds of m/s): open the motion gates wide for them
+    pose = MavlinkPoseSource.open(f"udpin:127.0.0.1:{port}", limits=MotionLimits(1e4, 1e6))
     cams = ReplayCameraSource(dataset, "val", SCENE, 0, pose)
     swarm = ReplaySwarm(tracks[:1], base_port=port)
     trigger_boot_us = [swarm.vehicles[0].boot_us_of(int(t)) for t in tracks[0].trajectory.t_us]

@@ -181,15 +181,42 @@ def test_budget_never_exceeded_and_wire_bytes_exact(seed: int, n_boxes: int, n_c
 
 
 @settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n_boxes=st.integers(1, 40), n_centres=st.integers(1, 80),
+       radius=st.floats(0.5, 6.0), ranking=st.sampled_from(["uncertainty", "objectness"]))
+def test_centres_near_a_sent_box_are_not_sent(seed: int, n_boxes: int, n_centres: int, radius: float,
+                                               ranking: str) -> None:
+    """``centre_box_radius_m``: no centre within the radius of a box of the answer goes out; every centre the
+    plain answer sends that is farther than the radius from all of its boxes still does; the boxes are the same."""
+    r = random_results(seed, n_boxes, n_centres)
+    rng = np.random.default_rng(seed)
+    r.centres_xy_world_m[: n_centres // 2] = r.boxes_world[rng.integers(0, n_boxes, n_centres // 2), :2] \
+        + rng.normal(0.0, 0.5, (n_centres // 2, 2))  # half of them on a box, as a car's centre and box are
+    reqs = [request(rng.random((32, 32)) < 0.7)]
+    plain = select_answer(r, U_ZERO, GRID, ORIGIN, reqs, ExchangeConfig(ranking=ranking), None)
+    cut = select_answer(r, U_ZERO, GRID, ORIGIN, reqs, ExchangeConfig(ranking=ranking, centre_box_radius_m=radius),
+                        None)
+    assert cut.box_indices == plain.box_indices
+    boxes_xy = r.boxes_world[list(cut.box_indices), :2]
+
+    def dist(i: int) -> float:
+        return float(np.min(np.hypot(*(r.centres_xy_world_m[i] - boxes_xy).T))) if len(boxes_xy) else np.inf
+
+    assert all(dist(i) > radius for i in cut.centre_indices)
+    assert set(cut.centre_indices) == {i for i in plain.centre_indices if dist(i) > radius}
+    assert cut.wire_bytes == frame_wire_bytes(len(cut.centre_indices), len(cut.box_indices))
+
+
+@settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31), n_boxes=st.integers(0, 50), n_centres=st.integers(0, 80),
-       b1=st.integers(0, 1200), extra=st.integers(0, 800), ranking=st.sampled_from(["uncertainty", "objectness"]))
+       b1=st.integers(0, 1200), extra=st.integers(0, 800), ranking=st.sampled_from(["uncertainty", "objectness"]),
+       radius=st.sampled_from([0.0, 2.0, 8.0]))
 def test_higher_budget_never_sends_fewer(seed: int, n_boxes: int, n_centres: int, b1: int, extra: int,
-                                         ranking: str) -> None:
+                                         ranking: str, radius: float) -> None:
     r = random_results(seed, n_boxes, n_centres)
     rng = np.random.default_rng(seed)
     u = rng.random(GRID.shape).astype(np.float32)
     reqs = [request(rng.random((32, 32)) < 0.6), request(rng.random((32, 32)) < 0.3, ORIGIN + 50.0, sysid=4)]
-    cfg = ExchangeConfig(budget_bytes=1, ranking=ranking)
+    cfg = ExchangeConfig(budget_bytes=1, ranking=ranking, centre_box_radius_m=radius)
     lo = select_answer(r, u, GRID, ORIGIN, reqs, cfg, b1)
     hi = select_answer(r, u, GRID, ORIGIN, reqs, cfg, b1 + extra)
     assert hi.n_items >= lo.n_items and hi.wire_bytes >= lo.wire_bytes

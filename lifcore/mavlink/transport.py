@@ -123,7 +123,12 @@ class CaptureTransport:
 
 
 class UdpTransport:
-    """A UDP socket: fixed peer (udpout) or the last peer heard (udpin)."""
+    """A UDP socket: fixed peer (udpout) or the last peer heard (udpin).
+
+    ``last_source`` is the address the latest datagram came from, so a receiver can tell senders
+    apart; :meth:`pin_peer` fixes the peer of a udpin socket (replies no longer follow whoever
+    spoke last: a pose source pins it to its autopilot).
+    """
 
     is_datagram = True
 
@@ -133,8 +138,16 @@ class UdpTransport:
         if bind is not None:
             self.sock.bind(bind)
         self.peer = peer
+        self._udpout = peer is not None
         self._fixed_peer = peer is not None
         self.dropped_no_peer = 0  # sends before any peer was heard (udpin)
+        self.last_source: tuple[str, int] | None = None
+
+    def pin_peer(self, addr: tuple[str, int]) -> None:
+        """udpin: send to ``addr`` from now on, whoever else is heard. udpout keeps the peer it was given."""
+        if not self._udpout:
+            self.peer = (addr[0], addr[1])
+            self._fixed_peer = True
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -158,6 +171,7 @@ class UdpTransport:
             data, addr = self.sock.recvfrom(MAX_DATAGRAM)
         except (ConnectionRefusedError, ConnectionResetError):
             return b""
+        self.last_source = addr
         if not self._fixed_peer:
             self.peer = addr
         return data
