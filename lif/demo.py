@@ -1,6 +1,6 @@
 """``lif demo``: the whole swarm on this machine, end to end, on an embedded default scene.
 
-    lif demo            # ~1-3 min: writes out/demo/ (report.json, bev.png, gcs.sqlite, logs/)
+    lif demo            # ~30 s (55 s the first time): writes out/demo/ (report.json, bev.png, gcs.sqlite, logs/)
 
 What runs, each a separate process on loopback: the radio emulator (5 UAVs, one intruder slot and
 the ground station), the ground station (``lif gcs run``: SQLite store and the live page), five edge
@@ -13,13 +13,18 @@ boxes against the scene's ground truth (the nodes' prediction logs, every UAV as
 station's aggregate mAP (from its database), bytes per UAV per frame on the wire vs the paper's
 formula, stage latencies, packets lost and rejected, and BEV pictures. Ctrl-C, or any process
 failing, stops every process and says which one failed and why.
+
+UAVs are named by their MAVLink system id wherever a person reads them (UAV 1..5: the report, the process and
+log names ``uav1``..``uav5``, the radio's link table, the live page); ``node.uav_index`` is that id minus one.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -40,6 +45,14 @@ N_UAVS = 5
 INTRUDER_SYSID = 77
 DEMO_SCENE = 1
 STOP_TIMEOUT_S = 8.0
+CAPTURE_JOIN_S = 130.0  # chromium_capture's two Chromium runs, 60 s each at most
+# measured for issue 14 on a 2-core machine (wall clock of `lif demo`): what `lif demo --help` says to expect
+DEMO_TIME = "about 30 s on 2 cores once the scene is rendered, about 55 s the first time (it renders the scene)"
+
+
+def uav_name(u: int) -> str:
+    """The name people read for UAV index ``u``: its system id (``uav1`` for index 0), as the live page shows."""
+    return f"uav{u + 1}"
 
 
 class ChildFailedError(RuntimeError):
@@ -346,13 +359,13 @@ def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int
     playback_s = frames * 0.5 / speed
     budget_s = playback_s + 45.0
     try:
-        radio = sup.start("radio", ["sim", "radio", "--uavs", str(N_UAVS + 1), "--gcs", "--base-port",
+        radio = sup.start("radio", ["sim", "radio", "--uavs", str(N_UAVS), "--intruder", "--gcs", "--base-port",
                                     str(ports.radio_base), "--duration", str(budget_s + 20)])
         gcs = sup.start("gcs", ["gcs", "run", "--listen", f"udpout:127.0.0.1:{ports.gcs}", "--key", str(key),
                                 "--db", str(out / "gcs.sqlite"), "--http-port", str(http_port), "--dataset",
                                 str(dataset), "--scene", str(DEMO_SCENE), "--duration", str(budget_s + 15),
                                 "--sse-stream-s", "1", "--http-token-file", str(token_file)])
-        nodes = [sup.start(f"uav{u}", node_args(u, logs, dataset, key, ports, budget_s)) for u in range(N_UAVS)]
+        nodes = [sup.start(uav_name(u), node_args(u, logs, dataset, key, ports, budget_s)) for u in range(N_UAVS)]
         _wait_for(lambda: all("ready:" in n.log.read_text(errors="replace") for n in nodes), 90, sup,
                   "the nodes to load their models")
         replay = sup.start("replay", ["sim", "replay", "--dataset", str(dataset), "--scene", str(DEMO_SCENE),
@@ -371,7 +384,7 @@ def run_demo(out: Path, dataset: Path, frames: int, speed: float, http_port: int
         raise
     finally:
         sup.stop_all()
-    report = build_report(out, dataset, logs, sup, http_port, time.monotonic() - t_start)
+    report = build_report(out, dataset, logs, sup, http_port, time.monotonic() - t_start, frames)
     report["live_page_drawn"] = live_capture or {}
     (out / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     return report
@@ -388,8 +401,8 @@ def _fresh_logs(out: Path) -> Path:
 
 def node_args(u: int, logs: Path, dataset: Path, key: Path, ports: Ports, budget_s: float) -> list[str]:
     """``lif edge run`` of UAV ``u``: the shipped models on the demo scene, its radio slot and autopilot."""
-    sets = {"node.uav_index": u, "node.log_path": logs / f"uav{u}.jsonl",
-            "node.predictions_path": logs / f"uav{u}_predictions.jsonl", "models.threads": 1,
+    sets = {"node.uav_index": u, "node.log_path": logs / f"{uav_name(u)}.jsonl",
+            "node.predictions_path": logs / f"{uav_name(u)}_predictions.jsonl", "models.threads": 1,
             "camera.dataset": dataset, "camera.split": "val", "camera.scene": DEMO_SCENE,
             "radio.key_file": key, "radio.url": f"udpout:127.0.0.1:{ports.radio_base + u}",
             "autopilot.url": f"udpin:127.0.0.1:{ports.autopilot_base + u}", "autopilot.silent_timeout_s": 60,
@@ -400,33 +413,74 @@ def node_args(u: int, logs: Path, dataset: Path, key: Path, ports: Ports, budget
     return args
 
 
+def _frames_logged(logs: Path) -> int:
+    """UAV-frames the nodes have finished so far (their log lines)."""
+    return sum(len(_jsonl(logs / f"{uav_name(u)}.jsonl")) for u in range(N_UAVS))
+
+
 def _follow_replay(sup: Supervisor, replay: Child, logs: Path, expected: int, playback_s: float, ports: Ports,
                    http_port: int, out: Path, live_token: str) -> dict[str, Any] | None:
     """Watch the nodes' logs until the replay is over and their frames are in (a progress bar); meanwhile the
-    intruder sends once the first frames are done, and the live page is captured mid-replay."""
+    intruder sends once the first frames are done, and the live page is captured mid-replay (in a thread, so the
+    bar keeps moving while Chromium loads the page)."""
+    import threading
+
     from tqdm import tqdm
 
     bar = tqdm(total=expected, desc="swarm frames", unit="UAV-frame")
     done = 0
     sent_intruder = False
-    live_capture: dict[str, Any] | None = None
+    captured: list[dict[str, Any]] = []  # the capture thread's result
+    capture: threading.Thread | None = None
+    url = f"http://127.0.0.1:{http_port}/?token={live_token}"
+
+    def start_capture() -> threading.Thread:
+        t = threading.Thread(target=lambda: captured.append(_capture_live(url, out)), daemon=True,
+                             name="live-page capture")
+        t.start()
+        return t
+
     t_end = time.monotonic() + playback_s + 30
-    while time.monotonic() < t_end:  # bounded by t_end
-        sup.check()
-        n = sum(len(_jsonl(logs / f"uav{u}.jsonl")) for u in range(N_UAVS))
-        bar.update(n - done)
-        done = n
-        if not sent_intruder and done >= N_UAVS:
-            _send_intruder(ports.intruder)
-            sent_intruder = True
-        if live_capture is None and http_port and done >= 3 * N_UAVS:  # mid-replay: objects, trails, GT
-            live_capture = _capture_live(f"http://127.0.0.1:{http_port}/?token={live_token}", out)
-        if replay.proc.poll() is not None and (done >= expected or time.monotonic() > t_end - 25):
-            time.sleep(2.0)  # the last frames' deadlines
-            break
-        time.sleep(0.3)
-    bar.close()
-    return live_capture
+    try:
+        while time.monotonic() < t_end:  # bounded by t_end
+            sup.check()
+            done = _advance(bar, done, _frames_logged(logs))
+            if not sent_intruder and done >= N_UAVS:
+                _send_intruder(ports.intruder)
+                sent_intruder = True
+            if capture is None and http_port and done >= 3 * N_UAVS:  # mid-replay: objects, trails, GT
+                capture = start_capture()
+            if replay.proc.poll() is not None and (done >= expected or time.monotonic() > t_end - 25):
+                time.sleep(2.0)  # the last frames' deadlines
+                break
+            time.sleep(0.3)
+        if capture is None and http_port and done:  # a short run: the page still shows its last instant
+            capture = start_capture()
+        if capture is not None and capture.is_alive():  # the station must serve the page until Chromium is done
+            bar.set_postfix_str("waiting for the live page's screenshot")
+            capture.join(CAPTURE_JOIN_S)
+        done = _advance(bar, done, _frames_logged(logs))
+        finish_bar(bar, done, expected)
+    finally:
+        bar.close()
+    return captured[0] if captured else None
+
+
+def _advance(bar: Any, done: int, n: int) -> int:
+    """Move ``bar`` from ``done`` to ``n``; returns ``n``."""
+    bar.update(n - done)
+    return n
+
+
+def finish_bar(bar: Any, done: int, expected: int) -> None:
+    """End the bar at 100 % of what the run did: keyframes a node could not process (no pose for them: here the
+    first and the last) are not coming, so the total becomes what the nodes did, and the bar says how many not."""
+    if 0 < done < expected:
+        bar.total = done
+        bar.set_postfix_str(f"{expected - done} of {expected} not processed: see the report", refresh=False)
+    else:
+        bar.set_postfix_str("", refresh=False)
+    bar.refresh()
 
 
 def _capture_live(url: str, out: Path) -> dict[str, Any]:
@@ -434,7 +488,7 @@ def _capture_live(url: str, out: Path) -> dict[str, Any]:
     from gcs.web import CHROMIUM, chromium_capture
 
     if not CHROMIUM.exists():
-        return {"skipped": f"{CHROMIUM} is not installed"}
+        return {"skipped": f"{CHROMIUM} is not installed"}  # said in the report, with how to get it
     import tempfile
 
     try:
@@ -444,13 +498,55 @@ def _capture_live(url: str, out: Path) -> dict[str, Any]:
         return {"error": str(exc)}
 
 
-def build_report(out: Path, dataset: Path, logs: Path, sup: Supervisor, http_port: int, wall_s: float) -> dict:
+# What a node's cumulative counters (edge.node.EdgeNode.drops: rx_*, inbox_*, dropped_*) mean to a person. A
+# radio is shared, so each node hears the others' reports to the ground station and ignores them: normal work,
+# not a loss, and printed apart from what was really refused or lost.
+IGNORED_BY_DESIGN = frozenset({"inbox_fused_for_gcs", "inbox_own"})  # peers' LIF_FUSED_BOXES, our own echoes
+
+
+def classify_counters(counters: dict[str, int]) -> dict[str, dict[str, int]]:
+    """A node's drop counters by meaning: ``rejected`` packets (signed link, decoder), ``not_processed`` camera
+    frames by reason, ``discarded`` peer messages (stale, duplicate, evicted, ...) and ``ignored`` messages that
+    were never for this node (:data:`IGNORED_BY_DESIGN`)."""
+    out: dict[str, dict[str, int]] = {"rejected": {}, "not_processed": {}, "discarded": {}, "ignored": {}}
+    for k, v in sorted(counters.items()):
+        if not v or k == "frames_dropped":  # frames_dropped: the sum of the dropped_* reasons
+            continue
+        if k in IGNORED_BY_DESIGN:
+            out["ignored"][k.removeprefix("inbox_")] = v
+        elif k.startswith("rx_"):
+            out["rejected"][k.removeprefix("rx_")] = v
+        elif k.startswith("dropped_"):
+            out["not_processed"][k.removeprefix("dropped_")] = v
+        else:
+            out["discarded"][k.removeprefix("inbox_")] = v
+    return out
+
+
+_NODE_SUMMARY = re.compile(r"^lif edge: \d+ frames in .*?; dropped (\{[^}]*\})", re.MULTILINE)
+
+
+def frames_not_processed(node_log: str) -> dict[str, int] | None:
+    """The camera frames a node did not process, by reason, from its exit summary (``lif edge: N frames in ...;
+    dropped {...}``): unlike its last frame log line, it counts the frames after its last processed one too."""
+    found = _NODE_SUMMARY.findall(node_log)
+    if not found:
+        return None
+    try:
+        counts = ast.literal_eval(found[-1])
+    except (ValueError, SyntaxError):
+        return None
+    return {str(k): int(v) for k, v in counts.items()} if isinstance(counts, dict) else None
+
+
+def build_report(out: Path, dataset: Path, logs: Path, sup: Supervisor, http_port: int, wall_s: float,
+                 keyframes: int = 0) -> dict:
     """The end-of-demo report from the processes' outputs (printed and written to OUT/report.json)."""
     from gcs.store import GcsStore
     from lifcore.mavlink.sizes import paper_bytes
 
-    preds = [p for u in range(N_UAVS) for p in _jsonl(logs / f"uav{u}_predictions.jsonl")]
-    lines = {u: _jsonl(logs / f"uav{u}.jsonl") for u in range(N_UAVS)}
+    preds = [p for u in range(N_UAVS) for p in _jsonl(logs / f"{uav_name(u)}_predictions.jsonl")]
+    lines = {u: _jsonl(logs / f"{uav_name(u)}.jsonl") for u in range(N_UAVS)}
     report: dict[str, Any] = {"wall_s": round(wall_s, 1), "edge": score_predictions(dataset, preds, out, lines),
                               "gcs": score_gcs(dataset, out / "gcs.sqlite", preds)}
     per_uav = {}
@@ -458,9 +554,15 @@ def build_report(out: Path, dataset: Path, logs: Path, sup: Supervisor, http_por
     for u, ls in lines.items():
         wire = [r["bytes_out"].get("request", 0) + r["bytes_out"].get("answer", 0) for r in ls]
         paper = [paper_bytes(r["sent_centres"], r["sent_boxes"]) for r in ls]
-        per_uav[f"uav{u}"] = {"frames": len(ls), "wire_bytes_per_frame": float(np.mean(wire)) if wire else 0.0,
-                              "paper_bytes_per_frame": float(np.mean(paper)) if paper else 0.0,
-                              "drops": ls[-1]["drops"] if ls else {}}
+        counters = dict(ls[-1]["drops"]) if ls else {}
+        uav = {"sysid": u + 1, "frames": len(ls), "keyframes": keyframes,
+               "wire_bytes_per_frame": float(np.mean(wire)) if wire else 0.0,
+               "paper_bytes_per_frame": float(np.mean(paper)) if paper else 0.0, **classify_counters(counters)}
+        node = next((c for c in sup.children if c.name == uav_name(u)), None)
+        final = frames_not_processed(node.log.read_text(errors="replace")) if node else None
+        if final is not None:  # the exit summary also has the frames after the last logged one
+            uav["not_processed"] = final
+        per_uav[uav_name(u)] = uav
         for r in ls:
             for k, v in r["latency_ms"].items():
                 stages.setdefault(k, []).append(v)
@@ -501,10 +603,17 @@ def format_report(r: dict[str, Any]) -> str:
     g = r.get("gcs") or {}
     if g:
         rows.append(f"  ground station aggregate ({g['frames']} instants): mAP {g['mAP']:.3f} NDS {g['NDS']:.3f}")
-    rows.append("  bytes to peers per UAV-frame on the wire (signed MAVLink) vs the paper's 12 K + 32 K^ formula:")
-    for name, u in r["uavs"].items():
-        rows.append(f"    {name}: {u['frames']} frames, {u['wire_bytes_per_frame']:,.0f} B vs paper "
-                    f"{u['paper_bytes_per_frame']:,.0f} B; drops {u['drops'] or 'none'}")
+    rows.append("  per UAV (UAV n: MAVLink system id n), frames processed, bytes to peers per frame on the wire "
+                "(signed MAVLink) vs the paper's 12 K + 32 K^ formula:")
+    rows += [f"    {uav_line(u)}" for u in r["uavs"].values()]
+    if any(u.get("rejected") for u in r["uavs"].values()):
+        rows.append("    (packets rejected: the demo's intruder sends one forged and one unsigned packet; every UAV "
+                    "hears them as well as the station)")
+    ignored = sorted(u["ignored"]["fused_for_gcs"] for u in r["uavs"].values()
+                     if u.get("ignored", {}).get("fused_for_gcs"))
+    if ignored:
+        rows.append(f"    (each UAV also heard the others' reports to the ground station, {ignored[0]}-{ignored[-1]} "
+                    "messages, and ignored them, as it should: not a loss)")
     lat = r["latency_ms"]
     rows.append("  latency ms (p50 / p90): " + ", ".join(
         f"{k} {v['p50']:.0f}/{v['p90']:.0f}" for k, v in lat.items() if k in (
@@ -512,7 +621,8 @@ def format_report(r: dict[str, Any]) -> str:
     if r.get("gcs_summary"):
         rows.append("  " + r["gcs_summary"])
     if r.get("gcs_store"):
-        rows.append(f"  store: {r['gcs_store']}")
+        names = {"uav_status": "UAV statuses", "intruder_messages_stored": "messages of the intruder"}
+        rows.append("  store: " + ", ".join(f"{v} {names.get(k, k)}" for k, v in r["gcs_store"].items()))
     if e.get("submissions"):
         rows.append(f"  check: lif eval --pred {e['submissions']['fused']} --dataset {r['dataset']} --split val")
     rows.append(f"  BEV picture: {r['bev_picture']}; database: {r['database']}; report: {r['report']}")
@@ -521,7 +631,34 @@ def format_report(r: dict[str, Any]) -> str:
         seen = (f"; headless Chromium saw {drawn.get('objects')} objects, {drawn.get('uavs')} UAVs, "
                 f"{drawn.get('gt')} GT boxes drawn ({drawn.get('screenshot')})") if "objects" in drawn else ""
         rows.append(f"  the live page was at {r['live_page']} (served while the demo ran){seen}")
+        if "skipped" in drawn or "error" in drawn:
+            rows.append("  " + screenshot_missing_line(drawn))
     return "\n".join(rows)
+
+
+def _counts(c: dict[str, int]) -> str:
+    return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in c.items())
+
+
+def uav_line(u: dict[str, Any]) -> str:
+    """One UAV's row of the report: frames, bytes, and what it refused or lost, by name (ignored traffic apart)."""
+    of = f" of {u['keyframes']} keyframes" if u.get("keyframes") else ""
+    row = (f"UAV {u['sysid']}: {u['frames']} frames{of}, {u['wire_bytes_per_frame']:,.0f} B vs paper "
+           f"{u['paper_bytes_per_frame']:,.0f} B")
+    for key, what in (("not_processed", "not processed"), ("rejected", "packets rejected"),
+                      ("discarded", "peer messages discarded")):
+        if u.get(key):
+            row += f"; {what}: {_counts(u[key])}"
+    return row
+
+
+def screenshot_missing_line(drawn: dict[str, Any]) -> str:
+    """Why there is no ``live.png``, and how to get one (the README's first command installs no browser)."""
+    if "skipped" in drawn:
+        return (f"live page screenshot skipped: {drawn['skipped']}; for live.png install Chromium (Debian: "
+                "`sudo apt-get install chromium`; `bash tests/run.sh` does it when run as root) and run `lif demo` "
+                "again")
+    return f"live page screenshot failed: {drawn.get('error')}"
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -530,6 +667,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=10, help="keyframes of the scene to play (0.5 s apart)")
     parser.add_argument("--speed", type=float, default=0.5, help="replay speed (the 5 nodes share 2 cores here)")
     parser.add_argument("--http-port", type=int, default=8765, help="port of the ground station's live page")
+    parser.epilog = (f"Runs the radio emulator, the ground station, {N_UAVS} edge nodes and the replay autopilots on "
+                     f"this machine and prints a report; {DEMO_TIME}.")
     parser.set_defaults(func=main)
 
 

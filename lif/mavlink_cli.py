@@ -45,7 +45,10 @@ def _keygen(args: argparse.Namespace) -> int:
 
     try:
         generate_key_file(args.path, overwrite=args.force)
-    except (FileExistsError, OSError) as exc:
+    except FileExistsError:  # the library's message names its own overwrite=True; here the switch is --force
+        raise CliError(f"key file {args.path} exists; pass --force to replace it (every vehicle and the ground "
+                       "station then need the new file)") from None
+    except OSError as exc:
         raise CliError(str(exc)) from None
     print(f"wrote {args.path} (mode 0600); copy it to every vehicle and the ground station of this swarm")
     return 0

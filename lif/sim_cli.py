@@ -2,6 +2,7 @@
 
     lif sim replay --dataset data/uav3d --scene 1 [--speed 1] [--base-port 14540]
     lif sim radio --uavs 5 --gcs --latency-ms 20 --loss 0.05 --burst 3 --rate-kbps 250
+    lif sim radio --uavs 5 --intruder --gcs        # node k at BASE_PORT + k: uav1..uav5, intruder, gcs
     lif sim pose-accuracy [--rate-hz 50]
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -38,9 +40,12 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     r = sub.add_parser("radio", help="loopback UDP radio mesh with latency, loss, bursts and a rate cap",
                        description="Node k sends to and receives from 127.0.0.1:BASE_PORT + k (vehicles first, "
-                                   "then the GCS); every packet reaches every other node through its link model.")
+                                   "then the intruder, then the GCS); every packet reaches every other node "
+                                   "through its link model.")
     r.add_argument("--uavs", type=int, default=5, help="number of vehicles (default 5)")
-    r.add_argument("--gcs", action="store_true", help="add a ground-station node after the vehicles")
+    r.add_argument("--intruder", action="store_true",
+                   help="add a node named intruder after the vehicles (an attacker's radio, for tests and the demo)")
+    r.add_argument("--gcs", action="store_true", help="add a ground-station node after the vehicles (and intruder)")
     r.add_argument("--base-port", type=int, default=15600, help="emulator port of node 0 (default 15600)")
     r.add_argument("--latency-ms", type=float, default=5.0)
     r.add_argument("--jitter-ms", type=float, default=0.0)
@@ -76,6 +81,20 @@ def _origin(text: str | None) -> GeoOrigin:
         raise CliError(f"--origin {text!r}: {exc} (use LAT,LON,ALT in degrees and metres)") from None
 
 
+def _missing_scene(dataset: str, scene: str, split: str, shown: int = 8) -> str:
+    """Why ``--scene`` is not playable, with the scenes the dataset does hold (in every split: the scene number
+    picks the split, so the split searched alone often has none)."""
+    from lifcore.uav3d.reader import scenes_by_split
+
+    found = scenes_by_split(dataset)
+    if not found:
+        return f"scene {scene!r} is not in {dataset}: it holds no scene in any split (write one with `lif data synth`)"
+    names = sorted(f"{name} ({sp})" for sp, in_split in found.items() for name in in_split)
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return (f"scene {scene!r} is not in the {split} split of {dataset}; the scenes it holds: "
+            f"{', '.join(names[:shown])}{more}")
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from lif.errors import CliError
     from lifcore.uav3d import layout
@@ -95,12 +114,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
         split = layout.split_of_scene(numbers[0])
     try:
         ds = Uav3dDataset(args.dataset, split)
-    except (FileNotFoundError, ValueError) as exc:
+    except FileNotFoundError as exc:
+        if not Path(args.dataset).is_dir():
+            raise CliError(str(exc)) from None
+        raise CliError(_missing_scene(args.dataset, args.scene, split)) from None
+    except ValueError as exc:
         raise CliError(str(exc)) from None
     samples = scene_samples(ds, args.scene)
     if not samples:
-        shown = ", ".join(ds.scene_names[:8])
-        raise CliError(f"scene {args.scene!r} is not in the {split} split of {args.dataset} (it has: {shown} ...)")
+        raise CliError(_missing_scene(args.dataset, args.scene, split))
     tracks = tracks_from_samples(samples)
     swarm = ReplaySwarm(tracks, host=args.host, base_port=args.base_port, speed=args.speed, loop=args.loop,
                         origin=origin)
@@ -123,7 +145,9 @@ def cmd_radio(args: argparse.Namespace) -> int:
     from lifcore.link_model import LinkParams
     from sim_link.radio.emulator import RadioEmulator
 
-    names = [f"uav{k + 1}" for k in range(args.uavs)] + (["gcs"] if args.gcs else [])
+    # vehicles are named by their system id (uav1 = sysid 1), as the live page and the demo's report name them
+    names = [f"uav{k + 1}" for k in range(args.uavs)] + (["intruder"] if args.intruder else []) + \
+        (["gcs"] if args.gcs else [])
     rate = math.inf if args.rate_kbps <= 0 else args.rate_kbps * 1000.0 / 8.0
     common = dict(latency_ms=args.latency_ms, jitter_ms=args.jitter_ms, duplicate=args.duplicate,
                   reorder=args.reorder, reorder_delay_ms=args.reorder_delay_ms, rate_bytes_s=rate)

@@ -5,23 +5,36 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# The installs are quiet (-q) and take a minute or two: one line per phase says what is going on.
+say() { echo "tests/run.sh: $*"; }
+
 if [ -z "${VIRTUAL_ENV:-}" ]; then
-  [ -d .venv ] || python3 -m venv .venv
+  if [ ! -d .venv ]; then
+    say "creating .venv"
+    python3 -m venv .venv
+  fi
   # shellcheck disable=SC1091
   . .venv/bin/activate
 fi
+say "upgrading pip in $(dirname "$(dirname "$(command -v python)")")"
 python -m pip install -q --upgrade pip >/dev/null
+say "installing the project with its test tools and torch (.[dev,train]; the longest step)"
 python -m pip install -q -e '.[dev,train]'
 # The official nuScenes devkit is the reference for the format and the metrics.
 # Its pins fight numpy 2, so it goes in without its dependencies, plus what it
 # really imports (tests/requirements-devkit.txt).
+say "installing the official nuScenes devkit (tests/requirements-devkit.txt)"
 python -m pip install -q --no-deps -r tests/requirements-devkit.txt
 # The live page is tested in real headless Chromium (Debian's package); as root on Debian, install it.
 if ! command -v chromium >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  say "installing Chromium (apt-get) for the live-page tests"
   (apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && \
     apt-get install -y -q chromium >/dev/null 2>&1; }) || echo "tests/run.sh: could not install chromium" >&2
+elif ! command -v chromium >/dev/null 2>&1; then
+  say "no Chromium and not root on Debian: the live-page browser tests will be skipped"
 fi
 
+say "running pytest (about 5 minutes on 2 cores)"
 set +e
 python -m pytest -q -p no:cacheprovider "$@"
 rc=$?

@@ -110,3 +110,72 @@ def test_ctrl_c_stops_every_process(demo, tmp_path):
     assert "interrupted" in err
     time.sleep(0.5)
     assert len(_pids(out)) >= 7 and not [p for p in _pids(out) if _alive(p)]
+
+
+# --- the report a newcomer reads (no processes: its functions on hand-made inputs) ---------------------------------
+
+
+def test_report_names_uavs_by_sysid_and_does_not_call_ignored_traffic_a_drop():
+    from lif.demo import classify_counters, format_report, uav_line
+
+    counters = {"dropped_no_pose": 1, "frames_dropped": 1, "inbox_fused_for_gcs": 350, "rx_bad_signature": 1,
+                "rx_unsigned": 1, "inbox_stale": 2}
+    c = classify_counters(counters)
+    assert c == {"rejected": {"bad_signature": 1, "unsigned": 1}, "not_processed": {"no_pose": 1},
+                 "discarded": {"stale": 2}, "ignored": {"fused_for_gcs": 350}}
+    u = {"sysid": 1, "frames": 8, "keyframes": 10, "wire_bytes_per_frame": 1687.0, "paper_bytes_per_frame": 3964.0, **c}
+    line = uav_line(u)
+    assert line.startswith("UAV 1: 8 frames of 10 keyframes, 1,687 B vs paper 3,964 B")
+    assert "not processed: no pose 1" in line and "packets rejected: bad signature 1, unsigned 1" in line
+    assert "peer messages discarded: stale 2" in line
+    assert "350" not in line and "{" not in line and "fused_for_gcs" not in line
+    text = format_report({"wall_s": 30.0, "uavs": {"uav1": u}, "latency_ms": {}, "bev_picture": "", "database": "",
+                          "report": ""})
+    assert "350 messages, and ignored them" in text and "not a loss" in text and "uav0" not in text
+
+
+def test_node_exit_summary_gives_the_frames_after_its_last_log_line():
+    from lif.demo import frames_not_processed
+
+    log = ("node 1 running\nlif edge: 8 frames in 17.5 s (stopped); dropped {'no_pose': 2}; link {'accepted': 778}; "
+           "inbox {'fused_for_gcs': 433}\n")
+    assert frames_not_processed(log) == {"no_pose": 2}
+    assert frames_not_processed("lif edge: 9 frames in 1.0 s (stopped); dropped none; link {}; inbox {}") is None
+    assert frames_not_processed("killed before its summary") is None
+
+
+def test_a_run_without_chromium_says_the_screenshot_was_skipped_and_how_to_get_it():
+    from lif.demo import format_report
+
+    r = {"wall_s": 30.0, "uavs": {}, "latency_ms": {}, "bev_picture": "", "database": "", "report": "",
+         "live_page": "http://127.0.0.1:8765/", "live_page_drawn": {"skipped": "/usr/bin/chromium is not installed"}}
+    skipped = [ln for ln in format_report(r).splitlines() if "screenshot" in ln]
+    assert len(skipped) == 1 and "skipped: /usr/bin/chromium is not installed" in skipped[0]
+    assert "apt-get install chromium" in skipped[0] and "lif demo" in skipped[0]
+    r["live_page_drawn"] = {"objects": 3, "uavs": 5, "gt": 4, "screenshot": "out/demo/live.png"}
+    assert "skipped" not in format_report(r)
+
+
+def test_the_progress_bar_ends_at_100_percent_of_what_the_nodes_did():
+    import io
+
+    from tqdm import tqdm
+
+    from lif.demo import finish_bar
+
+    sink = io.StringIO()
+    bar = tqdm(total=50, file=sink, desc="swarm frames")
+    bar.update(40)  # the first and last keyframes of each of 5 UAVs had no pose
+    finish_bar(bar, 40, 50)
+    bar.close()
+    last = sink.getvalue().replace("\r", "\n").strip().splitlines()[-1]
+    assert "100%" in last and "40/40" in last and "10 of 50 not processed" in last
+
+
+def test_demo_help_says_how_long_it_takes_here():
+    from lif.cli import build_parser
+    from lif.demo import DEMO_TIME
+
+    sub = build_parser()._subparsers._group_actions[0].choices["demo"]
+    text = sub.format_help()
+    assert "1-3 min" not in text and DEMO_TIME.split(",")[0] in " ".join(text.split())

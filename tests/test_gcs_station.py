@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from gcs.station import GroundStation
 from gcs.store import GcsStore
@@ -113,6 +114,25 @@ def test_parts_in_any_order_duplicated_or_lost_give_the_frame_of_what_arrived():
     lost, (agg3,) = run([2, 0], 1)  # part 1 never arrived: its 23 cars are missing, the others are there
     assert lost.counters["incomplete_frames"] == 1 and len(agg3.objects) == 50 - 23
     assert lost.uavs[3].frames == 1 and agg3.uavs == (3,)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14 item 8: gcs/station.py GroundStation._add_part returns on a late "
+                   "part before stats.seqs.add(h.frame_seq), so a frame that arrived late counts as lost on the live "
+                   "page; the fix moves the seqs lines above the late check (then remove this mark)")
+def test_a_late_frame_is_late_not_lost_in_the_live_panel():
+    """The live page showed 12.5 % loss for a UAV whose radio lost nothing: 1 of its 8 frames came after its
+    instant had closed (5 nodes on 2 cores). Late frames are counted as ``late``; ``loss_pct`` is the radio's."""
+    sink = CaptureTransport()
+    uav = SecureLink(sink, KEY, 0, 2, 191)  # one link, so the datagrams are signed in the order they arrive
+    station = GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), clock_us=lambda: T0 + 5_000_000)
+    box = np.array([[10.0, 0.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
+    for seq in (0, 2, 1, 3):  # frame 1 comes after frame 2's instant has closed
+        for m in codec.encode_fused_boxes(box, [0.8], (0.0, 0.0), T0 + seq * 1_000_000, seq):
+            uav.send(m)
+        station.receive(sink.sent[-1])
+        station.close_due(force=True)
+    assert station.counters["late"] == 1
+    assert station.uavs[2].panel(T0 + 5_000_000)["loss_pct"] == 0.0
 
 
 def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path):

@@ -1,4 +1,5 @@
-"""The drone install has no torch: the CLI, the data path and the edge must not import it."""
+"""The install: the drone install has no torch (the CLI, the data path and the edge must not import it), and
+the project metadata installs without setuptools warnings."""
 
 import subprocess
 import sys
@@ -26,3 +27,22 @@ def test_core_data_and_edge_modules_import_without_torch():
             "edge.run", "edge.swarm", "lif.edge_cli", "lif.bench_edge", "lif.bench"]
     r = _run("import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods))
     assert r.returncode == 0, r.stderr
+
+
+def test_pyproject_metadata_applies_without_setuptools_deprecations(monkeypatch):
+    """`pip install -e .` printed setuptools' banner for `license = { text = ... }`; the SPDX string form is quiet."""
+    import warnings
+    from pathlib import Path
+
+    import pytest
+
+    pyprojecttoml = pytest.importorskip("setuptools.config.pyprojecttoml")
+    from setuptools.dist import Distribution
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)  # the package finder and the dynamic version are relative to the project
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        dist = pyprojecttoml.apply_configuration(Distribution(), root / "pyproject.toml")
+    assert not [str(w.message)[:200] for w in seen if "eprecat" in w.category.__name__ + str(w.message)]
+    assert getattr(dist.metadata, "license_expression", None) == "Apache-2.0"

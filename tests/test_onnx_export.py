@@ -243,7 +243,8 @@ def test_precision_bench_scores_torch_fp32_and_int8_on_the_same_split(tiny_run, 
 
 @pytest.mark.slow
 def test_shipped_onnx_models_are_what_lif_export_writes_from_the_shipped_weights(tmp_path):
-    """edge/models/default is `lif export --weights export/weights/default --int8` output, byte for byte."""
+    """edge/models/default is `lif export --weights export/weights/default --int8` output: the same graphs, and
+    weights within float rounding (not bytes: on another CPU the folding and calibration round differently)."""
     from edge.model_files import sha256_of
     from export.onnx_export import export_run
 
@@ -257,4 +258,40 @@ def test_shipped_onnx_models_are_what_lif_export_writes_from_the_shipped_weights
 
     export_run(ROOT / "export" / "weights" / "default", tmp_path, int8=True, stream=stream_samples)
     again = json.loads((tmp_path / "manifest.json").read_text())
-    assert [(f["file"], f["sha256"]) for f in again["files"]] == [(f["file"], f["sha256"]) for f in manifest["files"]]
+    assert [f["file"] for f in again["files"]] == [f["file"] for f in manifest["files"]]
+    for f in manifest["files"]:
+        assert_same_model(shipped / f["file"], tmp_path / f["file"])
+
+
+# what export's float arithmetic may differ by between CPUs (BN folding, calibration reductions): an AVX2 and an
+# AVX-512 machine gave up to 4.8e-7 on the encoder's weights (issue 14); an INT8 value may then round one step apart
+FLOAT_ATOL, FLOAT_RTOL, INT_ATOL = 1e-5, 1e-4, 1
+
+
+def assert_same_model(path_a: Path, path_b: Path) -> None:
+    """Two exports of one checkpoint: the same graph exactly (nodes, their inputs, outputs and attributes, the
+    graph's inputs and outputs), and the same initializers (names, shapes, dtypes) within the tolerances above."""
+    import onnx
+    from onnx import numpy_helper
+
+    a, b = onnx.load(str(path_a)), onnx.load(str(path_b))
+    assert a.opset_import == b.opset_import, path_a.name
+
+    def nodes(m):
+        return [(n.op_type, list(n.input), list(n.output), [x.SerializeToString() for x in n.attribute])
+                for n in m.graph.node]
+
+    assert nodes(a) == nodes(b), f"{path_a.name}: the graphs differ"
+    assert [i.SerializeToString() for i in a.graph.input] == [i.SerializeToString() for i in b.graph.input]
+    assert [o.SerializeToString() for o in a.graph.output] == [o.SerializeToString() for o in b.graph.output]
+    ta = {t.name: numpy_helper.to_array(t) for t in a.graph.initializer}
+    tb = {t.name: numpy_helper.to_array(t) for t in b.graph.initializer}
+    assert sorted(ta) == sorted(tb), f"{path_a.name}: the initializers differ"
+    for name, x in ta.items():
+        y = tb[name]
+        assert x.shape == y.shape and x.dtype == y.dtype, f"{path_a.name}:{name}"
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(y, x, rtol=FLOAT_RTOL, atol=FLOAT_ATOL, err_msg=f"{path_a.name}:{name}")
+        else:
+            diff = np.abs(x.astype(np.int64) - y.astype(np.int64))
+            assert diff.max(initial=0) <= INT_ATOL, f"{path_a.name}:{name} differs by {diff.max()}"

@@ -128,11 +128,21 @@ def _north_track(t0_ms: int, n: int, offset_m: float = 0.0) -> list[tuple[int, A
     return out
 
 
+def test_a_vehicle_that_stops_dead_is_not_rejected():
+    """A replay (or a landing) stops at its last position: the reported velocity steps from 10 m/s to 0 while the
+    positions stay where a real vehicle can be, so every sample is accepted (the demo's last keyframe needs them)."""
+    src = MavlinkPoseSource(_NullTransport(), target_system=1)
+    _feed(src, _north_track(1000, 50))  # 1.00 .. 1.98 s, at 19.8 m
+    _feed(src, [m for ms in range(2000, 2400, 20) for m in ((0, _local(ms, 19.9)), (0, _level(ms)))])  # then holds
+    assert src.counters["rejected_speed"] == 0 and src.counters["rejected_accel"] == 0
+    assert src.buffer.span_us[1] == 2_380_000
+
+
 def test_motion_gates_reject_jumps_no_multirotor_could_fly():
     src = MavlinkPoseSource(_NullTransport(), target_system=1)
     _feed(src, _north_track(1000, 50))  # 1.00 .. 1.98 s
     _feed(src, [(0, _local(2010, 19.9 + 700.0, vn=10.0))])  # 700 m in 30 ms
-    _feed(src, [(0, _local(2020, 20.2, vn=-10.0))])  # 10 -> -10 m/s in 40 ms: 500 m/s²
+    _feed(src, [(0, _local(2020, 20.2, east_m=1.5, vn=10.0))])  # 1.5 m sideways in 40 ms: ~1,900 m/s²
     _feed(src, [(0, lambda mav: mav.local_position_ned_encode(2030, 20.3, 0, -65, 41.0, 0, 0))])  # 41 m/s
     _feed(src, _north_track(2040, 10))
     assert src.counters["rejected_speed"] == 2 and src.counters["rejected_accel"] == 1

@@ -178,5 +178,8 @@ def test_cli_radio_runs_and_prints_the_link_table(capsys):
                  "--loss", "0.1", "--burst", "3"]) == 0
     out = capsys.readouterr().out
     assert "uav1->gcs" in out and "gcs->uav2" in out and "udpout:127.0.0.1:" in out
+    assert main(["sim", "radio", "--uavs", "2", "--intruder", "--gcs", "--base-port", "0", "--duration", "0.1"]) == 0
+    out = capsys.readouterr().out  # an intruder's slot is no third UAV (the demo's radio log had a "uav6")
+    assert "intruder->gcs" in out and "uav2->intruder" in out and "uav3" not in out
     assert main(["sim", "radio", "--uavs", "2", "--loss", "2", "--duration", "0.1", "--base-port", "0"]) == 2
     assert "loss" in capsys.readouterr().err

@@ -231,6 +231,20 @@ def test_cli_replay_names_a_missing_dataset(tmp_path, capsys):
     assert "--speed" in capsys.readouterr().err
 
 
+def test_cli_replay_of_a_missing_scene_lists_the_scenes_of_every_split(tmp_path, capsys):
+    from uav3d_fakes import fake_scene_source
+
+    from lif.cli import main
+    from sim_link.synth import generate_dataset
+
+    generate_dataset(tmp_path, scenes=[1], n_frames=2, seed=0, image_size=(64, 36), scene_source=fake_scene_source,
+                     progress=False)  # scene 1 only: a val scene
+    for scene, split in (("7", "train"), ("11", "test"), ("3", "val")):  # 7 and 11 pick splits with no scene here
+        assert main(["sim", "replay", "--dataset", str(tmp_path), "--scene", scene]) == 2
+        err = capsys.readouterr().err
+        assert f"not in the {split} split" in err and "the scenes it holds: scene_0001 (val)" in err, err
+
+
 def test_cli_pose_accuracy_prints_the_figure(capsys):
     from lif.cli import main
 

@@ -343,4 +343,14 @@ def test_lif_mavlink_keygen_writes_a_private_key(tmp_path, capsys):
 
     assert len(load_key(key)) == 32 and stat.S_IMODE(key.stat().st_mode) == 0o600
     assert main(["mavlink", "keygen", str(key)]) == 2  # never overwrites silently
-    assert "exists" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "exists" in err and "--force" in err and "overwrite=True" not in err  # the command's switch, not Python's
+    old = key.read_bytes()
+    assert main(["mavlink", "keygen", str(key), "--force"]) == 0 and key.read_bytes() != old
+
+
+def test_a_missing_key_file_names_the_command_that_makes_one(tmp_path):
+    with pytest.raises(KeyFileError) as exc:
+        load_key(tmp_path / "swarm.key")
+    assert f"lif mavlink keygen {tmp_path / 'swarm.key'}" in str(exc.value)
+    assert "generate_key_file" not in str(exc.value)  # a newcomer reads the message, not the Python API

@@ -4,7 +4,8 @@ Each position sample is compared with the last accepted one of the same stream, 
 autopilot's own time step ``dt`` (its stamps, not the arrival jitter):
 
 * speed: ``|p - p_ref| <= max_speed * dt + POSITION_SLACK_M`` and ``|v| <= max_speed``;
-* acceleration: ``|v - v_ref| <= max_accel * dt + VELOCITY_SLACK_M_S`` (the reported velocities).
+* acceleration: ``|p - (p_ref + v_ref dt)| <= max_accel dt² / 2 + POSITION_SLACK_M`` (the position the last
+  accepted state predicts; a reported velocity that steps, as a replay's does when it stops, is no violation).
 
 The slack covers estimator noise between two close samples. A 700 m jump in 30 ms fails the speed
 gate by four orders of magnitude; a real estimator reset (GPS regained, a few metres) fails it too,
@@ -32,7 +33,6 @@ from edge.pose.convert import TelemetryRejectedError
 DEFAULT_MAX_SPEED_M_S = 40.0
 DEFAULT_MAX_ACCEL_M_S2 = 30.0
 POSITION_SLACK_M = 1.0  # estimator noise and 1 cm GLOBAL_POSITION_INT steps, with room to spare
-VELOCITY_SLACK_M_S = 1.0
 REANCHOR_AFTER_US = 1_000_000
 
 
@@ -77,9 +77,13 @@ class MotionGate:
         jump = float(np.linalg.norm(s.xyz_m - ref.xyz_m))
         if jump > lim.max_speed_m_s * dt_s + POSITION_SLACK_M:
             return f"jumped {jump:.1f} m in {dt_s * 1000:.0f} ms (more than {lim.max_speed_m_s:g} m/s)"
-        dv = float(np.linalg.norm(s.vel_m_s - ref.vel_m_s))
-        if dv > lim.max_accel_m_s2 * dt_s + VELOCITY_SLACK_M_S:
-            return f"velocity changed {dv:.1f} m/s in {dt_s * 1000:.0f} ms (more than {lim.max_accel_m_s2:g} m/s²)"
+        # where the last accepted state says the vehicle can be: its position moved on at its velocity, give or
+        # take what the acceleration limit allows. On the positions, not on the reported velocities: a replay or
+        # a landing stops dead (its velocity steps to 0) while its positions stay where a real vehicle can be
+        miss = float(np.linalg.norm(s.xyz_m - (ref.xyz_m + ref.vel_m_s * dt_s)))
+        if miss > 0.5 * lim.max_accel_m_s2 * dt_s * dt_s + POSITION_SLACK_M:
+            return (f"landed {miss:.1f} m from where its last state puts it after {dt_s * 1000:.0f} ms "
+                    f"(more than {lim.max_accel_m_s2:g} m/s² allows)")
         return None
 
     def check(self, t_us: int, xyz_m: ArrayLike, vel_m_s: ArrayLike) -> bool:

@@ -114,7 +114,7 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     try:
         st = p.stat()
     except FileNotFoundError:
-        raise KeyFileError(f"signing key file {p} does not exist (create one with generate_key_file)") from None
+        raise KeyFileError(f"signing key file {p} does not exist (create one with `lif mavlink keygen {p}`)") from None
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"signing key file {p} is not a regular file")
     if st.st_mode & 0o077:

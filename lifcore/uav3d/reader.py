@@ -298,3 +298,17 @@ class Uav3dDataset:
     def n_boxes(self) -> int:
         """Annotations in this split (without building samples)."""
         return sum(len(self.index.ann_by_sample.get(rec["token"], [])) for rec, _, _ in self._entries)
+
+
+def scenes_by_split(root: str | Path) -> dict[str, list[str]]:
+    """The scenes of each split a dataset folder holds (``{"val": ["scene_0001"]}``); splits whose tables are
+    missing or hold no scene are left out, so an empty dict means no readable scene at all."""
+    found = {}
+    for split in layout.SPLITS:
+        try:
+            names = Uav3dDataset(root, split).scene_names
+        except (FileNotFoundError, ValueError):
+            continue
+        if names:
+            found[split] = names
+    return found
