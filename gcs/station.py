@@ -8,9 +8,13 @@ A slot is every UAV frame whose capture time lies within ``match_tolerance_ms`` 
 it closes when every UAV heard recently has reported, or ``frame_wait_ms`` after its first message.
 A frame older than the last committed instant is late: counted, stored nowhere. Every packet goes
 through the hardened signed receive path: forged, unsigned, replayed and malformed packets are
-counted and nothing they carried reaches the store. After a crash (even ``kill -9``) the station
-resumes from the store's last committed frame and tracker state, and from the signing marks stored
-with it: a datagram captured before the restart and sent again is rejected as a replay.
+counted (one reject per datagram, by reason) and nothing they carried reaches the store. A UDP link
+is drained in batches, a datagram's first bytes reject junk and unsigned frames before any HMAC or
+parse, and each source address has a budget for the rest (small until one of its frames verified),
+so a flood from one or many ports does not crowd out the UAVs; the heartbeat goes only to a source
+whose frame verified. After a crash (even ``kill -9``) the station resumes from the store's last
+committed frame and tracker state, and from the signing marks stored with it: a datagram captured
+before the restart and sent again is rejected as a replay.
 """
 
 from __future__ import annotations
@@ -29,8 +33,10 @@ from gcs.store import GcsStore, MessageRow, ObjectRow, StatusRow
 from lifcore.clock import now_us
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink import codec
+from lifcore.mavlink.admission import Source, SourceBudgets
 from lifcore.mavlink.collector import KEPT, FrameKey, PartCollector
-from lifcore.mavlink.secure_link import SecureLink
+from lifcore.mavlink.secure_link import REJECT_REASONS, SecureLink
+from lifcore.mavlink.transport import RECV_BATCH
 
 GCS_SYSID, GCS_COMPID = 255, 190
 HEARTBEAT_PERIOD_S = 1.0
@@ -40,10 +46,11 @@ RATE_WINDOW_S = 5.0
 TRAIL_POINTS = 40
 # UDP receive buffer the station asks for: every UAV reports the same instant, so 100 UAVs arrive as a burst of
 # ~200 datagrams within a few ms; Linux's default (208 KiB: ~200 datagrams of ~1 KiB kernel accounting each)
-# overflows and drops some. Linux grants twice the request (2 MiB: ~2000 datagrams, ~1 s at 100 UAVs) and caps it
-# at net.core.rmem_max (raise that with sysctl where it is lower); a bigger buffer would only turn an overload into
-# seconds of queueing instead of drops.
-RCVBUF_BYTES = 1 << 20
+# overflows and drops some. The buffer must also hold what a flood puts in it while the station commits an instant
+# (~10-80 ms, not reading): at ~50k datagrams/s that is up to ~4000 datagrams. Linux grants twice the request
+# (8 MiB: ~8000 datagrams) capped at twice net.core.rmem_max (raise that with sysctl where it is lower); a bigger
+# buffer would only turn a sustained overload into seconds of queueing instead of drops.
+RCVBUF_BYTES = 4 << 20
 # frames one slot holds: every UAV (sysid 1..255) reports once per instant, and a slot may take a few frames of a
 # UAV (those within match_tolerance_ms); beyond this, a flooding sender's oldest frames go first
 SLOT_MAX_FRAMES = 4 * 256
@@ -140,6 +147,8 @@ class GroundStation:
         self.history: deque[AggregatedFrame] = deque(maxlen=32)  # the latest instants (the store has them all)
         self.trails: dict[int, deque] = {}
         self.decode_rejects = codec.RejectCounters()
+        # per-source budgets for the checking work (a flooding source cannot starve the UAVs: lifcore.mavlink.admission)
+        self.budgets = SourceBudgets()
         self.last_error = ""
         self._next_hb = 0.0
         self._next_pub = 0.0
@@ -168,10 +177,17 @@ class GroundStation:
 
     # --- receive -----------------------------------------------------------------------------
 
-    def receive(self, data: bytes) -> None:
-        """Check and use one datagram (never raises on its content)."""
+    def receive(self, data: bytes, source: Source | None = None) -> None:
+        """Check and use one datagram from ``source`` (host, port; None: unknown), or a chunk of a byte stream on a
+        TCP or serial link (never raises on its content)."""
+        if self.link.transport.is_datagram:  # whole frames, one reject per bad datagram, budgets per source
+            msgs = self.link.accept_datagram(data, source, self.budgets)
+        else:
+            msgs = self.link.accept_frames(data)
+        if not msgs:  # what a flood mostly is: nothing more to do
+            return
         now = self.clock_us()
-        for msg, item in codec.decode_accepted(self.link.accept_frames(data), self.decode_rejects, self.counters):
+        for msg, item in codec.decode_accepted(msgs, self.decode_rejects, self.counters):
             raw = bytes(msg.get_msgbuf())
             sysid = int(msg.get_srcSystem())
             stats = self.uavs.get(sysid) or self.uavs.setdefault(sysid, UavLinkStats(sysid))  # built once
@@ -187,12 +203,12 @@ class GroundStation:
 
     def _add_part(self, part: codec.BoxesPart, raw: bytes, now: int, stats: UavLinkStats) -> None:
         h = part.header
+        stats.seqs.add(h.frame_seq)  # heard, even if late: the page's loss is the radio's; lateness is counted apart
+        if len(stats.seqs) > 4096:
+            stats.seqs = set(sorted(stats.seqs)[-2048:])
         if h.t_capture_us <= self.last_t_us:
             self.counters["late"] += 1
             return
-        stats.seqs.add(h.frame_seq)
-        if len(stats.seqs) > 4096:
-            stats.seqs = set(sorted(stats.seqs)[-2048:])
         stats.note_origin(h.origin_xy_world_m)
         slot = next((s for s in self.slots if abs(s.t_us - h.t_capture_us) <= self.tol_us), None)
         if slot is None:
@@ -298,20 +314,31 @@ class GroundStation:
             gt = [{"x": float(b[0]), "y": float(b[1]), "l": float(b[3]), "w": float(b[4]), "yaw": float(b[6])}
                   for b in self.gt_at(origins)] if origins else []
         link = self.link.counters()
-        rejected = sum(link[k] for k in ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed"))
         return {"t_us": agg.t_us if agg else t, "origin": {"lat": self.origin.lat_deg, "lon": self.origin.lon_deg},
                 "uavs": [st.panel(t) for _, st in sorted(self.uavs.items())], "objects": objects,
                 "trails": {str(k): list(v) for k, v in self.trails.items()}, "gt": gt,
-                "counters": {"accepted": link["accepted"], "rejected": rejected, **{k: link[k] for k in (
-                    "unsigned", "bad_signature", "replay", "malformed")}, **dict(self.counters)}}
+                "counters": {**self.link_counters(link), **dict(self.counters)}}
+
+    def link_counters(self, link: dict[str, int] | None = None) -> dict[str, int]:
+        """``accepted`` (frames), ``rejected`` (datagrams) and every reject reason of
+        :data:`~lifcore.mavlink.secure_link.REJECT_REASONS`, zeros included (the live page and the exit line)."""
+        link = self.link.counters() if link is None else link
+        reasons = {k: link[k] for k in REJECT_REASONS}
+        return {"accepted": link["accepted"], "rejected": sum(reasons.values()), **reasons}
 
     # --- loop ---------------------------------------------------------------------------------
 
     def step(self, timeout_s: float = 0.05) -> None:
-        """Receive for up to ``timeout_s``, close due slots, heartbeat and publish when due."""
-        data = self.link.transport.recv(timeout_s)
-        if data:
-            self.receive(data)
+        """Receive for up to ``timeout_s`` (every datagram already queued, up to RECV_BATCH), close due slots,
+        heartbeat and publish when due."""
+        recv_batch = getattr(self.link.transport, "recv_batch", None)
+        if recv_batch is not None:  # one wake-up drains a burst: a flood is read as fast as it is rejected
+            for data, source in recv_batch(timeout_s, RECV_BATCH):
+                self.receive(data, source)
+        else:
+            data = self.link.transport.recv(timeout_s)
+            if data:
+                self.receive(data)
         self.close_due()
         now = time.monotonic()
         if now >= self._next_hb:  # a GCS heartbeat: routers and the radio emulator learn where we are

@@ -5,10 +5,15 @@
 
     lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--json FILE]
 
+    lif bench gcs --flood 4000,47000,max [--flood-kind mix] [--flood-ports 4] [--uavs 4] [--duration 3]
+
 ``edge``: one UAV's full LIF frame (perceive, request, answer selection, fusion) per runtime backend:
 latency per stage, Hz, peak memory and achieved GFLOP/s (see :mod:`lif.bench_edge`).
 ``gcs``: the ground station on one core against N simulated UAVs sending signed fused results over loopback:
 ingest rate, arrival-to-commit p50/p99, CPU, kernel drops, where it falls behind (see :mod:`lif.bench_gcs`).
+``gcs --flood``: a live ``lif gcs run`` flooded with unsigned, junk or forged datagrams at each rate while a few
+UAVs send signed frames: genuine frames stored of those sent, and the rate at which loss starts
+(see :mod:`lif.bench_gcs_flood`).
 """
 
 from __future__ import annotations
@@ -54,9 +59,12 @@ def register(parser: argparse.ArgumentParser) -> None:
                                    "parts per frame + 1 LIF_NODE_STATUS/s) over loopback to a ground station "
                                    "pinned to one core: ingest rate, arrival-to-commit p50/p99, station CPU, "
                                    "kernel drops and whether it falls behind, per UAV count.")
-    g.add_argument("--uavs", default="10,50,100,200", help="comma-separated UAV counts (default 10,50,100,200)")
+    g.add_argument("--uavs", default=None,
+                   help="comma-separated UAV counts (default 10,50,100,200; with --flood one count, default 4)")
     g.add_argument("--rate-hz", type=float, default=10.0, help="frames per second per UAV (default 10)")
-    g.add_argument("--duration", type=float, default=10.0, help="measured seconds per UAV count (default 10)")
+    g.add_argument("--duration", type=float, default=None,
+                   help="measured seconds per UAV count (default 10; with --flood: genuine seconds per rate, "
+                        "default 3)")
     g.add_argument("--warmup", type=float, default=2.0, help="unmeasured seconds first (default 2)")
     g.add_argument("--boxes", type=int, default=30, help="boxes per UAV frame (default 30: 2 packets)")
     g.add_argument("--spread-ms", type=float, default=10.0,
@@ -64,6 +72,14 @@ def register(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--frame-wait-ms", type=int, default=FRAME_WAIT_MS,
                    help=f"the station's deadline per instant (default {FRAME_WAIT_MS}, as lif gcs run)")
     g.add_argument("--profile", default=None, help="run the station under cProfile; write station_N.prof/.txt here")
+    g.add_argument("--flood", default=None, metavar="RATE[,RATE...]",
+                   help="instead: flood a live `lif gcs run` with unsigned/junk/forged datagrams at each rate "
+                        "(datagrams/s, or max) while --uavs UAVs send signed frames; genuine frames stored per rate")
+    g.add_argument("--flood-kind", default="mix", choices=("unsigned", "junk", "forged", "mix", "packed", "big"),
+                   help="what the flood sends (default mix: 40%% unsigned frames, 40%% random bytes, 20%% frames "
+                        "signed with a wrong key; packed: ~1400-byte datagrams of small frames back to back; big: "
+                        "random 65000-byte datagrams)")
+    g.add_argument("--flood-ports", type=int, default=4, help="source ports the flood comes from (default 4)")
     g.add_argument("--json", default=None, help="also write the results to this JSON file")
     g.set_defaults(func=gcs_main)
 
@@ -135,18 +151,41 @@ def gcs_main(args: argparse.Namespace) -> int:
     from lif.bench_gcs import format_table, run_bench
     from lif.errors import CliError
 
+    if args.flood is not None:
+        return gcs_flood_main(args)
     try:
-        uavs = [int(n) for n in args.uavs.split(",") if n.strip()]
+        uavs = [int(n) for n in (args.uavs or "10,50,100,200").split(",") if n.strip()]
     except ValueError:
         raise CliError(f"--uavs: expected comma-separated integers, got {args.uavs!r}") from None
     if not uavs or any(not 1 <= n <= 254 for n in uavs):
         raise CliError(f"--uavs: counts must be in 1..254 (MAVLink sysids; the station is 255), got {args.uavs!r}")
     try:
-        doc = run_bench(uavs, args.rate_hz, args.duration, args.warmup, args.boxes, args.spread_ms,
+        doc = run_bench(uavs, args.rate_hz, 10.0 if args.duration is None else args.duration, args.warmup,
+                        args.boxes, args.spread_ms,
                         args.frame_wait_ms, args.profile)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     print(format_table(doc))
+    if args.json:
+        _write_json(Path(args.json), doc)
+    return 0
+
+
+def gcs_flood_main(args: argparse.Namespace) -> int:
+    """``lif bench gcs --flood RATES``: run :func:`lif.bench_gcs_flood.run_flood`, print its table, write its JSON."""
+    from lif.bench_gcs_flood import format_flood_table, parse_rates, run_flood
+    from lif.errors import CliError
+
+    try:
+        uavs = int(args.uavs) if args.uavs else 4
+    except ValueError:
+        raise CliError(f"--uavs with --flood: one UAV count, got {args.uavs!r}") from None
+    try:
+        doc = run_flood(parse_rates(args.flood), args.flood_kind, args.flood_ports, uavs,
+                        3.0 if args.duration is None else args.duration, args.rate_hz)
+    except (ValueError, RuntimeError) as exc:
+        raise CliError(str(exc)) from None
+    print(format_flood_table(doc))
     if args.json:
         _write_json(Path(args.json), doc)
     return 0

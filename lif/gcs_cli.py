@@ -97,7 +97,7 @@ def _run(args: argparse.Namespace) -> int:
     from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
     from gcs.store import GcsStore
     from lif.errors import CliError
-    from lifcore.mavlink.secure_link import KeyFileError, SecureLink, load_key
+    from lifcore.mavlink.secure_link import REJECT_REASONS, KeyFileError, SecureLink, load_key
     from lifcore.mavlink.transport import open_transport
 
     if not args.key:
@@ -128,11 +128,11 @@ def _run(args: argparse.Namespace) -> int:
     try:
         station.run(args.duration if args.duration > 0 else float("inf"), stop.is_set)
     finally:
-        c = station.snapshot()["counters"]
+        c = station.link_counters()
+        # every reason, zeros too (/state's names with spaces); accepted counts frames, rejected datagrams
+        reasons = ", ".join(f"{k.replace('_', ' ')} {c[k]}" for k in REJECT_REASONS)
         print(f"lif gcs: {station.counters['frames']} frames stored in {args.db}; accepted {c['accepted']}, "
-              f"rejected {c['rejected']} (unsigned {c['unsigned']}, bad signature {c['bad_signature']}, "
-              f"replay {c['replay']}, malformed {c['malformed']}), late {station.counters['late']}",
-              file=sys.stderr, flush=True)
+              f"rejected {c['rejected']} ({reasons}), late {station.counters['late']}", file=sys.stderr, flush=True)
         store.close()
         link.close()
         if live is not None:

@@ -116,9 +116,6 @@ def test_parts_in_any_order_duplicated_or_lost_give_the_frame_of_what_arrived():
     assert lost.uavs[3].frames == 1 and agg3.uavs == (3,)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 item 8: gcs/station.py GroundStation._add_part returns on a late "
-                   "part before stats.seqs.add(h.frame_seq), so a frame that arrived late counts as lost on the live "
-                   "page; the fix moves the seqs lines above the late check (then remove this mark)")
 def test_a_late_frame_is_late_not_lost_in_the_live_panel():
     """The live page showed 12.5 % loss for a UAV whose radio lost nothing: 1 of its 8 frames came after its
     instant had closed (5 nodes on 2 cores). Late frames are counted as ``late``; ``loss_pct`` is the radio's."""

@@ -30,6 +30,7 @@ from lifcore.clock import now_us
 from lifcore.errors import LifError
 from lifcore.mavlink import codec, secure_link
 from lifcore.mavlink.secure_link import (
+    REJECT_REASONS,
     FrameVerifier,
     SecureLink,
     StateFileError,
@@ -341,11 +342,11 @@ def _gcs_ready(db: Path, proc: _Proc, timeout_s: float = 60.0) -> None:
 
 
 def _summary(out: str) -> dict[str, int]:
-    m = re.search(r"accepted (\d+), rejected (\d+) \(unsigned (\d+), bad signature (\d+), replay (\d+), "
-                  r"malformed (\d+)\)", out)
+    m = re.search(r"accepted (\d+), rejected (\d+) \(([a-z_ 0-9,]+)\)", out)
     assert m, out[-3000:]
-    return dict(zip(("accepted", "rejected", "unsigned", "bad_signature", "replay", "malformed"),
-                    map(int, m.groups()), strict=True))
+    reasons = {k.replace(" ", "_"): int(v) for k, v in re.findall(r"([a-z_ ]+?) (\d+)(?:, |$)", m.group(3))}
+    assert set(reasons) == set(REJECT_REASONS), m.group(0)  # the exit line names every reason
+    return {"accepted": int(m.group(1)), "rejected": int(m.group(2)), **reasons}
 
 
 @pytest.mark.slow

@@ -18,6 +18,12 @@ Every frame is checked here, from its raw bytes, *before* pymavlink parses it:
    would return it as ``UNKNOWN_<id>`` with no signature check at all: gap a);
 7. only then does pymavlink decode it (with its own signing off: the check was ours).
 
+Steps 4 and 5 run in the other order: a frame at or before its stream's mark is refused without an HMAC (a
+cheap ``replay``), and the mark moves only after the HMAC matched. :meth:`SecureLink.accept_datagram` (the
+ground station's path) puts cheaper checks in front: the datagram's first bytes (magic, length, signed flag:
+junk and unsigned frames cost a few byte reads) and a per-source budget (:mod:`lifcore.mavlink.admission`),
+and counts one reject per datagram.
+
 Keys are 32 bytes in a file only the owner may read (:func:`load_key`,
 :func:`generate_key_file`). The sending timestamp (10 µs units since 2015-01-01) is
 persisted by :class:`TimestampStore` *ahead* of use, so a restart or a crash never
@@ -42,6 +48,7 @@ from types import ModuleType
 from typing import Any
 
 from lifcore.errors import LifError
+from lifcore.mavlink.admission import Source, SourceBudgets
 from lifcore.mavlink.bindings import mavlink_module
 from lifcore.mavlink.transport import Transport, open_transport
 
@@ -62,7 +69,9 @@ STREAMS_SAVE_PERIOD_S = 1.0  # a link with a state file writes its receive marks
 
 Stream = tuple[int, int, int]  # (link_id, sysid, compid): what MAVLink keeps one timestamp for
 
-REJECT_REASONS: tuple[str, ...] = ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed")
+# over_budget: a datagram dropped unchecked because its source had spent its budget (lifcore.mavlink.admission)
+REJECT_REASONS: tuple[str, ...] = ("unsigned", "bad_signature", "replay", "unknown_id", "crc", "malformed",
+                                   "over_budget")
 
 
 class KeyFileError(LifError, ValueError):
@@ -319,6 +328,35 @@ class FrameSplitter:
         return frames
 
 
+def first_frame_check(data: bytes, start: int = 0, accept_unsigned_ids: frozenset[int] = frozenset()
+                      ) -> tuple[int, str | None]:
+    """(length, None) of the frame at ``data[start]`` if its first bytes can be a frame we accept, else (0, reason).
+
+    The cheap test before any HMAC or parse: a magic byte, a header that fits, a length that fits the rest of the
+    datagram (``malformed`` otherwise), and the signed flag (``unsigned`` without it, unless the id is one of
+    ``accept_unsigned_ids``). A handful of byte reads: a flood of junk or unsigned frames costs this much each.
+    """
+    n = len(data) - start
+    magic = data[start] if n > 0 else -1
+    if magic == MAGIC_V2:
+        if n < HEADER_LEN_V2 + CRC_LEN:
+            return 0, "malformed"
+        signed = data[start + 2] & IFLAG_SIGNED
+        length = HEADER_LEN_V2 + data[start + 1] + CRC_LEN + (SIGNATURE_BLOCK_LEN if signed else 0)
+        if length > n:
+            return 0, "malformed"
+        if not signed and (data[start + 7] | data[start + 8] << 8 | data[start + 9] << 16) not in accept_unsigned_ids:
+            return 0, "unsigned"
+        return length, None
+    if magic == MAGIC_V1:
+        if n < HEADER_LEN_V1 + CRC_LEN or HEADER_LEN_V1 + data[start + 1] + CRC_LEN > n:
+            return 0, "malformed"
+        if data[start + 5] not in accept_unsigned_ids:
+            return 0, "unsigned"
+        return HEADER_LEN_V1 + data[start + 1] + CRC_LEN, None
+    return 0, "malformed"
+
+
 def frame_signature(key: bytes, signed_part: bytes | bytearray) -> bytes:
     """The 6-byte MAVLink 2 signature of a frame: SHA-256(key + header..CRC + link_id + timestamp)[:6]."""
     return hashlib.sha256(bytes(key) + bytes(signed_part)).digest()[:6]
@@ -361,10 +399,6 @@ class FrameVerifier:
         self.max_accepted_timestamp = 0
         self.counters: dict[str, int] = {"accepted": 0, **{r: 0 for r in REJECT_REASONS}}
 
-    def _reject(self, reason: str) -> str:
-        self.counters[reason] += 1
-        return reason
-
     def _crc_ok(self, frame: bytes, sig_len: int, msg_id: int) -> bool:
         crc_extra = self.dialect.mavlink_map[msg_id].crc_extra
         crc = self.dialect.x25crc(frame[1 : len(frame) - sig_len - CRC_LEN])
@@ -374,48 +408,52 @@ class FrameVerifier:
 
     def verify(self, frame: bytes) -> str | None:
         """None if the frame is accepted, else the reject reason (counted)."""
+        reason = self.check(frame)
+        self.counters["accepted" if reason is None else reason] += 1
+        return reason
+
+    def check(self, frame: bytes) -> str | None:
+        """:meth:`verify` without counting (a caller that counts per datagram, not per frame)."""
         if len(frame) < HEADER_LEN_V1 + CRC_LEN:
-            return self._reject("malformed")
+            return "malformed"
         known = self.dialect.mavlink_map
         if frame[0] == MAGIC_V1:
             msg_id = frame[5]
             if msg_id in self.accept_unsigned_ids and msg_id in known and self._crc_ok(frame, 0, msg_id):
-                self.counters["accepted"] += 1
                 return None
-            return self._reject("unsigned")
+            return "unsigned"
         if frame[0] != MAGIC_V2 or len(frame) < HEADER_LEN_V2 + CRC_LEN:
-            return self._reject("malformed")
+            return "malformed"
         signed = bool(frame[2] & IFLAG_SIGNED)
         sig_len = SIGNATURE_BLOCK_LEN if signed else 0
         if len(frame) != HEADER_LEN_V2 + frame[1] + CRC_LEN + sig_len:
-            return self._reject("malformed")
+            return "malformed"
         msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         is_known = msg_id in known
         if is_known and not self._crc_ok(frame, sig_len, msg_id):
-            return self._reject("crc")
+            return "crc"
         if not signed:
             if is_known and msg_id in self.accept_unsigned_ids:
-                self.counters["accepted"] += 1
                 return None
-            return self._reject("unsigned")
-        # HMAC first, and nothing stored unless it matches (closes pymavlink gap b)
-        if not hmac.compare_digest(frame_signature(self.key, frame[:-6]), frame[-6:]):
-            return self._reject("bad_signature")
+            return "unsigned"
+        # the stream's mark is only read here (a replay needs no HMAC to be refused) ...
         link_id = frame[-13]
         timestamp = int.from_bytes(frame[-12:-6], "little")
         stream = (link_id, frame[5], frame[6])
         last = self.stream_timestamps.get(stream)
         if last is not None:
             if timestamp <= last:
-                return self._reject("replay")
+                return "replay"
         elif timestamp + NEW_STREAM_WINDOW < max(self.timestamp_ref(), self.max_accepted_timestamp):
-            return self._reject("replay")
+            return "replay"
+        # ... and moved only once the HMAC matched (closes pymavlink gap b)
+        if not hmac.compare_digest(frame_signature(self.key, frame[:-6]), frame[-6:]):
+            return "bad_signature"
         self.stream_timestamps[stream] = timestamp
         self._unsaved.add(stream)
         self.max_accepted_timestamp = max(self.max_accepted_timestamp, timestamp)
         if not is_known:  # authentic, but we cannot decode it (closes pymavlink gap a)
-            return self._reject("unknown_id")
-        self.counters["accepted"] += 1
+            return "unknown_id"
         return None
 
     # --- persistence: the owner keeps the marks across restarts (MAVLink: per (link id, sysid, compid) stream)
@@ -555,6 +593,70 @@ class SecureLink:
                 msg._signed = True
                 msg._link_id = frame[-13]
             out.append(msg)
+        if self.timestamp_store is not None and self.verifier.has_unsaved:
+            self.save_streams()
+        return out
+
+    def accept_datagram(self, data: bytes, source: Source | None = None, budgets: SourceBudgets | None = None
+                        ) -> list[Any]:
+        """Check and decode one whole datagram from ``source`` (host, port); returns the accepted messages.
+
+        Unlike :meth:`accept_frames` (a byte stream, or a datagram scanned for frames), a datagram must be whole
+        frames back to back from its first byte, and it is counted once: ``accepted`` counts its accepted frames,
+        and a datagram that fails counts ONE reject, the reason of its first failing frame (the frames after that
+        one are not looked at; those before it stay accepted). In order, cheapest first:
+
+        1. :func:`first_frame_check` (magic, length, signed flag): junk and unsigned frames stop here;
+        2. ``budgets`` (:class:`~lifcore.mavlink.admission.SourceBudgets`): one token of ``source``'s per frame
+           to check, else ``over_budget``;
+        3. :meth:`FrameVerifier.check` (CRC, stream mark, HMAC), then pymavlink's parse.
+
+        A source with an accepted frame is marked verified in ``budgets`` and becomes the peer a ``udpin``
+        transport replies to (:meth:`~lifcore.mavlink.transport.UdpTransport.reply_to`); nothing else moves it.
+        """
+        self.bytes_received += len(data)
+        counters = self.verifier.counters
+        unsigned_ok = self.verifier.accept_unsigned_ids
+        length, reason = first_frame_check(data, 0, unsigned_ok)
+        if reason is not None:
+            counters[reason] += 1
+            return []
+        out: list[Any] = []
+        start, n = 0, len(data)
+        while True:  # every pass consumes one frame (length >= 8) or ends: bounded by len(data)
+            if budgets is not None and source is not None and not budgets.take(source):
+                reason = "over_budget"
+                break
+            frame = data if length == n else data[start:start + length]
+            reason = self.verifier.check(frame)
+            if reason is not None:
+                break
+            try:
+                msg = self._decoder.decode(bytearray(frame))
+            except Exception:  # a malformed packet must never crash the node
+                self.decode_errors += 1
+                reason = "malformed"
+                break
+            if frame[0] == MAGIC_V2 and frame[2] & IFLAG_SIGNED:
+                msg._signed = True
+                msg._link_id = frame[-13]
+            out.append(msg)
+            start += length
+            if start >= n:
+                break
+            length, reason = first_frame_check(data, start, unsigned_ok)
+            if reason is not None:
+                break
+        if reason is not None:
+            counters[reason] += 1
+        if out:
+            counters["accepted"] += len(out)
+            if source is not None:
+                if budgets is not None:
+                    budgets.mark_verified(source)
+                reply_to = getattr(self.transport, "reply_to", None)
+                if reply_to is not None:
+                    reply_to(source)
         if self.timestamp_store is not None and self.verifier.has_unsaved:
             self.save_streams()
         return out

@@ -8,7 +8,8 @@ URL forms (pymavlink's, and MAVSDK's with ``//``, are both accepted):
 
 ============================  ==========================================================
 ``udpin:HOST:PORT``           bind HOST:PORT; replies go to the last peer heard (PX4's
-                              onboard link arrives on ``udpin:0.0.0.0:14540``)
+                              onboard link arrives on ``udpin:0.0.0.0:14540``), or with
+                              ``recv_batch``, to the last one the receiver vouched for
 ``udp:HOST:PORT``             the same as udpin (mavutil's meaning)
 ``udpout:HOST:PORT``          send to HOST:PORT from an ephemeral port; replies come back
 ``tcp:HOST:PORT``             connect to a TCP server (ArduPilot SITL ``tcp:127.0.0.1:5760``)
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 MAX_DATAGRAM = 65535
+RECV_BATCH = 512  # datagrams one wake-up of recv_batch takes at most (then the caller's other work runs)
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,9 @@ class CaptureTransport:
     def recv(self, timeout_s: float) -> bytes:
         return b""
 
+    def recv_batch(self, timeout_s: float, max_n: int = RECV_BATCH) -> list[tuple[bytes, tuple[str, int]]]:
+        return []
+
     def close(self) -> None:
         pass
 
@@ -127,7 +132,9 @@ class UdpTransport:
 
     ``last_source`` is the address the latest datagram came from, so a receiver can tell senders
     apart; :meth:`pin_peer` fixes the peer of a udpin socket (replies no longer follow whoever
-    spoke last: a pose source pins it to its autopilot).
+    spoke last: a pose source pins it to its autopilot). :meth:`recv_batch` drains what is queued in
+    one wake-up and never moves the peer: a receiver that checks what it got names the genuine
+    sender with :meth:`reply_to` (a forged or junk datagram must not redirect the replies).
     """
 
     is_datagram = True
@@ -148,6 +155,11 @@ class UdpTransport:
         if not self._udpout:
             self.peer = (addr[0], addr[1])
             self._fixed_peer = True
+
+    def reply_to(self, addr: tuple[str, int]) -> None:
+        """udpin: send to ``addr`` from now on, until another call names another (a pinned peer stays)."""
+        if not self._fixed_peer:
+            self.peer = (addr[0], addr[1])
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -175,6 +187,26 @@ class UdpTransport:
         if not self._fixed_peer:
             self.peer = addr
         return data
+
+    def recv_batch(self, timeout_s: float, max_n: int = RECV_BATCH) -> list[tuple[bytes, tuple[str, int]]]:
+        """Up to ``max_n`` (datagram, source) pairs: waits up to ``timeout_s`` for the first, then takes what is
+        already queued without waiting (one select per burst, not per datagram: a flood is drained at the cost of
+        its ``recvfrom`` calls). The reply peer is not moved (see :meth:`reply_to`)."""
+        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        if not ready:
+            return []
+        out = []
+        recvfrom = self.sock.recvfrom
+        for _ in range(max_n):
+            try:
+                out.append(recvfrom(MAX_DATAGRAM, socket.MSG_DONTWAIT))
+            except BlockingIOError:  # the queue is empty
+                break
+            except (ConnectionRefusedError, ConnectionResetError):  # an ICMP error for an earlier send
+                continue
+        if out:
+            self.last_source = out[-1][1]
+        return out
 
     def close(self) -> None:
         self.sock.close()
