@@ -9,7 +9,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
 from gcs.station import GroundStation
 from gcs.store import GcsStore
