@@ -78,7 +78,7 @@ class ExchangeConfig:
     min_centre_score: float = 0.2
     # a projected 2D centre within this of a box the answer also sends is not sent (0: send every centre):
     # the box already says that a car is there, and where, to the codec's 2 cm
-    centre_box_radius_m: float = 0.0
+    centre_box_radius_m: float = 2.0
 
 
 # --- the request -----------------------------------------------------------------------------------------------------

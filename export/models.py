@@ -38,12 +38,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
-from lifcore.box_coding import N_REG
-from lifcore.raster import bobev_channels
+from lifcore.box_coding import DIR_NORMAL_RAD, N_REG, REG_CHANNELS
+from lifcore.raster import BOBEV_LAYOUTS, COUNT_SCALE, bobev_channels
 
 
 @dataclass(frozen=True)
@@ -227,14 +228,63 @@ class FusionBlock(nn.Module):
         return self.skip(torch.cat([x, self.local(x)], dim=1)) + y
 
 
+def peer_box_code(bobev: torch.Tensor) -> torch.Tensor:
+    """The "offset" BoBEV (B, 10, H, W) -> the owner box's parameters in the head's coding (B, 9, H, W).
+
+    Inverts lifcore.raster's channels into lifcore.box_coding's REG_CHANNELS at every cell: the
+    sub-cell centre (BoBEV dx = (centre − cell centre) / 2 cells, the head's dx in cells from the
+    cell's corner), log sizes, the yaw's axis (sin 2θ = 2 sin θ cos θ, cos 2θ = cos² θ − sin² θ) and the
+    direction bin as a logit (the heading's component along DIR_NORMAL_RAD, times 8: ±1 -> ±8, sure).
+    z is not sent (0 here; :class:`PeerBoxPath` never takes it). Cells without a box give finite junk
+    that the path's presence mask removes.
+    """
+    ch = {n: bobev[:, i : i + 1] for i, n in enumerate(BOBEV_LAYOUTS["offset"])}
+    s, c = ch["sin"], ch["cos"]
+    code = {
+        "dx": 2.0 * ch["dx"] + 0.5, "dy": 2.0 * ch["dy"] + 0.5, "z": torch.zeros_like(s),
+        "log_l": torch.log((10.0 * ch["l"]).clamp(min=0.1)), "log_w": torch.log((5.0 * ch["w"]).clamp(min=0.1)),
+        "log_h": torch.log((5.0 * ch["h"]).clamp(min=0.1)),
+        "sin_2yaw": 2.0 * s * c, "cos_2yaw": c * c - s * s,
+        "dir": 8.0 * (c * float(np.cos(DIR_NORMAL_RAD)) + s * float(np.sin(DIR_NORMAL_RAD))),
+    }
+    return torch.cat([code[n] for n in REG_CHANNELS], dim=1)
+
+
+class PeerBoxPath(nn.Module):
+    """A gated shortcut from a received box's own parameters to the fused regression ("offset" layout).
+
+    reg' = reg + g ⊙ present ⊙ (peer − reg), with g = sigmoid(1x1 conv of (H, BoBEV)) per regression
+    channel, present = 1 where a box covers the cell (count > 0), peer = :func:`peer_box_code`. Why:
+    the fused head otherwise re-detects a peer's car from convolved features, and its box lies ~0.5 m
+    from the one the peer sent to the codec's 2 cm (issue 13: LIF's AP@0.5 trailed Late fusion's while
+    its AP@4 led); the gate learns where to keep the peer's box and where the ego's own view is better.
+    It starts at g = 0.5 (an even blend); z is never taken (the message does not carry it).
+    """
+
+    def __init__(self, c_feat: int, n_bobev: int) -> None:
+        super().__init__()
+        self.gate = nn.Conv2d(c_feat + n_bobev, N_REG, 1)
+        nn.init.zeros_(self.gate.weight)
+        nn.init.zeros_(self.gate.bias)
+        takes = torch.ones(1, N_REG, 1, 1)
+        takes[:, REG_CHANNELS.index("z")] = 0.0
+        self.register_buffer("takes", takes)
+
+    def forward(self, h: torch.Tensor, bobev: torch.Tensor, reg: torch.Tensor) -> torch.Tensor:
+        present = (bobev[:, BOBEV_LAYOUTS["offset"].index("count")][:, None] * COUNT_SCALE).clamp(max=1.0)
+        g = torch.sigmoid(self.gate(torch.cat([h, bobev], dim=1))) * present * self.takes
+        return reg + g * (peer_box_code(bobev) - reg)
+
+
 class LifFusion(nn.Module):
     """Stage 2: F + VPE map + BoBEV -> fused CenterHead (shapes above).
 
-    F' = F + vpe_map ⊙ Q; H = F' + block(concat(F', BoBEV)); heads on H. The head starts
-    as a copy of stage 1's (:meth:`init_from_encoder`), and the block at zero, so
-    training only has to learn what the peers add. ``use_vpe`` / ``use_bobev`` give the
-    ablation rows (VPE only, LIF base = BoBEV only, LIF full = both); a disabled input
-    is ignored so one export serves every variant.
+    F' = F + vpe_map ⊙ Q; H = F' + block(concat(F', BoBEV)); heads on H, and with the "offset"
+    layout the regression passes :class:`PeerBoxPath` (the paper's 5-channel layout has no centre
+    offset to keep, and stays the paper's method). The head starts as a copy of stage 1's
+    (:meth:`init_from_encoder`), and the block at zero, so training only has to learn what the peers
+    add. ``use_vpe`` / ``use_bobev`` give the ablation rows (VPE only, LIF base = BoBEV only, LIF
+    full = both); a disabled input is ignored so one export serves every variant.
     """
 
     def __init__(self, cfg: ModelConfig | None = None, use_vpe: bool = True, use_bobev: bool = True,
@@ -247,6 +297,8 @@ class LifFusion(nn.Module):
         nn.init.normal_(self.q, std=0.1)
         self.block = FusionBlock(cfg.bev_channels + self.bobev_channels, cfg.bev_channels, cfg.bev_mid_channels)
         self.head = CenterHead(cfg.bev_channels, cfg.head_channels)
+        self.peer_path = PeerBoxPath(cfg.bev_channels, self.bobev_channels) \
+            if use_bobev and bobev_layout == "offset" else None
 
     def init_from_encoder(self, encoder: LifEncoder) -> None:
         """Start the fused head from the single-agent head of a trained encoder."""
@@ -257,7 +309,11 @@ class LifFusion(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
-        return self.head(f + self.block(torch.cat([f, b], dim=1)))
+        h = f + self.block(torch.cat([f, b], dim=1))
+        heat, reg = self.head(h)
+        if self.peer_path is not None:
+            reg = self.peer_path(h, b, reg)
+        return heat, reg
 
 
 @dataclass(frozen=True)

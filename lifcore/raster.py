@@ -34,7 +34,11 @@ never lost between sub-samples). Where boxes overlap, the larger ``s`` owns the 
 and its w, h, l, θ.
 
 ``"offset"`` (ours, 10 channels) keeps what the paper's layout loses, so that the fused head
-can keep a peer's box instead of re-detecting it from a blurred footprint:
+can keep a peer's box instead of re-detecting it from a blurred footprint. Its box channels
+(dx … cos) describe the owner's car as all its reports see it: the mean over the boxes reaching
+the cell whose centres lie within ``SAME_CAR_M`` of the owner's, weighted by their ``s``, each
+heading first turned by π where it disagrees with the owner's (peers' front/back calls differ),
+so that two peers' views of one car average their errors:
 
 ==========  ===========================  ==============================================
 channel     value                        why
@@ -68,6 +72,7 @@ BOBEV_LAYOUTS: dict[str, tuple[str, ...]] = {
     "paper": BOBEV_CHANNELS,
     "offset": ("dx", "dy", "w", "h", "l", "sin", "cos", "score", "score_sum", "count"),
 }
+SAME_CAR_M = 2.0  # reports of one car: centres this close (as Late fusion's NMS radius, lifcore.merge)
 COUNT_SCALE = 4.0  # count channel = boxes covering the cell / 4 (5 UAVs: at most 4 peers per car)
 
 
@@ -166,7 +171,8 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layo
 
     All boxes are rasterised at once; where several reach a cell, the largest ``s`` owns it, and
     of equal ones the first box (the order the boxes were given in). The ``"offset"`` layout's
-    ``sum`` and ``count`` add over every box that reaches the cell.
+    ``sum`` and ``count`` add over every box that reaches the cell, and its box channels average
+    the owner's car over its reports (module docstring).
     """
     n_ch = bobev_channels(layout)
     b = as_boxes(boxes_bev)
@@ -187,25 +193,38 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layo
         np.add.at(flat[8], cell, value)
         np.add.at(flat[9], cell, np.float32(1.0 / COUNT_SCALE))
     order = np.lexsort((i, -value, cell))  # per cell: the largest value, then the first box
-    cell, i, value = cell[order], i[order], value[order]
     first = np.ones(len(cell), dtype=bool)
-    first[1:] = cell[1:] != cell[:-1]
-    cell, i, value = cell[first], i[first], value[first]
+    first[1:] = cell[order][1:] != cell[order][:-1]
+    own_cell, own_i, own_value = cell[order][first], i[order][first], value[order][first]
     if layout == "paper":
         attrs = (np.stack([b[:, W], b[:, H], b[:, L], wrap_angle(b[:, YAW])], axis=0) / BOBEV_SCALE[:4, None])
-        flat[:4, cell] = attrs[:, i].astype(np.float32)
-        flat[4, cell] = value
+        flat[:4, own_cell] = attrs[:, own_i].astype(np.float32)
+        flat[4, own_cell] = own_value
         return out
-    rows, cols = np.divmod(cell, grid.width)
+    # the owner's car as every report of it sees it: the value-weighted mean over the boxes reaching the cell whose
+    # centres lie within SAME_CAR_M of the owner's, each heading turned to agree with the owner's (peers' front/back
+    # calls differ); two peers' views of one car average their errors instead of the larger one winning
+    owner_of = np.full(flat.shape[1], -1, dtype=np.int64)
+    owner_of[own_cell] = own_i
+    o = owner_of[cell]
+    same = np.hypot(b[i, X] - b[o, X], b[i, Y] - b[o, Y]) <= SAME_CAR_M
+    cell, i, o, w = cell[same], i[same], o[same], value[same].astype(np.float64)
+    yaw = b[i, YAW] + np.where(np.cos(b[i, YAW] - b[o, YAW]) < 0, np.pi, 0.0)
+    sums = np.zeros((8, flat.shape[1]))
+    for k, v in enumerate((b[i, X], b[i, Y], b[i, W], b[i, H], b[i, L], np.sin(yaw), np.cos(yaw), np.ones(len(w)))):
+        np.add.at(sums[k], cell, w * v)
+    mean = sums[:7, own_cell] / sums[7, own_cell]  # > 0: the owner is in its own set
+    rows, cols = np.divmod(own_cell, grid.width)
     centre_xy = grid.cell_to_xy(np.stack([rows + 0.5, cols + 0.5], axis=-1))
-    flat[0, cell] = ((b[i, X] - centre_xy[:, 0]) / (2.0 * grid.cell_m)).astype(np.float32)
-    flat[1, cell] = ((b[i, Y] - centre_xy[:, 1]) / (2.0 * grid.cell_m)).astype(np.float32)
-    flat[2, cell] = (b[i, W] / 5.0).astype(np.float32)
-    flat[3, cell] = (b[i, H] / 5.0).astype(np.float32)
-    flat[4, cell] = (b[i, L] / 10.0).astype(np.float32)
-    flat[5, cell] = np.sin(b[i, YAW]).astype(np.float32)
-    flat[6, cell] = np.cos(b[i, YAW]).astype(np.float32)
-    flat[7, cell] = value
+    heading = np.arctan2(mean[5], mean[6])
+    flat[0, own_cell] = ((mean[0] - centre_xy[:, 0]) / (2.0 * grid.cell_m)).astype(np.float32)
+    flat[1, own_cell] = ((mean[1] - centre_xy[:, 1]) / (2.0 * grid.cell_m)).astype(np.float32)
+    flat[2, own_cell] = (mean[2] / 5.0).astype(np.float32)
+    flat[3, own_cell] = (mean[3] / 5.0).astype(np.float32)
+    flat[4, own_cell] = (mean[4] / 10.0).astype(np.float32)
+    flat[5, own_cell] = np.sin(heading).astype(np.float32)
+    flat[6, own_cell] = np.cos(heading).astype(np.float32)
+    flat[7, own_cell] = own_value
     return out
 
 

@@ -263,3 +263,27 @@ def test_bobev_offset_layout_points_every_cell_at_its_box_and_adds_evidence():
     assert twice[8][c] > twice[7][c]
     with pytest.raises(ValueError, match="unknown BoBEV layout"):
         raster.rasterize_boxes(box, [0.8], GRID, layout="nope")
+
+
+def test_bobev_offset_layout_averages_the_reports_of_one_car_and_only_of_it():
+    """Two peers' boxes of one car (0.4 m apart, one with its front/back flipped) -> every cell they both cover
+    describes their score-weighted mean car, heading kept; a car 2.5 m away (beside it) is never mixed in."""
+    a = np.array([0.3, 0.5, 0.8, 4.6, 1.8, 1.5, 0.4])
+    b = np.array([0.7, 0.5, 0.8, 4.2, 2.0, 1.5, 0.5 - np.pi])  # the same car, its heading called the other way
+    side = np.array([0.5, 3.0, 0.8, 4.4, 1.9, 1.5, 0.4])  # the next car in the lane beside it
+    r = raster.rasterize_boxes(np.stack([a, b, side]), [0.9, 0.3, 0.6], GRID, layout="offset")
+    alone = raster.rasterize_boxes(side[None], [0.6], GRID, layout="offset")
+    rc, _ = GRID.xy_to_cell(a[None, :2])
+    row, col = rc[0]
+    cx, cy = GRID.cell_to_xy(np.array([row + 0.5, col + 0.5]))
+    assert r[9, row, col] == pytest.approx(2 / raster.COUNT_SCALE)  # both reports reach the centre cell
+    wa, wb = r[7, row, col], r[8, row, col] - r[7, row, col]  # their values here: the owner's, the other's
+    mean_x = (wa * a[0] + wb * b[0]) / (wa + wb)
+    assert r[0, row, col] * 2 * GRID.cell_m + cx == pytest.approx(mean_x, abs=1e-5)
+    assert r[1, row, col] * 2 * GRID.cell_m + cy == pytest.approx(0.5, abs=1e-5)
+    assert r[4, row, col] * 10 == pytest.approx((wa * 4.6 + wb * 4.2) / (wa + wb), abs=1e-5)
+    heading = np.arctan2(r[5, row, col], r[6, row, col])
+    assert 0.4 < heading < 0.5  # between the two calls' axes, the owner's front: not cancelled out
+    owned_by_side = (alone[7] > 0) & (r[7] == alone[7]) & (r[9] == alone[9])
+    assert owned_by_side.any()
+    np.testing.assert_allclose(r[:7][:, owned_by_side], alone[:7][:, owned_by_side], atol=1e-6)

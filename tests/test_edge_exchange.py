@@ -192,7 +192,8 @@ def test_centres_near_a_sent_box_are_not_sent(seed: int, n_boxes: int, n_centres
     r.centres_xy_world_m[: n_centres // 2] = r.boxes_world[rng.integers(0, n_boxes, n_centres // 2), :2] \
         + rng.normal(0.0, 0.5, (n_centres // 2, 2))  # half of them on a box, as a car's centre and box are
     reqs = [request(rng.random((32, 32)) < 0.7)]
-    plain = select_answer(r, U_ZERO, GRID, ORIGIN, reqs, ExchangeConfig(ranking=ranking), None)
+    plain = select_answer(r, U_ZERO, GRID, ORIGIN, reqs, ExchangeConfig(ranking=ranking, centre_box_radius_m=0.0),
+                          None)
     cut = select_answer(r, U_ZERO, GRID, ORIGIN, reqs, ExchangeConfig(ranking=ranking, centre_box_radius_m=radius),
                         None)
     assert cut.box_indices == plain.box_indices
@@ -227,8 +228,8 @@ def test_higher_budget_never_sends_fewer(seed: int, n_boxes: int, n_centres: int
 
 def test_unlimited_budget_sends_every_candidate() -> None:
     r = random_results(3, 40, 70)
-    for cfg, left in ((ExchangeConfig(budget_bytes=0, ranking="objectness"), 50),
-                      (ExchangeConfig(budget_bytes=300, ranking="objectness"), None)):
+    every = dict(ranking="objectness", centre_box_radius_m=0.0)  # every centre is a candidate
+    for cfg, left in ((ExchangeConfig(budget_bytes=0, **every), 50), (ExchangeConfig(budget_bytes=300, **every), None)):
         sel = select_answer(r, U_ZERO, GRID, ORIGIN, [], cfg, left)
         assert set(sel.box_indices) == set(np.flatnonzero(r.box_scores >= 0.2).tolist())
         assert set(sel.centre_indices) == set(np.flatnonzero(r.centre_scores >= 0.2).tolist())

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lifcore.bev_grid import BevGrid
 
@@ -32,7 +34,8 @@ def _slots(camera_grid, camera_valid):
 
 def test_untrained_fusion_is_exactly_the_single_agent_head():
     """Stage 2 starts from stage 1: with the head copied and the block at zero, F -> same outputs,
-    whatever the peers sent (the block's output layers start at zero)."""
+    whatever the peers sent (the block's output layers start at zero); where no received box covers a
+    cell, the offset layout's peer-box path leaves the regression alone."""
     from export.models import LifEncoder, LifFusion, ModelConfig
 
     torch.manual_seed(0)
@@ -43,9 +46,60 @@ def test_untrained_fusion_is_exactly_the_single_agent_head():
         fusion.init_from_encoder(enc)
         f = torch.rand(2, 16, 64, 64)
         bobev = torch.rand(2, n_ch, 64, 64)
+        if layout == "offset":
+            bobev[:, -1] = 0.0  # count: no box anywhere
         h_enc, r_enc = enc.head(f)
         h_fus, r_fus = fusion(f, torch.zeros(2, 1, 64, 64), bobev)
         assert torch.allclose(h_enc, h_fus) and torch.allclose(r_enc, r_fus)
+
+
+def _one_box_bobev(box, grid):
+    from lifcore.raster import rasterize_boxes
+
+    return torch.from_numpy(rasterize_boxes(np.asarray([box]), [0.8], grid, "offset"))[None]
+
+
+@settings(max_examples=60, deadline=None)
+@given(x=st.floats(-48, 48), y=st.floats(-48, 48), length=st.floats(3.0, 6.0), width=st.floats(1.5, 2.5),
+       height=st.floats(1.2, 2.0), yaw=st.floats(-3.14159, 3.14159))
+def test_peer_box_code_decodes_to_the_box_the_peer_sent(x, y, length, width, height, yaw):
+    """The peer-box path's target is the received box itself: its code at the box's centre cell decodes
+    (lifcore.box_coding.decode, the edge's decoder) to the box, to float32 rounding (z is not sent)."""
+    from export.models import peer_box_code
+    from lifcore.box_coding import decode
+    from lifcore.rotations import wrap_angle
+
+    grid = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
+    box = np.array([x, y, 0.9, length, width, height, yaw])
+    code = peer_box_code(_one_box_bobev(box, grid))[0].numpy()
+    rc, _ = grid.xy_to_cell(box[None, :2])
+    heat = np.zeros(grid.shape, np.float32)
+    heat[rc[0, 0], rc[0, 1]] = 1.0
+    out, _ = decode(heat, code, grid)
+    err = out[0] - box
+    err[6] = wrap_angle(err[6])
+    assert np.all(np.abs(err[[0, 1, 3, 4, 5]]) < 1e-4) and abs(err[6]) < 1e-3, err
+
+
+def test_untrained_peer_box_path_blends_evenly_where_a_box_was_received():
+    """At the cells a received box covers, the untrained path gives the mean of the head's regression and
+    the box's own parameters (gate 0.5), and never touches z; elsewhere the head's regression."""
+    from export.models import LifFusion, ModelConfig, peer_box_code
+
+    torch.manual_seed(0)
+    grid = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
+    fusion = LifFusion(ModelConfig(**SMALL), use_vpe=False, use_bobev=True, bobev_layout="offset").eval()
+    bobev = _one_box_bobev(np.array([3.3, -7.1, 0.9, 4.5, 1.9, 1.5, 0.7]), grid)
+    f = torch.rand(1, 16, 64, 64)
+    with torch.no_grad():
+        _, reg_none = fusion(f, torch.zeros(1, 1, 64, 64), torch.zeros_like(bobev))
+        _, reg = fusion(f, torch.zeros(1, 1, 64, 64), bobev)
+    covered = bobev[0, -1] > 0
+    want = 0.5 * (reg_none + peer_box_code(bobev))
+    want[:, 2] = reg_none[:, 2]
+    assert covered.sum() >= 3
+    assert torch.allclose(reg[0][:, covered], want[0][:, covered], atol=1e-5)
+    assert torch.equal(reg[0][:, ~covered], reg_none[0][:, ~covered])
 
 
 def test_untrained_intermediate_fusion_is_the_single_agent_head():
