@@ -179,3 +179,25 @@ def test_demo_help_says_how_long_it_takes_here():
     sub = build_parser()._subparsers._group_actions[0].choices["demo"]
     text = sub.format_help()
     assert "1-3 min" not in text and DEMO_TIME.split(",")[0] in " ".join(text.split())
+
+
+@pytest.mark.slow
+def test_demo_runs_from_outside_the_checkout_after_a_plain_install(tmp_path):
+    """Issue 14 item 7: a non-editable install, run from a directory that is not the checkout, finds its shipped
+    models and static files in the installed package (it once looked for edge/models/default in the working dir)."""
+    root = Path(__file__).resolve().parents[1]
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
+                    str(site), str(root)], check=True, capture_output=True, timeout=600)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(site)}  # the installed copy first; its dependencies from this venv
+    where = subprocess.run([sys.executable, "-c", "import lif, edge.model_files as m; print(lif.__file__); "
+                            "print(m.SHIPPED_MODELS)"], cwd=elsewhere, env=env, capture_output=True, text=True,
+                           check=True).stdout.split()
+    assert all(Path(p).is_relative_to(site) for p in where), where
+    port = free_udp_base_port(1, start=43000)
+    r = subprocess.run([sys.executable, "-m", "lif", "demo", "--frames", "4", "--http-port", str(port)],
+                       cwd=elsewhere, env=env, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "ground station aggregate" in r.stdout and (elsewhere / "out" / "demo" / "report.json").is_file()
