@@ -34,6 +34,7 @@ import math
 import sqlite3
 import threading
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from numbers import Integral, Real
 from pathlib import Path
@@ -340,6 +341,24 @@ _UPSERT_STREAM = ("INSERT INTO signing_streams (link_id, sysid, compid, timestam
 _MAX_SIGNING_TIMESTAMP = (1 << 48) - 1  # 6 bytes in a MAVLink 2 signature block
 
 
+@contextmanager
+def _write_transaction(conn: sqlite3.Connection, failure: str) -> Iterator[None]:
+    """BEGIN IMMEDIATE ... COMMIT; on any error a rollback (nothing half-written), and an SQLite error becomes
+    StoreError("<failure>: <error>")."""
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        yield
+        conn.execute("COMMIT")
+    except sqlite3.Error as exc:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise StoreError(f"{failure}: {exc}") from exc
+    except BaseException:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise
+
+
 def _stream_rows(streams: Mapping[tuple[int, int, int], int] | None) -> list[tuple[int, int, int, int]]:
     """Checked (link_id, sysid, compid, timestamp_10us) rows of a marks mapping (StoreError on a bad entry)."""
     if not streams:
@@ -476,8 +495,7 @@ class GcsStore:
                      o.vx, o.vy) for o in objects]
         with self._lock:
             conn = self._connection()
-            try:
-                conn.execute("BEGIN IMMEDIATE")
+            with _write_transaction(conn, f"frame at t_us={t} not stored"):
                 cur = conn.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (?, ?, ?, ?)",
                                    (t, len(obj_rows), json.dumps(uav_list), state_json))
                 frame_id = int(cur.lastrowid or 0)
@@ -494,15 +512,6 @@ class GcsStore:
                                                                                     strict=True)])
                 if stream_rows:
                     conn.executemany(_UPSERT_STREAM, stream_rows)
-                conn.execute("COMMIT")
-            except sqlite3.Error as exc:
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
-                raise StoreError(f"frame at t_us={t} not stored: {exc}") from exc
-            except BaseException:
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
-                raise
         return frame_id
 
     def save_signing_streams(self, streams: Mapping[tuple[int, int, int], int]) -> None:
@@ -513,18 +522,8 @@ class GcsStore:
             return
         with self._lock:
             conn = self._connection()
-            try:
-                conn.execute("BEGIN IMMEDIATE")
+            with _write_transaction(conn, f"{self.path}: signing marks not stored"):
                 conn.executemany(_UPSERT_STREAM, rows)
-                conn.execute("COMMIT")
-            except sqlite3.Error as exc:
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
-                raise StoreError(f"{self.path}: signing marks not stored: {exc}") from exc
-            except BaseException:
-                if conn.in_transaction:
-                    conn.execute("ROLLBACK")
-                raise
 
     # -- reading --
 

@@ -402,14 +402,21 @@ def load_worker(a: argparse.Namespace) -> int:
 
 # --- the orchestrator -------------------------------------------------------------------------------------------
 
-def _spawn(args: list[str]) -> subprocess.Popen[str]:
+def worker_env() -> dict[str, str]:
+    """This environment with the checkout first on PYTHONPATH, for the bench's worker processes."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return subprocess.Popen([sys.executable, "-m", "lif.bench_gcs", *args], cwd=str(REPO), env=env, text=True,
+    return env
+
+
+def spawn_worker(args: list[str], module: str = "lif.bench_gcs") -> subprocess.Popen[str]:
+    """``python -m module args`` with pipes to its stdin and stdout (it prints "ready ..." when it is)."""
+    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=str(REPO), env=worker_env(), text=True,
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
 
-def _ready_line(p: subprocess.Popen[str], what: str) -> str:
+def ready_line(p: subprocess.Popen[str], what: str) -> str:
+    """The worker's "ready ..." line; RuntimeError (the worker killed) when it does not come in time."""
     import select
 
     assert p.stdout is not None
@@ -498,16 +505,16 @@ def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = D
             st_args += ["--cpu", str(st_cpu)]
         if profile_dir:
             st_args += ["--profile", str(Path(profile_dir).resolve())]
-        station = _spawn(st_args)
+        station = spawn_worker(st_args)
         load = None
         try:
-            port = int(_ready_line(station, "station").split()[1])
+            port = int(ready_line(station, "station").split()[1])
             ld_args = ["--load", *common, "--port", str(port), "--rate-hz", str(rate_hz), "--boxes", str(boxes),
                        "--spread-ms", str(spread_ms), "--out", str(d / "load.json")]
             if ld_cpu is not None:
                 ld_args += ["--cpu", str(ld_cpu)]
-            load = _spawn(ld_args)
-            _ready_line(load, "load")
+            load = spawn_worker(ld_args)
+            ready_line(load, "load")
             t0 = time.time() + 0.3
             for p in (station, load):
                 assert p.stdin is not None

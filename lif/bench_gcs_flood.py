@@ -43,7 +43,8 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
+from lif.bench_gcs import READY_TIMEOUT_S, REPO, ready_line, spawn_worker, worker_env
+
 DEFAULT_RATES = ("4000", "16000", "47000", "max")
 FLOOD_KINDS = ("unsigned", "junk", "forged", "mix", "packed", "big")
 PACKED_BYTES = 1400  # "packed": small frames back to back up to about an Ethernet MTU
@@ -58,7 +59,6 @@ FRAME_WAIT_MS = 300
 BOXES = 10  # one LIF_FUSED_BOXES part per frame
 POOL = 512  # distinct flood datagrams, cycled
 SEND_BURST = 256  # most datagrams the flooder sends between two clock readings
-READY_TIMEOUT_S = 60.0
 
 
 def parse_rates(text: str) -> list[float | None]:
@@ -216,26 +216,8 @@ def genuine_worker(a: argparse.Namespace) -> int:
 
 # --- the orchestrator --------------------------------------------------------------------------------------------
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
-
-
 def _spawn_worker(args: list[str]) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "lif.bench_gcs_flood", *args], cwd=str(REPO), env=_env(),
-                            text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-
-
-def _ready(p: subprocess.Popen[str], what: str) -> None:
-    import select
-
-    assert p.stdout is not None
-    ready, _, _ = select.select([p.stdout], [], [], READY_TIMEOUT_S)
-    line = p.stdout.readline() if ready else ""
-    if not line.startswith("ready"):
-        p.kill()
-        raise RuntimeError(f"the {what} process did not start (exit status {p.poll()}): {line.strip()!r}")
+    return spawn_worker(args, module="lif.bench_gcs_flood")
 
 
 def _cpu_s(pid: int) -> float | None:
@@ -280,7 +262,7 @@ def run_one(rate: float | None, kind: str = "mix", ports: int = DEFAULT_PORTS, u
             [sys.executable, "-m", "lif", "gcs", "run", "--listen", f"udpin:127.0.0.1:{port}", "--key", str(key),
              "--db", str(db), "--http-port", "0", "--duration", str(flood_s + DRAIN_S + 60.0),
              "--frame-wait-ms", str(FRAME_WAIT_MS)],
-            cwd=str(REPO), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            cwd=str(REPO), env=worker_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         workers: list[subprocess.Popen[str]] = []
         try:
             t_ready = time.monotonic() + READY_TIMEOUT_S
@@ -291,12 +273,12 @@ def run_one(rate: float | None, kind: str = "mix", ports: int = DEFAULT_PORTS, u
             flooder = _spawn_worker(["--flooder", "--port", str(port), "--rate", str(rate or 0), "--kind", kind,
                                      "--ports", str(ports), "--seconds", str(flood_s), "--out", str(d / "flood.json")])
             workers.append(flooder)
-            _ready(flooder, "flooder")
+            ready_line(flooder, "flooder")
             swarm = _spawn_worker(["--genuine", "--port", str(port), "--key", str(key), "--uavs", str(uavs),
                                    "--rate-hz", str(rate_hz), "--seconds", str(seconds), "--out",
                                    str(d / "genuine.json")])
             workers.append(swarm)
-            _ready(swarm, "swarm")
+            ready_line(swarm, "swarm")
             t0 = time.time() + 0.3
             for p, start in ((flooder, t0), (swarm, t0 + LEAD_S)):
                 assert p.stdin is not None

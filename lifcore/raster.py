@@ -210,9 +210,9 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layo
     same = np.hypot(b[i, X] - b[o, X], b[i, Y] - b[o, Y]) <= SAME_CAR_M
     cell, i, o, w = cell[same], i[same], o[same], value[same].astype(np.float64)
     yaw = b[i, YAW] + np.where(np.cos(b[i, YAW] - b[o, YAW]) < 0, np.pi, 0.0)
-    sums = np.zeros((8, flat.shape[1]))
-    for k, v in enumerate((b[i, X], b[i, Y], b[i, W], b[i, H], b[i, L], np.sin(yaw), np.cos(yaw), np.ones(len(w)))):
-        np.add.at(sums[k], cell, w * v)
+    n = flat.shape[1]  # bincount, not np.add.at: the same sums in the same order, many times faster per frame
+    sums = np.stack([np.bincount(cell, weights=w * v, minlength=n)
+                     for v in (b[i, X], b[i, Y], b[i, W], b[i, H], b[i, L], np.sin(yaw), np.cos(yaw), np.ones(len(w)))])
     mean = sums[:7, own_cell] / sums[7, own_cell]  # > 0: the owner is in its own set
     rows, cols = np.divmod(own_cell, grid.width)
     centre_xy = grid.cell_to_xy(np.stack([rows + 0.5, cols + 0.5], axis=-1))
