@@ -38,12 +38,14 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from lifcore.boxes import BOX_DIM, as_boxes
+from lifcore.boxes import BOX_DIM, YAW, as_boxes
 from lifcore.merge import close_pairs, weighted_merge
 
 F64 = NDArray[np.float64]
 
 STATE_VERSION = 1
+DISPLAY_MIN_SCORE = 0.3  # the live page draws (and trails) objects from this score up; scoring keeps every score
+MOVING_M_S = 3.0  # a track this fast has a heading from its motion (velocity noise at 0.5 s keyframes: ~1 m/s)
 MergedBox = tuple[F64, float, tuple[int, ...]]  # (box_world (7,), score, seen_by sysids ascending)
 
 
@@ -247,15 +249,37 @@ class AggregatedFrame:
 
 # --- merging --------------------------------------------------------------------------------------------------
 
-def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.3) -> list[MergedBox]:
+def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.0) -> list[MergedBox]:
     """Merge the UAVs' boxes of one instant into objects: [(box_world (7,), score, seen_by)], best first.
 
-    Boxes with score < ``min_score`` are dropped; the rest are merged by :func:`lifcore.merge.weighted_merge`
-    with ``radius_m`` (centre distance, metres). ``seen_by`` lists the distinct
+    Boxes with score < ``min_score`` are dropped (default: none; a cut for display belongs to the display, and
+    the protocol ranks by score); the rest are clustered by :func:`lifcore.merge.weighted_merge` with
+    ``radius_m`` (centre distance, metres): score-weighted centre and size, the cluster's best score. The heading
+    is :func:`merge_headings`' (not the circular mean of the members' yaws). ``seen_by`` lists the distinct
     sysids of a cluster's members, ascending. The caller groups frames of the same instant.
     """
     out, out_s, seen = _merge_arrays(frames, radius_m, min_score)
     return [(out[k], float(out_s[k]), seen[k]) for k in range(len(seen))]
+
+
+def merge_headings(yaw_rad: F64, weights: F64, cluster: NDArray[np.int64], n_clusters: int) -> F64:
+    """One heading per cluster from its members' yaws (radians; ``cluster[i]`` is member i's cluster).
+
+    A detector's yaw is often right up to a half turn (a car's front and back look alike from above: ~20-30 %
+    of the nodes' true positives in ``lif gcs score``), and the circular mean of yaw and yaw + pi points
+    sideways. So the axis is the weighted mean of the doubled angles (blind to a half turn), and the direction
+    along it is the weighted vote of the members: the side the better-scored members point to.
+    """
+    c2 = np.bincount(cluster, weights * np.cos(2 * yaw_rad), n_clusters)
+    s2 = np.bincount(cluster, weights * np.sin(2 * yaw_rad), n_clusters)
+    axis = 0.5 * np.arctan2(s2, c2)
+    vote = np.bincount(cluster, weights * np.cos(yaw_rad - axis[cluster]), n_clusters)
+    return _wrap(np.where(vote < 0, axis + np.pi, axis))
+
+
+def _wrap(yaw_rad: F64) -> F64:
+    """Angles to [-pi, pi)."""
+    return (yaw_rad + np.pi) % (2 * np.pi) - np.pi
 
 
 def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
@@ -279,6 +303,11 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
     if len(boxes) == 0:
         return empty
     out, out_s, members = weighted_merge(boxes, scores, radius_m)
+    sizes = np.fromiter((len(m) for m in members), dtype=np.int64, count=len(members))
+    if np.any(sizes > 1):
+        flat = np.concatenate(members)
+        cl = np.repeat(np.arange(len(members)), sizes)
+        out[:, YAW] = merge_headings(boxes[flat, YAW], np.maximum(scores[flat], 1e-6), cl, len(members))
     sys_list = sysids.tolist()
     seen: list[tuple[int, ...]] = []
     for m in members:
@@ -417,8 +446,11 @@ class Tracker:
 
     def __init__(self, gate_m: float = 3.0, max_misses: int = 2, min_hits: int = 1, *, alpha: float = 0.5,
                  speed_allowance_m_s: float = 2.0, new_track_speed_m_s: float = 20.0,
-                 max_gap_s: float = 5.0) -> None:
+                 max_gap_s: float = 5.0, first_score: float = DISPLAY_MIN_SCORE,
+                 moving_m_s: float = MOVING_M_S) -> None:
         self.gate_m = _finite(gate_m, "gate_m")
+        self.first_score = _finite(first_score, "first_score")
+        self.moving_m_s = _finite(moving_m_s, "moving_m_s")
         self.alpha = _finite(alpha, "alpha")
         self.speed_allowance_m_s = _finite(speed_allowance_m_s, "speed_allowance_m_s")
         self.new_track_speed_m_s = _finite(new_track_speed_m_s, "new_track_speed_m_s")
@@ -491,7 +523,11 @@ class Tracker:
             gate = self.gate_m + speed * dt_s
             pred = lv.box[:, :2] + lv.vel * dt_s[:, None]  # each track's constant-velocity prediction at t_us
             ti, di, dist = close_pairs(det_xy, gate, pred)
-            order = np.lexsort((di, lv.ids[ti], dist))
+            # strong detections (score >= first_score) and strong tracks (last detection so) are paired first
+            # (ByteTrack's two rounds): a weak box next to a car cannot take the car's track, nor a track born of a
+            # weak box the car's detection; within a round, closest pairs first
+            weak = (det_scores[di] < self.first_score) | (lv.score[ti] < self.first_score)
+            order = np.lexsort((di, lv.ids[ti], dist, weak))
             assigned: dict[int, int] = {}
             for t, d in zip(ti[order].tolist(), di[order].tolist(), strict=True):
                 if t in assigned or d in used:
@@ -511,6 +547,12 @@ class Tracker:
                                    self.alpha * v_meas + (1 - self.alpha) * lv.vel[moving])
         box = lv.box.copy()
         box[mi] = det_boxes[dm]
+        # a moving car points where it goes: its box's heading turned a half turn when it points backwards
+        # (the boxes' yaw is kept otherwise: a parked car has no motion to tell)
+        go = moving[np.hypot(vel[moving, 0], vel[moving, 1]) >= self.moving_m_s]
+        if len(go):
+            back = np.cos(box[go, YAW] - np.arctan2(vel[go, 1], vel[go, 0])) < 0
+            box[go[back], YAW] = _wrap(box[go[back], YAW] + np.pi)
         score = lv.score.copy()
         score[mi] = det_scores[dm]
         seen = list(lv.seen)
@@ -539,7 +581,8 @@ class Tracker:
             "version": STATE_VERSION,
             "params": {"gate_m": self.gate_m, "max_misses": self.max_misses, "min_hits": self.min_hits,
                        "alpha": self.alpha, "speed_allowance_m_s": self.speed_allowance_m_s,
-                       "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s},
+                       "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s,
+                       "first_score": self.first_score, "moving_m_s": self.moving_m_s},
             "next_id": self._next_id,
             "last_t_us": self._last_t_us,
             "tracks": self._tracks.to_dicts(),
@@ -560,7 +603,8 @@ class Tracker:
             p = d["params"]
             tr = cls(p["gate_m"], p["max_misses"], p["min_hits"], alpha=p["alpha"],
                      speed_allowance_m_s=p["speed_allowance_m_s"], new_track_speed_m_s=p["new_track_speed_m_s"],
-                     max_gap_s=p["max_gap_s"])
+                     max_gap_s=p["max_gap_s"], first_score=p.get("first_score", DISPLAY_MIN_SCORE),
+                     moving_m_s=p.get("moving_m_s", MOVING_M_S))  # states saved before these parameters
             tracks = [_Track.from_dict(t) for t in d["tracks"]]
             next_id = int(d["next_id"])
             last = d["last_t_us"]
@@ -581,7 +625,7 @@ class Tracker:
 class Aggregator:
     """One instant's UAV frames -> :class:`AggregatedFrame` (:func:`merge_views` then :meth:`Tracker.update`)."""
 
-    def __init__(self, radius_m: float = 2.0, min_score: float = 0.3, tracker: Tracker | None = None) -> None:
+    def __init__(self, radius_m: float = 2.0, min_score: float = 0.0, tracker: Tracker | None = None) -> None:
         merge_views([], radius_m, min_score)  # validates the parameters
         self.radius_m = float(radius_m)
         self.min_score = float(min_score)

@@ -1,6 +1,7 @@
 """Exports of a ground-station store: JSON lines, CSV and GeoJSON (``lif gcs export``, :mod:`lif.gcs_cli`).
 
     lif gcs export --db gcs.db --format geojson [--out objects.geojson] [--origin LAT,LON[,ALT]] [--since-us T]
+                   [--bbox X_MIN,Y_MIN,X_MAX,Y_MAX]     (--db: an SQLite file or a postgresql://...?schema=S URL)
 
 One record per aggregated object per frame, oldest frame first, objects by track id. jsonl and csv carry the
 same columns (:data:`COLUMNS`): world ENU metres around the geodetic origin (box centre, size with l along the
@@ -10,7 +11,8 @@ GeoJSON (RFC 7946): a FeatureCollection, one Feature per object per frame whose 
 box footprint ([lon, lat] positions, exterior ring counter-clockwise and closed); the origin is a foreign member.
 
 A file export is written to a temporary name and renamed when complete, so a failed export leaves no half file.
-Exporting an older-schema db migrates it (one transaction, see :mod:`gcs.store`).
+Exporting an older-schema db migrates it (one transaction, see :mod:`gcs.store`). ``--bbox`` keeps the objects
+whose ground footprint meets the rectangle (world ENU metres, :mod:`gcs.footprint`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.store import FrameRecord, GcsStore, ObjectRow
+from gcs.footprint import BBox, check_bbox, footprint_enu
+from gcs.store import FrameRecord, ObjectRow, Store, is_postgres_url
+from gcs.stores import open_store
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin, geodetic_from_enu
 
 FORMATS = ("jsonl", "csv", "geojson")
@@ -36,23 +40,11 @@ COLUMNS = ("frame_id", "t_us", "track_id", "x_m", "y_m", "z_m", "l_m", "w_m", "h
 _DEG_DIGITS = 9  # 1e-9 deg ~ 0.1 mm
 
 
-def footprint_enu(objects: list[ObjectRow]) -> NDArray[np.float64]:
-    """(N, 4, 2) ENU x, y of each box's ground footprint: front-right, front-left, rear-left, rear-right (CCW)."""
-    if not objects:
-        return np.zeros((0, 4, 2))
-    b = np.array([(o.x, o.y, o.l, o.w, o.yaw) for o in objects], dtype=np.float64)
-    half = np.array([[1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]]) * 0.5  # (4, 2) in (l, w) units
-    local = half[None, :, :] * b[:, None, 2:4]  # (N, 4, 2) along / across the heading
-    c, s = np.cos(b[:, 4])[:, None], np.sin(b[:, 4])[:, None]
-    x = b[:, None, 0] + c * local[..., 0] - s * local[..., 1]
-    y = b[:, None, 1] + s * local[..., 0] + c * local[..., 1]
-    return np.stack([x, y], axis=-1)
-
-
-def _records(store: GcsStore, since_t_us: int | None) -> Iterator[tuple[FrameRecord, list[ObjectRow]]]:
+def _records(store: Store, since_t_us: int | None, bbox: BBox | None
+             ) -> Iterator[tuple[FrameRecord, list[ObjectRow]]]:
     for frame in store.iter_frames(since_t_us):
         if frame.n_objects:
-            objs = store.objects_of(frame.id)
+            objs = store.objects_of(frame.id, bbox)
             if objs:
                 yield frame, objs
 
@@ -68,9 +60,10 @@ def _row(frame: FrameRecord, o: ObjectRow, geo: NDArray[np.float64]) -> dict[str
     }
 
 
-def _write_jsonl(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int | None) -> int:
+def _write_jsonl(store: Store, f: IO[str], origin: GeoOrigin, since_t_us: int | None,
+                 bbox: BBox | None) -> int:
     n = 0
-    for frame, objs in _records(store, since_t_us):
+    for frame, objs in _records(store, since_t_us, bbox):
         geo = geodetic_from_enu([(o.x, o.y, o.z) for o in objs], origin)
         for o, g in zip(objs, geo, strict=True):
             f.write(json.dumps(_row(frame, o, g), allow_nan=False) + "\n")
@@ -78,11 +71,12 @@ def _write_jsonl(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int
     return n
 
 
-def _write_csv(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int | None) -> int:
+def _write_csv(store: Store, f: IO[str], origin: GeoOrigin, since_t_us: int | None,
+               bbox: BBox | None) -> int:
     w = csv.DictWriter(f, fieldnames=COLUMNS, lineterminator="\n")
     w.writeheader()
     n = 0
-    for frame, objs in _records(store, since_t_us):
+    for frame, objs in _records(store, since_t_us, bbox):
         geo = geodetic_from_enu([(o.x, o.y, o.z) for o in objs], origin)
         for o, g in zip(objs, geo, strict=True):
             row = _row(frame, o, g)
@@ -92,12 +86,13 @@ def _write_csv(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int |
     return n
 
 
-def _write_geojson(store: GcsStore, f: IO[str], origin: GeoOrigin, since_t_us: int | None) -> int:
+def _write_geojson(store: Store, f: IO[str], origin: GeoOrigin, since_t_us: int | None,
+                   bbox: BBox | None) -> int:
     head = {"type": "FeatureCollection",
             "lif_origin": {"lat_deg": origin.lat_deg, "lon_deg": origin.lon_deg, "alt_m": origin.alt_m}}
     f.write(json.dumps(head)[:-1] + ', "features": [')
     n = 0
-    for frame, objs in _records(store, since_t_us):
+    for frame, objs in _records(store, since_t_us, bbox):
         corners = footprint_enu(objs)  # (N, 4, 2)
         xyz = np.concatenate([corners, np.zeros(corners.shape[:-1] + (1,))], axis=-1)
         geo = geodetic_from_enu(xyz, origin)  # (N, 4, 3) lat, lon, alt
@@ -126,27 +121,31 @@ _WRITERS = {"jsonl": _write_jsonl, "csv": _write_csv, "geojson": _write_geojson}
 
 
 def export(db_path: str | Path, fmt: str, out_path: str | Path, origin: GeoOrigin = DEFAULT_ORIGIN,
-           *, since_t_us: int | None = None) -> int:
-    """Write every aggregated object of every frame (``t_us >= since_t_us``) of ``db_path`` as ``fmt`` to
-    ``out_path`` (``"-"``: stdout); returns the number of object records written.
+           *, since_t_us: int | None = None, bbox: BBox | None = None) -> int:
+    """Write every aggregated object of every frame (``t_us >= since_t_us``) of the store ``db_path`` (an SQLite
+    file or a ``postgresql://`` URL: :func:`gcs.stores.open_store`) as ``fmt`` to ``out_path`` (``"-"``: stdout);
+    with ``bbox`` (x_min, y_min, x_max, y_max, world ENU metres) only the objects whose footprint meets that area
+    (:mod:`gcs.footprint`; in SQL on a PostGIS store). Returns the number of object records written.
 
-    Raises ValueError for an unknown format, StoreError for a missing / foreign / too-new db, OSError for I/O.
+    Raises ValueError for an unknown format or a malformed area, StoreError for a missing / foreign / too-new
+    store, OSError for I/O.
     """
     if fmt not in _WRITERS:
         raise ValueError(f"unknown export format {fmt!r}; choose from {', '.join(FORMATS)}")
     writer = _WRITERS[fmt]
-    with GcsStore(db_path, create=False) as store:
+    area = None if bbox is None else check_bbox(bbox)
+    with open_store(db_path, create=False) as store:
         if str(out_path) == "-":
-            n = writer(store, sys.stdout, origin, since_t_us)
+            n = writer(store, sys.stdout, origin, since_t_us, area)
             sys.stdout.flush()
             return n
         out = Path(out_path)
-        if out.resolve() == Path(db_path).resolve():
+        if not is_postgres_url(db_path) and out.resolve() == Path(db_path).resolve():
             raise ValueError(f"refusing to overwrite the database {db_path} with the export")
         tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
         try:
             with open(tmp, "w", encoding="utf-8", newline="") as f:
-                n = writer(store, f, origin, since_t_us)
+                n = writer(store, f, origin, since_t_us, area)
             os.replace(tmp, out)
         finally:
             if tmp.exists():

@@ -2,7 +2,8 @@
 
     link (signed MAVLink) -> decode -> fused-box parts grouped per UAV frame (lifcore.mavlink.collector)
     -> frames of one instant grouped into a slot -> at the slot's deadline: merge + track (gcs.aggregate)
-    -> one SQLite transaction (gcs.store: the slot's messages, the objects, the tracker state) -> the live page
+    -> one store transaction (gcs.store, SQLite or PostgreSQL: the slot's messages, the objects, the tracker
+       state) -> the live page
 
 A slot is every UAV frame whose capture time lies within ``match_tolerance_ms`` of the slot's first;
 it closes when every UAV heard recently has reported, or ``frame_wait_ms`` after its first message.
@@ -28,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from gcs.aggregate import AggregatedFrame, Aggregator, Tracker, UavFrame
-from gcs.store import GcsStore, MessageRow, ObjectRow, StatusRow
+from gcs.aggregate import DISPLAY_MIN_SCORE, AggregatedFrame, Aggregator, Tracker, UavFrame
+from gcs.store import MessageRow, ObjectRow, StatusRow, Store
 from lifcore.clock import now_us
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink import codec
@@ -124,7 +125,7 @@ class _Slot:
 class GroundStation:
     """Aggregates every UAV's fused boxes; ``store`` and ``live`` (a :class:`gcs.web.LiveServer`) optional."""
 
-    def __init__(self, link: SecureLink, store: GcsStore | None = None, live: Any = None,
+    def __init__(self, link: SecureLink, store: Store | None = None, live: Any = None,
                  aggregator: Aggregator | None = None, frame_wait_ms: int = FRAME_WAIT_MS,
                  match_tolerance_ms: int = 100,
                  origin: GeoOrigin = DEFAULT_ORIGIN, gt_at: Callable[[dict[int, tuple[float, float]]], list] | None
@@ -138,6 +139,8 @@ class GroundStation:
         self.origin = origin
         self.gt_at = gt_at
         self.clock_us = clock_us
+        # what the live page draws; the store and the score keep every object, with its score
+        self.display_min_score = DISPLAY_MIN_SCORE
         self.counters: Counter[str] = Counter()
         self.uavs: dict[int, UavLinkStats] = {}
         self.slots: list[_Slot] = []
@@ -287,12 +290,14 @@ class GroundStation:
         self.history.append(agg)
         trails = self.trails
         for o in agg.objects:
+            if o.score < self.display_min_score:
+                continue
             x, y = o.box_world[:2].tolist()
             trail = trails.get(o.track_id)
             if trail is None:
                 trail = trails[o.track_id] = deque(maxlen=TRAIL_POINTS)
             trail.append((round(x, 2), round(y, 2)))
-        live_ids = {o.track_id for o in agg.objects}
+        live_ids = {o.track_id for o in agg.objects if o.score >= self.display_min_score}
         for tid in [t for t in self.trails if t not in live_ids]:
             del self.trails[tid]
         self.counters["frames"] += 1
@@ -307,7 +312,7 @@ class GroundStation:
         objects = [] if agg is None else [
             {"id": o.track_id, "x": float(o.box_world[0]), "y": float(o.box_world[1]), "l": float(o.box_world[3]),
              "w": float(o.box_world[4]), "yaw": float(o.box_world[6]), "score": float(o.score),
-             "seen_by": list(o.seen_by)} for o in agg.objects]
+             "seen_by": list(o.seen_by)} for o in agg.objects if o.score >= self.display_min_score]
         gt = []
         if self.gt_at is not None:
             origins = {s: st.xy for s, st in self.uavs.items() if st.xy is not None}

@@ -1,4 +1,7 @@
-"""The ground station's durable store: one SQLite file (WAL), one transaction per aggregated frame.
+"""The ground station's durable store, one transaction per aggregated frame: :class:`Store` is the interface,
+:class:`GcsStore` the embedded SQLite file (WAL; the default), :class:`gcs.store_pg.PgStore` a PostgreSQL schema
+(``postgresql://...`` URLs; PostGIS footprints where the server has it). :func:`gcs.stores.open_store` picks by the
+name.
 
 Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from version ``i`` to ``i + 1``):
 
@@ -38,10 +41,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from numbers import Integral, Real
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
+from gcs.footprint import BBOX_PREFILTER_SQL, BBox, bbox_prefilter_params, check_bbox, intersects_bbox
 from lifcore.clock import now_us
 from lifcore.errors import LifError
 
@@ -54,7 +58,9 @@ __all__ = [
     "ObjectRow",
     "SchemaVersionError",
     "StatusRow",
+    "Store",
     "StoreError",
+    "is_postgres_url",
 ]
 
 _INT64_MAX = 2**63 - 1
@@ -388,11 +394,216 @@ def _statements(script: str) -> Iterator[str]:
         raise ValueError(f"incomplete SQL statement at the end of a migration: {buf.strip()!r}")
 
 
-class GcsStore:
+@dataclass(frozen=True)
+class PreparedFrame:
+    """One frame's checked rows, ready for any backend's INSERTs (JSON as text; each row tuple lacks only the
+    frame id, which comes first in every table's INSERT)."""
+
+    t_us: int
+    uavs_json: str
+    state_json: str
+    objects: list[tuple[Any, ...]]
+    messages: list[tuple[Any, ...]]
+    statuses: list[tuple[Any, ...]]
+    streams: list[tuple[int, int, int, int]]
+
+
+def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow], uavs: Sequence[int],
+                  tracker_state: Mapping[str, Any], statuses: Sequence[StatusRow] = (),
+                  streams: Mapping[tuple[int, int, int], int] | None = None) -> PreparedFrame:
+    """The rows of :meth:`Store.commit_frame`, checked (StoreError naming the first bad value)."""
+    stream_rows = _stream_rows(streams)
+    t = _int(t_us, "frame t_us")
+    uav_list = list(_sysids(uavs, "frame uavs"))
+    if not isinstance(tracker_state, Mapping):
+        raise StoreError(f"tracker_state must be a dict, got {type(tracker_state).__name__}")
+    state_json = _to_json(dict(tracker_state), "tracker_state")
+    for kind, rows, cls in (("messages", messages, MessageRow), ("objects", objects, ObjectRow),
+                            ("statuses", statuses, StatusRow)):
+        for r in rows:
+            if not isinstance(r, cls):
+                raise StoreError(f"{kind} must hold {cls.__name__}, got {type(r).__name__}")
+    tracks = [o.track_id for o in objects]
+    if len(set(tracks)) != len(tracks):
+        dup = sorted({k for k in tracks if tracks.count(k) > 1})
+        raise StoreError(f"frame at t_us={t} has duplicate track ids {dup[:10]}")
+    status_rows = [(s.t_rx_us, s.sysid, _to_json(s.fields, f"status fields of sysid {s.sysid}")) for s in statuses]
+    seen_json: dict[tuple[int, ...], str] = {}  # json.dumps of each distinct seen_by, once per frame
+    obj_rows = [(o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
+                 seen_json.get(o.seen_by) or seen_json.setdefault(o.seen_by, json.dumps(list(o.seen_by))),
+                 o.vx, o.vy) for o in objects]
+    msg_rows = [(m.t_rx_us, m.sender_sysid, m.msg_type, m.t_capture_us, m.frame_seq, m.part_index, m.part_count,
+                 m.n_records, m.wire_bytes, m.raw) for m in messages]
+    return PreparedFrame(t, json.dumps(uav_list), state_json, obj_rows, msg_rows, status_rows, stream_rows)
+
+
+_OBJECT_COLUMNS = "track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"
+
+
+def _object_rows(rows: list[tuple[Any, ...]]) -> list[ObjectRow]:
+    return [ObjectRow(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], tuple(json.loads(r[9])), r[10], r[11])
+            for r in rows]
+
+
+class Store:
+    """The one interface of the ground station's stores (SQLite :class:`GcsStore`, PostgreSQL
+    :class:`gcs.store_pg.PgStore`): the same tables and schema versions, one transaction per frame, the same reads.
+
+    A backend provides ``_write_frame`` / ``_write_streams`` (one transaction each, durable on return, StoreError
+    and nothing written on failure), ``_query`` (SQL with ``?`` placeholders, JSON columns as text) and ``close``.
+    ``path`` names the store in messages (a file, or a URL without its password).
+    """
+
+    backend = ""
+    path = ""
+    schema_version = 0
+
+    def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
+                     uavs: Sequence[int], tracker_state: dict[str, Any],
+                     statuses: Sequence[StatusRow] = (),
+                     streams: Mapping[tuple[int, int, int], int] | None = None) -> int:
+        """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
+
+        ``streams``: signing marks {(link_id, sysid, compid): timestamp_10us} written in the same transaction (each
+        stream keeps the larger of the stored and the given mark). When this returns, everything is durable; on any
+        error nothing of the frame is stored (StoreError).
+        """
+        return self._write_frame(prepare_frame(messages, t_us, objects, uavs, tracker_state, statuses, streams))
+
+    def save_signing_streams(self, streams: Mapping[tuple[int, int, int], int]) -> None:
+        """Store signing marks {(link_id, sysid, compid): timestamp_10us} on their own (at shutdown); per stream the
+        larger of the stored and the given mark is kept. Durable when this returns."""
+        rows = _stream_rows(streams)
+        if rows:
+            self._write_streams(rows)
+
+    def _write_frame(self, f: PreparedFrame) -> int:
+        raise NotImplementedError
+
+    def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
+        raise NotImplementedError
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    # -- reading --
+
+    def signing_streams(self) -> dict[tuple[int, int, int], int]:
+        """The stored signing marks: {(link_id, sysid, compid): timestamp_10us}."""
+        rows = self._query("SELECT link_id, sysid, compid, timestamp_10us FROM signing_streams")
+        return {(int(r[0]), int(r[1]), int(r[2])): int(r[3]) for r in rows}
+
+    @staticmethod
+    def _frame(row: tuple[Any, ...]) -> FrameRecord:
+        return FrameRecord(int(row[0]), int(row[1]), int(row[2]), tuple(json.loads(row[3])), json.loads(row[4]))
+
+    def last_frame(self) -> tuple[int, int, dict[str, Any]] | None:
+        """(frame id, t_us, tracker_state) of the newest frame, for resuming; None for an empty store."""
+        rows = self._query("SELECT id, t_us, tracker_state FROM frames ORDER BY id DESC LIMIT 1")
+        if not rows:
+            return None
+        return int(rows[0][0]), int(rows[0][1]), json.loads(rows[0][2])
+
+    def frame(self, frame_id: int) -> FrameRecord | None:
+        """One frame by id, None when absent."""
+        rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id = ?",
+                           (_int(frame_id, "frame_id"),))
+        return self._frame(rows[0]) if rows else None
+
+    def iter_frames(self, since_t_us: int | None = None, *, after_id: int = 0, page: int = 500
+                    ) -> Iterator[FrameRecord]:
+        """Frames with ``t_us >= since_t_us`` (all when None) and ``id > after_id``, by id, read a page at a time
+        (the lock is not held between pages, so a writer is never starved by a long export)."""
+        last = _int(after_id, "after_id")
+        since = None if since_t_us is None else _int(since_t_us, "since_t_us", -_INT64_MAX)
+        while True:
+            if since is None:
+                rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id > ? "
+                                   "ORDER BY id LIMIT ?", (last, page))
+            else:
+                rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id > ? "
+                                   "AND t_us >= ? ORDER BY id LIMIT ?", (last, since, page))
+            for row in rows:
+                yield self._frame(row)
+            if len(rows) < page:
+                return
+            last = int(rows[-1][0])
+
+    def frames(self, since_t_us: int | None = None, *, after_id: int = 0,
+               limit: int | None = None) -> list[FrameRecord]:
+        """Frames with ``t_us >= since_t_us`` (all when None) and ``id > after_id``, oldest first, at most ``limit``."""
+        out: list[FrameRecord] = []
+        for f in self.iter_frames(since_t_us, after_id=after_id):
+            if limit is not None and len(out) >= limit:
+                break
+            out.append(f)
+        return out
+
+    def objects_of(self, frame_id: int, bbox: BBox | None = None) -> list[ObjectRow]:
+        """The aggregated objects of one frame, by track id (empty for an unknown frame); with ``bbox``
+        (x_min, y_min, x_max, y_max, world ENU metres) only those whose footprint meets that rectangle
+        (:mod:`gcs.footprint`; ValueError for a malformed one)."""
+        fid = _int(frame_id, "frame_id")
+        if bbox is None:
+            return _object_rows(self._query(f"SELECT {_OBJECT_COLUMNS} FROM objects WHERE frame_id = ? "
+                                            "ORDER BY track_id", (fid,)))
+        return self._objects_in(fid, check_bbox(bbox))
+
+    def _objects_in(self, frame_id: int, bbox: BBox) -> list[ObjectRow]:
+        """Objects of a frame meeting ``bbox``: a coarse SQL filter on the columns, then the exact footprint test
+        (a store with a geometry column answers all of it in SQL instead)."""
+        objs = _object_rows(self._query(f"SELECT {_OBJECT_COLUMNS} FROM objects WHERE frame_id = ? AND "
+                                        f"{BBOX_PREFILTER_SQL} ORDER BY track_id",
+                                        (frame_id, *bbox_prefilter_params(bbox))))
+        return [o for o, hit in zip(objs, intersects_bbox(objs, bbox).tolist(), strict=True) if hit]
+
+    def messages_of(self, frame_id: int) -> list[MessageRow]:
+        """The messages committed with one frame, in the order they were given."""
+        rows = self._query("SELECT t_rx_us, sender_sysid, msg_type, raw, t_capture_us, frame_seq, part_index, "
+                           "part_count, n_records, wire_bytes FROM messages WHERE frame_id = ? ORDER BY id",
+                           (_int(frame_id, "frame_id"),))
+        return [MessageRow(*r) for r in rows]
+
+    def statuses_of(self, frame_id: int) -> list[StatusRow]:
+        """The node statuses committed with one frame."""
+        rows = self._query("SELECT t_rx_us, sysid, status FROM uav_status WHERE frame_id = ? ORDER BY id",
+                           (_int(frame_id, "frame_id"),))
+        return [StatusRow(r[0], r[1], json.loads(r[2])) for r in rows]
+
+    def counts(self) -> dict[str, int]:
+        """Row counts: {"frames", "objects", "messages", "uav_status"}."""
+        rows = self._query("SELECT (SELECT COUNT(*) FROM frames), (SELECT COUNT(*) FROM objects), "
+                           "(SELECT COUNT(*) FROM messages), (SELECT COUNT(*) FROM uav_status)")
+        f, o, m, s = (int(v) for v in rows[0])
+        return {"frames": f, "objects": o, "messages": m, "uav_status": s}
+
+    def count_messages_from(self, sysid: int) -> int:
+        """Stored messages sent by system ``sysid`` (an intruder's must be 0)."""
+        return int(self._query("SELECT COUNT(*) FROM messages WHERE sender_sysid = ?", (int(sysid),))[0][0])
+
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def is_postgres_url(db: str | Path) -> bool:
+    """Whether ``db`` names a PostgreSQL store (``postgresql://`` or ``postgres://``) rather than an SQLite file."""
+    return isinstance(db, str) and db.startswith(("postgresql://", "postgres://"))
+
+
+class GcsStore(Store):
     """The ground station's SQLite store (see the module docstring for tables, units and durability).
 
     ``create=False`` refuses a path that does not exist (for readers such as the exporter).
     """
+
+    backend = "sqlite"
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = str(path)
@@ -463,74 +674,31 @@ class GcsStore:
             raise StoreError(f"store {self.path} is closed")
         return self._conn
 
-    def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
-                     uavs: Sequence[int], tracker_state: dict[str, Any],
-                     statuses: Sequence[StatusRow] = (),
-                     streams: Mapping[tuple[int, int, int], int] | None = None) -> int:
-        """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
-
-        ``streams``: signing marks {(link_id, sysid, compid): timestamp_10us} written in the same transaction (each
-        stream keeps the larger of the stored and the given mark). When this returns, everything is durable; on any
-        error nothing of the frame is stored (StoreError).
-        """
-        stream_rows = _stream_rows(streams)
-        t = _int(t_us, "frame t_us")
-        uav_list = list(_sysids(uavs, "frame uavs"))
-        if not isinstance(tracker_state, Mapping):
-            raise StoreError(f"tracker_state must be a dict, got {type(tracker_state).__name__}")
-        state_json = _to_json(dict(tracker_state), "tracker_state")
-        for kind, rows, cls in (("messages", messages, MessageRow), ("objects", objects, ObjectRow),
-                                ("statuses", statuses, StatusRow)):
-            for r in rows:
-                if not isinstance(r, cls):
-                    raise StoreError(f"{kind} must hold {cls.__name__}, got {type(r).__name__}")
-        tracks = [o.track_id for o in objects]
-        if len(set(tracks)) != len(tracks):
-            dup = sorted({k for k in tracks if tracks.count(k) > 1})
-            raise StoreError(f"frame at t_us={t} has duplicate track ids {dup[:10]}")
-        status_json = [_to_json(s.fields, f"status fields of sysid {s.sysid}") for s in statuses]
-        seen_json: dict[tuple[int, ...], str] = {}  # json.dumps of each distinct seen_by, once per frame
-        obj_rows = [(o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
-                     seen_json.get(o.seen_by) or seen_json.setdefault(o.seen_by, json.dumps(list(o.seen_by))),
-                     o.vx, o.vy) for o in objects]
+    def _write_frame(self, f: PreparedFrame) -> int:
         with self._lock:
             conn = self._connection()
-            with _write_transaction(conn, f"frame at t_us={t} not stored"):
+            with _write_transaction(conn, f"frame at t_us={f.t_us} not stored"):
                 cur = conn.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (?, ?, ?, ?)",
-                                   (t, len(obj_rows), json.dumps(uav_list), state_json))
+                                   (f.t_us, len(f.objects), f.uavs_json, f.state_json))
                 frame_id = int(cur.lastrowid or 0)
                 conn.executemany(
                     "INSERT INTO objects (frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [(frame_id, *r) for r in obj_rows])
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [(frame_id, *r) for r in f.objects])
                 conn.executemany(
                     "INSERT INTO messages (frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, "
                     "part_index, part_count, n_records, wire_bytes, raw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    [(frame_id, m.t_rx_us, m.sender_sysid, m.msg_type, m.t_capture_us, m.frame_seq, m.part_index,
-                      m.part_count, m.n_records, m.wire_bytes, m.raw) for m in messages])
+                    [(frame_id, *r) for r in f.messages])
                 conn.executemany("INSERT INTO uav_status (frame_id, t_rx_us, sysid, status) VALUES (?, ?, ?, ?)",
-                                 [(frame_id, s.t_rx_us, s.sysid, j) for s, j in zip(statuses, status_json,
-                                                                                    strict=True)])
-                if stream_rows:
-                    conn.executemany(_UPSERT_STREAM, stream_rows)
+                                 [(frame_id, *r) for r in f.statuses])
+                if f.streams:
+                    conn.executemany(_UPSERT_STREAM, f.streams)
         return frame_id
 
-    def save_signing_streams(self, streams: Mapping[tuple[int, int, int], int]) -> None:
-        """Store signing marks {(link_id, sysid, compid): timestamp_10us} on their own (at shutdown); per stream the
-        larger of the stored and the given mark is kept. Durable when this returns."""
-        rows = _stream_rows(streams)
-        if not rows:
-            return
+    def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
         with self._lock:
             conn = self._connection()
             with _write_transaction(conn, f"{self.path}: signing marks not stored"):
                 conn.executemany(_UPSERT_STREAM, rows)
-
-    # -- reading --
-
-    def signing_streams(self) -> dict[tuple[int, int, int], int]:
-        """The stored signing marks: {(link_id, sysid, compid): timestamp_10us}."""
-        rows = self._query("SELECT link_id, sysid, compid, timestamp_10us FROM signing_streams")
-        return {(int(r[0]), int(r[1]), int(r[2])): int(r[3]) for r in rows}
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         with self._lock:
@@ -538,83 +706,6 @@ class GcsStore:
                 return self._connection().execute(sql, params).fetchall()
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: read failed: {exc}") from exc
-
-    @staticmethod
-    def _frame(row: tuple[Any, ...]) -> FrameRecord:
-        return FrameRecord(int(row[0]), int(row[1]), int(row[2]), tuple(json.loads(row[3])), json.loads(row[4]))
-
-    def last_frame(self) -> tuple[int, int, dict[str, Any]] | None:
-        """(frame id, t_us, tracker_state) of the newest frame, for resuming; None for an empty store."""
-        rows = self._query("SELECT id, t_us, tracker_state FROM frames ORDER BY id DESC LIMIT 1")
-        if not rows:
-            return None
-        return int(rows[0][0]), int(rows[0][1]), json.loads(rows[0][2])
-
-    def frame(self, frame_id: int) -> FrameRecord | None:
-        """One frame by id, None when absent."""
-        rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id = ?",
-                           (_int(frame_id, "frame_id"),))
-        return self._frame(rows[0]) if rows else None
-
-    def iter_frames(self, since_t_us: int | None = None, *, after_id: int = 0, page: int = 500
-                    ) -> Iterator[FrameRecord]:
-        """Frames with ``t_us >= since_t_us`` (all when None) and ``id > after_id``, by id, read a page at a time
-        (the lock is not held between pages, so a writer is never starved by a long export)."""
-        last = _int(after_id, "after_id")
-        since = None if since_t_us is None else _int(since_t_us, "since_t_us", -_INT64_MAX)
-        while True:
-            if since is None:
-                rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id > ? "
-                                   "ORDER BY id LIMIT ?", (last, page))
-            else:
-                rows = self._query("SELECT id, t_us, n_objects, uavs, tracker_state FROM frames WHERE id > ? "
-                                   "AND t_us >= ? ORDER BY id LIMIT ?", (last, since, page))
-            for row in rows:
-                yield self._frame(row)
-            if len(rows) < page:
-                return
-            last = int(rows[-1][0])
-
-    def frames(self, since_t_us: int | None = None, *, after_id: int = 0,
-               limit: int | None = None) -> list[FrameRecord]:
-        """Frames with ``t_us >= since_t_us`` (all when None) and ``id > after_id``, oldest first, at most ``limit``."""
-        out: list[FrameRecord] = []
-        for f in self.iter_frames(since_t_us, after_id=after_id):
-            if limit is not None and len(out) >= limit:
-                break
-            out.append(f)
-        return out
-
-    def objects_of(self, frame_id: int) -> list[ObjectRow]:
-        """The aggregated objects of one frame, by track id (empty for an unknown frame)."""
-        rows = self._query("SELECT track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy FROM objects "
-                           "WHERE frame_id = ? ORDER BY track_id", (_int(frame_id, "frame_id"),))
-        return [ObjectRow(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], tuple(json.loads(r[9])),
-                          r[10], r[11]) for r in rows]
-
-    def messages_of(self, frame_id: int) -> list[MessageRow]:
-        """The messages committed with one frame, in the order they were given."""
-        rows = self._query("SELECT t_rx_us, sender_sysid, msg_type, raw, t_capture_us, frame_seq, part_index, "
-                           "part_count, n_records, wire_bytes FROM messages WHERE frame_id = ? ORDER BY id",
-                           (_int(frame_id, "frame_id"),))
-        return [MessageRow(*r) for r in rows]
-
-    def statuses_of(self, frame_id: int) -> list[StatusRow]:
-        """The node statuses committed with one frame."""
-        rows = self._query("SELECT t_rx_us, sysid, status FROM uav_status WHERE frame_id = ? ORDER BY id",
-                           (_int(frame_id, "frame_id"),))
-        return [StatusRow(r[0], r[1], json.loads(r[2])) for r in rows]
-
-    def counts(self) -> dict[str, int]:
-        """Row counts: {"frames", "objects", "messages", "uav_status"}."""
-        rows = self._query("SELECT (SELECT COUNT(*) FROM frames), (SELECT COUNT(*) FROM objects), "
-                           "(SELECT COUNT(*) FROM messages), (SELECT COUNT(*) FROM uav_status)")
-        f, o, m, s = (int(v) for v in rows[0])
-        return {"frames": f, "objects": o, "messages": m, "uav_status": s}
-
-    def count_messages_from(self, sysid: int) -> int:
-        """Stored messages sent by system ``sysid`` (an intruder's must be 0)."""
-        return int(self._query("SELECT COUNT(*) FROM messages WHERE sender_sysid = ?", (int(sysid),))[0][0])
 
     # -- lifetime --
 
@@ -624,12 +715,6 @@ class GcsStore:
             if self._conn is not None:
                 self._conn.close()
                 self._conn = None
-
-    def __enter__(self) -> GcsStore:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         state = "closed" if self._conn is None else f"schema v{self.schema_version}"

@@ -10,9 +10,9 @@ An intruder sends a forged and an unsigned LIF_FUSED_BOXES to the ground station
 
 At the end, a report from the processes' own outputs: mAP/NDS of every UAV's single-agent and fused
 boxes against the scene's ground truth (the nodes' prediction logs, every UAV as the ego), the ground
-station's aggregate mAP (from its database), bytes per UAV per frame on the wire vs the paper's
-formula, stage latencies, packets lost and rejected, and BEV pictures. Ctrl-C, or any process
-failing, stops every process and says which one failed and why.
+station's aggregate mAP next to the nodes' and its tracks' MOT metrics (its database, :mod:`gcs.score`),
+bytes per UAV per frame on the wire vs the paper's formula, stage latencies, packets lost and rejected,
+and BEV pictures. Ctrl-C, or any process failing, stops every process and says which one failed and why.
 
 UAVs are named by their MAVLink system id wherever a person reads them (UAV 1..5: the report, the process and
 log names ``uav1``..``uav5``, the radio's link table, the live page); ``node.uav_index`` is that id minus one.
@@ -228,42 +228,27 @@ def score_predictions(dataset: Path, preds: list[dict], out: Path | None = None,
     return {"single": swarm["single"], "fused": swarm["fused"], "ego_frames": len(run.gts), "submissions": files}
 
 
-def score_gcs(dataset: Path, db: Path, preds: list[dict]) -> dict[str, Any]:
-    """The ground station's aggregate against all GT within range of any UAV, per stored instant."""
-    from edge.camera import ReplayCameraSource
-    from gcs.store import GcsStore
-    from lifcore.metrics.detection import evaluate, in_bev_range
+def score_gcs(dataset: Path, db: Path) -> dict[str, Any]:
+    """The ground station's aggregate (its database) against the scene's GT, every score kept, next to the nodes'
+    fused boxes as the station received them (:mod:`gcs.score`, what ``lif gcs score --db`` prints): over the union
+    of the UAVs' ranges and on each UAV's range; and its tracks' MOT metrics (when TrackEval is installed)."""
+    from gcs.score import score_instants, track_metrics
+    from lif.gcs_score import instants_from_store
 
-    times = {}  # t_capture_us -> frame index, from the nodes' own lines
-    for p in preds:
-        times[int(p["t_capture_us"])] = int(p["frame_index"])
-    if not times or not db.is_file():
+    if not db.is_file():
         return {}
-    tk = np.array(sorted(times))
-    src = ReplayCameraSource(dataset, "val", str(DEMO_SCENE), 0)
-    store = GcsStore(db)
-    gts, out = {}, {}
+    instants = instants_from_store(db, dataset, "val", str(DEMO_SCENE))
+    if not instants:
+        return {}
+    det = score_instants(instants)
+    out = {"mAP": det["union"]["station"]["mAP"], "NDS": det["union"]["station"]["NDS"], "frames": len(instants),
+           "per_ego": det["station_mean"], "nodes_per_ego": det["node_mean"], "best_node": det["best_node"],
+           "station_at_best_node": det["station_at_best_node"], "egos": det["egos"]}
     try:
-        for frame in store.frames():
-            fid, t_us = int(frame.id), int(frame.t_us)
-            j = int(np.argmin(np.abs(tk - t_us)))
-            if abs(int(tk[j]) - t_us) > 100_000:
-                continue
-            s = src.sample(times[int(tk[j])])
-            near = np.zeros(len(s.boxes_world), bool)
-            for uav in s.uavs:
-                near |= in_bev_range(s.boxes_world, uav.ground_point_world[:2])
-            objs = store.objects_of(fid)
-            b = np.array([[o.x, o.y, o.z, o.l, o.w, o.h, o.yaw] for o in objs]).reshape(-1, 7)
-            sc = np.array([o.score for o in objs])
-            key = f"{s.scene_name}/{s.frame_index}"
-            gts[key], out[key] = s.boxes_world[near], (b, sc)
-    finally:
-        store.close()
-    if not gts:
-        return {}
-    r = evaluate(gts, out).as_dict()
-    return {"mAP": r["mAP"], "NDS": r["NDS"], "frames": len(gts)}
+        out["tracks"] = track_metrics(instants)
+    except ImportError as exc:
+        out["tracks_skipped"] = str(exc)
+    return out
 
 
 def draw_bev(dataset: Path, preds: list[dict], path: Path, n_frames: int = 3) -> Path | None:
@@ -548,7 +533,7 @@ def build_report(out: Path, dataset: Path, logs: Path, sup: Supervisor, http_por
     preds = [p for u in range(N_UAVS) for p in _jsonl(logs / f"{uav_name(u)}_predictions.jsonl")]
     lines = {u: _jsonl(logs / f"{uav_name(u)}.jsonl") for u in range(N_UAVS)}
     report: dict[str, Any] = {"wall_s": round(wall_s, 1), "edge": score_predictions(dataset, preds, out, lines),
-                              "gcs": score_gcs(dataset, out / "gcs.sqlite", preds)}
+                              "gcs": score_gcs(dataset, out / "gcs.sqlite")}
     per_uav = {}
     stages: dict[str, list[float]] = {}
     for u, ls in lines.items():
@@ -602,7 +587,7 @@ def format_report(r: dict[str, Any]) -> str:
                     f"NDS {e['fused']['NDS']:.3f}")
     g = r.get("gcs") or {}
     if g:
-        rows.append(f"  ground station aggregate ({g['frames']} instants): mAP {g['mAP']:.3f} NDS {g['NDS']:.3f}")
+        rows.append(gcs_line(g))
     rows.append("  per UAV (UAV n: MAVLink system id n), frames processed, bytes to peers per frame on the wire "
                 "(signed MAVLink) vs the paper's 12 K + 32 K^ formula:")
     rows += [f"    {uav_line(u)}" for u in r["uavs"].values()]
@@ -634,6 +619,24 @@ def format_report(r: dict[str, Any]) -> str:
         if "skipped" in drawn or "error" in drawn:
             rows.append("  " + screenshot_missing_line(drawn))
     return "\n".join(rows)
+
+
+def gcs_line(g: dict[str, Any]) -> str:
+    """The report's lines on the station's aggregate: union of the ranges, each UAV's range (as the nodes are
+    scored, next to them), its tracks."""
+    b, at = g["best_node"], g["station_at_best_node"]
+    row = (f"  ground station aggregate ({g['frames']} instants, all scores kept): union of the UAVs' ranges mAP "
+           f"{g['mAP']:.3f} NDS {g['NDS']:.3f}; on each UAV's range (as the nodes are scored) mAP "
+           f"{g['per_ego']['mAP']:.3f} NDS {g['per_ego']['NDS']:.3f} vs the nodes' fused "
+           f"{g['nodes_per_ego']['mAP']:.3f} / {g['nodes_per_ego']['NDS']:.3f}; best node UAV {b['sysid']} mAP "
+           f"{b['mAP']:.3f}, the station on its range {at['mAP']:.3f}")
+    t = g.get("tracks")
+    if t:
+        row += (f"\n  ground station tracks (TrackEval, score >= {t['min_score']:g}): MOTA {t['MOTA']:.3f} IDF1 "
+                f"{t['IDF1']:.3f} HOTA {t['HOTA']:.3f} ID switches {t['IDSW']}")
+    elif g.get("tracks_skipped"):
+        row += f"\n  ground station tracks not scored: {g['tracks_skipped']}"
+    return row
 
 
 def _counts(c: dict[str, int]) -> str:

@@ -1,4 +1,4 @@
-"""``lif gcs``: run the ground station (``run``) and export its store (``export``)."""
+"""``lif gcs``: run the ground station (``run``), export its store (``export``), score its aggregate (``score``)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import numpy as np
 from gcs import export as gexport
 from gcs import store as gstore
 from gcs.station import FRAME_WAIT_MS
+from gcs.stores import open_store
 from lif.errors import CliError
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 
@@ -25,11 +26,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="gcs_command", metavar="GCS_COMMAND")
     p = sub.add_parser("run", help="receive every UAV's fused results, aggregate, store, serve the live page",
                        description="The ground station: signed LIF messages in, an aggregated world picture per "
-                                   "instant into SQLite and onto a live web page.")
+                                   "instant into its store (SQLite or PostgreSQL) and onto a live web page.")
     p.add_argument("--listen", default="udpin:0.0.0.0:14550",
                    help="link URL (udpin:HOST:PORT, or udpout:HOST:PORT to a radio emulator / router)")
     p.add_argument("--key", default="", help="32-byte signing key file of the swarm (lif mavlink keygen)")
-    p.add_argument("--db", default="out/gcs.sqlite", help="SQLite store (created, or resumed)")
+    p.add_argument("--db", default="out/gcs.sqlite", metavar="FILE|URL",
+                   help="the store, created or resumed: an SQLite file (default out/gcs.sqlite), or a PostgreSQL "
+                        "URL postgresql://[user@]host[:port]/dbname[?schema=NAME] (README, the station's database)")
     p.add_argument("--http-port", type=int, default=8765, help="port of the live page (0 = none)")
     p.add_argument("--http-host", default="127.0.0.1",
                    help="address of the live page (default loopback only; to reach it from elsewhere use an SSH "
@@ -50,22 +53,25 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="", help="the replayed scene (with --dataset)")
     p.set_defaults(func=_run)
     register_export(sub)
+    m = sub.add_parser("migrate", help="create a store or bring it to this version's schema (what run does first)",
+                       description="Create the store, or apply the schema versions it lacks (one transaction), and "
+                                   "say its version: for setting up a PostgreSQL schema before the stations start.")
+    m.add_argument("--db", required=True, metavar="FILE|URL", help="an SQLite file or a postgresql://... URL")
+    m.set_defaults(func=_cmd_migrate)
+    register_score(sub)
 
 
 def gt_provider(dataset: str, split: str, scene: str) -> Any:
     """GT boxes of the keyframe whose UAV positions best match the UAVs' reported origins (a replay's truth)."""
     from edge.camera import ReplayCameraSource
+    from gcs.score import nearest_keyframe
 
     src = ReplayCameraSource(dataset, split, scene, 0)
     frames = [src.sample(k) for k in src.frame_indices]
     pos = np.stack([[u.ground_point_world[:2] for u in s.uavs] for s in frames])  # (K, U, 2)
 
     def gt_at(origins: dict[int, tuple[float, float]]) -> list:
-        cost = np.zeros(len(frames))
-        for sysid, xy in origins.items():
-            if 1 <= sysid <= pos.shape[1]:
-                cost += np.hypot(*(pos[:, sysid - 1] - np.asarray(xy)).T)
-        return list(frames[int(np.argmin(cost))].boxes_world)
+        return list(frames[nearest_keyframe(pos, origins)].boxes_world)
 
     return gt_at
 
@@ -95,7 +101,6 @@ def _start_live(args: argparse.Namespace) -> LiveServer:
 
 def _run(args: argparse.Namespace) -> int:
     from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
-    from gcs.store import GcsStore
     from lif.errors import CliError
     from lifcore.mavlink.secure_link import REJECT_REASONS, KeyFileError, SecureLink, load_key
     from lifcore.mavlink.transport import open_transport
@@ -106,7 +111,8 @@ def _run(args: argparse.Namespace) -> int:
         key = load_key(args.key)
     except KeyFileError as exc:
         raise CliError(str(exc)) from None
-    Path(args.db).parent.mkdir(parents=True, exist_ok=True)
+    if not gstore.is_postgres_url(args.db):
+        Path(args.db).parent.mkdir(parents=True, exist_ok=True)
     try:
         link = SecureLink(open_transport(args.listen), key, 250, GCS_SYSID, GCS_COMPID)
     except (OSError, ValueError) as exc:
@@ -116,11 +122,17 @@ def _run(args: argparse.Namespace) -> int:
     except BaseException:
         link.close()
         raise
-    store = GcsStore(args.db)
+    try:
+        store = open_store(args.db)
+    except gstore.StoreError as exc:
+        if live is not None:
+            live.close()
+        link.close()
+        raise CliError(str(exc)) from None
     gt = gt_provider(args.dataset, args.split, args.scene) if args.dataset and args.scene else None
     station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt)
     if station.counters["resumed"]:
-        print(f"lif gcs: resumed {args.db} after t = {station.last_t_us} us", file=sys.stderr, flush=True)
+        print(f"lif gcs: resumed {store.path} after t = {station.last_t_us} us", file=sys.stderr, flush=True)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -131,7 +143,7 @@ def _run(args: argparse.Namespace) -> int:
         c = station.link_counters()
         # every reason, zeros too (/state's names with spaces); accepted counts frames, rejected datagrams
         reasons = ", ".join(f"{k.replace('_', ' ')} {c[k]}" for k in REJECT_REASONS)
-        print(f"lif gcs: {station.counters['frames']} frames stored in {args.db}; accepted {c['accepted']}, "
+        print(f"lif gcs: {station.counters['frames']} frames stored in {store.path}; accepted {c['accepted']}, "
               f"rejected {c['rejected']} ({reasons}), late {station.counters['late']}", file=sys.stderr, flush=True)
         store.close()
         link.close()
@@ -153,6 +165,16 @@ def parse_origin(text: str) -> GeoOrigin:
         raise argparse.ArgumentTypeError(f"bad --origin {text!r}: {exc}") from exc
 
 
+def parse_bbox(text: str) -> tuple[float, float, float, float]:
+    """``X_MIN,Y_MIN,X_MAX,Y_MAX`` (world ENU metres) -> a checked area; argparse type."""
+    from gcs.footprint import check_bbox
+
+    try:
+        return check_bbox([float(p) for p in text.split(",")])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"bad --bbox {text!r}: {exc}") from exc
+
+
 def _format_of(args: argparse.Namespace) -> str:
     if args.format:
         return str(args.format)
@@ -166,11 +188,36 @@ def _format_of(args: argparse.Namespace) -> str:
 def _cmd_export(args: argparse.Namespace) -> int:
     fmt = _format_of(args)
     try:
-        n = gexport.export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us)
+        n = gexport.export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us, bbox=args.bbox)
     except (gstore.StoreError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from exc
     where = "stdout" if args.out == "-" else args.out
-    print(f"lif gcs export: {n} object records from {args.db} written to {where} as {fmt}", file=sys.stderr)
+    shown = parse_url_shown(args.db)
+    area = "" if args.bbox is None else " in x,y [{}, {}] x [{}, {}] m".format(*args.bbox[0::2], *args.bbox[1::2])
+    print(f"lif gcs export: {n} object records{area} from {shown} written to {where} as {fmt}", file=sys.stderr)
+    return 0
+
+
+def parse_url_shown(db: str) -> str:
+    """The store's name for messages: a PostgreSQL URL without its password, a file path as it is."""
+    if gstore.is_postgres_url(db):
+        from gcs.store_pg import parse_url
+
+        try:
+            return parse_url(db)[2]
+        except ValueError:
+            return "the PostgreSQL store"
+    return db
+
+
+def _cmd_migrate(args: argparse.Namespace) -> int:
+    try:
+        with open_store(args.db) as store:
+            extra = (", PostGIS footprints" if getattr(store, "postgis", False) else "")
+            print(f"lif gcs migrate: {store.path} is at store version {store.schema_version}{extra}",
+                  file=sys.stderr)
+    except gstore.StoreError as exc:
+        raise CliError(str(exc)) from exc
     return 0
 
 
@@ -179,7 +226,8 @@ def register_export(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
         "export", help="export the stored aggregated objects as JSON lines, CSV or GeoJSON",
         description="Export every aggregated object of every stored frame (one record per object per frame).")
-    p.add_argument("--db", required=True, metavar="FILE", help="the ground-station SQLite database")
+    p.add_argument("--db", required=True, metavar="FILE|URL",
+                   help="the ground-station store: an SQLite file or a postgresql://...[?schema=NAME] URL")
     p.add_argument("--format", choices=gexport.FORMATS, help="output format (default: from --out's extension)")
     p.add_argument("--out", default="-", metavar="FILE", help="output file (default: stdout)")
     p.add_argument("--origin", type=parse_origin, default=DEFAULT_ORIGIN, metavar="LAT,LON[,ALT]",
@@ -187,5 +235,65 @@ def register_export(subparsers: Any) -> argparse.ArgumentParser:
                    f"{DEFAULT_ORIGIN.lat_deg},{DEFAULT_ORIGIN.lon_deg},{DEFAULT_ORIGIN.alt_m})")
     p.add_argument("--since-us", type=int, default=None, metavar="T",
                    help="only frames with t_us >= T (Unix microseconds)")
+    p.add_argument("--bbox", type=parse_bbox, default=None, metavar="X_MIN,Y_MIN,X_MAX,Y_MAX",
+                   help="only objects whose ground footprint meets this rectangle (world ENU metres; in SQL with "
+                        "PostGIS)")
     p.set_defaults(func=_cmd_export)
     return p
+
+
+# --- lif gcs score ----------------------------------------------------------------------------------------------
+
+def register_score(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``score`` to the ``lif gcs`` subcommands."""
+    from edge.swarm import DEFAULT_MODELS
+
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "score", help="score the station's aggregate and tracks against a dataset's truth, next to every node's",
+        description="The station's aggregate (UAV3D protocol, every score kept) next to every node's fused boxes on "
+                    "the same GT, and its tracks' MOTA / IDF1 / HOTA (TrackEval). Without --db: a lockstep swarm "
+                    "over the dataset (as lif edge swarm) reports through a real ground station in this process.")
+    p.add_argument("--dataset", required=True, help="UAV3D-format dataset (e.g. data/val4)")
+    p.add_argument("--split", default="val", choices=("train", "val", "test"))
+    p.add_argument("--db", default="", metavar="FILE",
+                   help="score this station database (a real run, e.g. out/demo/gcs.sqlite) instead; needs --scene")
+    p.add_argument("--scene", default="", help="the scene replayed into --db (e.g. 1)")
+    p.add_argument("--uavs", default="full,full,full,full,full", help="one detector per UAV (lif edge swarm --uavs)")
+    p.add_argument("--models", default=str(DEFAULT_MODELS), help="folder of `lif export` models")
+    p.add_argument("--scenes", type=int, default=None, help="first N scenes only")
+    p.add_argument("--frames", type=int, default=None, help="first N keyframes of each scene only")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--json", default="", metavar="FILE", help="also write the scores here")
+    p.set_defaults(func=_cmd_score)
+    return p
+
+
+def _cmd_score(args: argparse.Namespace) -> int:
+    import json
+
+    from gcs.score import format_score, score_instants, track_metrics
+    from lif.gcs_score import instants_from_run, instants_from_store
+
+    try:
+        if args.db:
+            if not args.scene:
+                raise CliError("--db needs --scene: the scene that was replayed into it")
+            instants = instants_from_store(args.db, args.dataset, args.split, args.scene)
+        else:
+            from edge.swarm import run_swarm
+
+            specs = [s.strip() for s in args.uavs.split(",") if s.strip()]
+            run = run_swarm(args.dataset, args.split, specs, args.models, scenes=args.scenes, frames=args.frames,
+                            threads=args.threads)
+            instants = instants_from_run(run, args.dataset, args.split)
+        if not instants:
+            raise CliError("nothing to score: no instant with fused boxes" + (f" in {args.db}" if args.db else ""))
+        det = score_instants(instants)
+        mot = track_metrics(instants)
+    except (FileNotFoundError, ValueError, gstore.StoreError, ImportError) as exc:
+        raise CliError(str(exc)) from None
+    print(format_score(det, mot))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"detection": det, "tracking": mot}, indent=2, default=float) + "\n")
+    return 0

@@ -63,7 +63,15 @@ def test_min_score_drops_boxes_and_their_uav_from_seen_by():
     assert len(merged) == 1 and merged[0][2] == (1,) and merged[0][0][0] == 0.0
     out = Aggregator().aggregate(T0_US, frames)
     assert out.uavs == (1, 2, 3) and out.n_input_boxes == 2  # counted before the cut
-    assert merge_views([]) == [] and merge_views([frame(2, [car(0, 0)], [0.1])]) == []
+    assert merge_views([]) == [] and merge_views([frame(2, [car(0, 0)], [0.1])], min_score=0.3) == []
+
+
+def test_every_score_is_kept_by_default_for_scoring():
+    """The protocol ranks by score: a 0.1 box is a (low) detection, not nothing; the 0.3 cut is the live page's."""
+    frames = [frame(1, [car(0, 0), car(20, 0)], [0.8, 0.1])]
+    out = Aggregator().aggregate(T0_US, frames)
+    assert sorted(o.score for o in out.objects) == [0.1, 0.8]
+    assert [s for _, s, _ in merge_views(frames)] == [0.8, 0.1]
 
 
 def test_merged_centre_stays_within_twice_the_radius_of_each_member():
@@ -329,3 +337,55 @@ def test_uav_frame_from_decoded_fused_packets():
         UavFrame.from_parts([parts[0], *rx.feed(other[0].pack(tx))])
     with pytest.raises(ValueError, match="at least one"):
         UavFrame.from_parts([])
+
+
+# --- headings and association (issue 15: an aggregate better than any UAV) ------------------------------------
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.lists(st.tuples(st.booleans(), st.floats(0.05, 1.0)), min_size=1, max_size=6))
+def test_merged_heading_keeps_the_members_axis_and_takes_the_heavier_side(yaw, members):
+    """Members that agree on a car's axis but not on its front (a half turn apart) merge to that axis, pointing
+    the way the heavier-scored side points -- never sideways, as a circular mean of yaw and yaw + pi would."""
+    from gcs.aggregate import merge_headings
+
+    flips = np.array([f for f, _ in members])
+    w = np.array([s for _, s in members])
+    yaws = yaw + np.where(flips, np.pi, 0.0)
+    (out,) = merge_headings(yaws, w, np.zeros(len(w), dtype=np.int64), 1)
+    fwd, back = w[~flips].sum(), w[flips].sum()
+    if abs(fwd - back) > 1e-6:
+        expect = yaw if fwd > back else yaw + np.pi
+        assert abs(np.angle(np.exp(1j * (out - expect)))) < 1e-6
+    assert -np.pi <= out < np.pi
+
+
+def test_a_moving_car_points_where_it_goes_and_a_parked_one_keeps_its_box_yaw():
+    tr = Tracker()
+    back = np.pi  # the detector's box points backwards
+    for k in range(4):  # 10 m/s along +x, then a parked car at y = 50
+        objs = tr.update(T0_US + k * FRAME_US, [(np.array(car(5.0 * k, 0.0, back)), 0.9, (1,)),
+                                                (np.array(car(0.0, 50.0, back)), 0.9, (1,))])
+    moving, parked = sorted(objs, key=lambda o: o.box_world[1])
+    assert abs(np.angle(np.exp(1j * moving.box_world[6]))) < 1e-9  # turned to +x, its motion
+    assert abs(abs(parked.box_world[6]) - np.pi) < 1e-9  # no motion to tell: the box's own yaw
+
+
+def test_a_weak_box_closer_to_a_track_does_not_steal_it_from_the_car():
+    """Two association rounds (ByteTrack): detections of score >= first_score first, then the weak ones."""
+    tr = Tracker()
+    (first,) = tr.update(T0_US, [det(0.0, 0.0, 0.9)])
+    objs = tr.update(T0_US + FRAME_US, [det(0.3, 0.0, 0.1), det(1.8, 0.0, 0.8)])
+    by_id = {o.track_id: o for o in objs}
+    assert by_id[first.track_id].box_world[0] == 1.8 and by_id[first.track_id].score == 0.8
+    assert len(objs) == 2  # the weak box is still reported (a new track), with its score
+
+
+def test_tracker_state_of_before_the_new_parameters_still_loads():
+    tr = Tracker()
+    tr.update(T0_US, [det(0.0, 0.0)])
+    state = json.loads(json.dumps(tr.state()))
+    for k in ("first_score", "moving_m_s"):
+        del state["params"][k]
+    back = Tracker.from_state(state)
+    assert back.first_score == tr.first_score and back.moving_m_s == tr.moving_m_s
+    assert [o.track_id for o in back.update(T0_US + FRAME_US, [det(0.5, 0.0)])] == [1]

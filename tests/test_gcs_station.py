@@ -1,9 +1,11 @@
-"""The ground station: signed fused boxes from several UAVs in, merged tracks in SQLite; intruders and kill -9."""
+"""The ground station: signed fused boxes from several UAVs in, merged tracks in its store; intruders and kill -9
+(on both stores: SQLite and a throw-away PostgreSQL server)."""
 
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -12,6 +14,7 @@ import numpy as np
 
 from gcs.station import GroundStation
 from gcs.store import GcsStore
+from gcs.stores import open_store
 from lifcore.mavlink import codec
 from lifcore.mavlink.bindings import new_mavlink
 from lifcore.mavlink.secure_link import SecureLink, generate_key_file, load_key
@@ -131,11 +134,26 @@ def test_a_late_frame_is_late_not_lost_in_the_live_panel():
     assert station.uavs[2].panel(T0 + 5_000_000)["loss_pct"] == 0.0
 
 
-def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path):
+def _wait_bound(port: int, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Until the station holds its UDP port (a bind without SO_REUSEADDR fails): from then on datagrams queue in its
+    socket while it opens its store, so a fixed start-up sleep is not needed (and is too short on a loaded box)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:  # bounded
+        assert proc.poll() is None, proc.communicate(timeout=10)[0][-3000:]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                return
+        time.sleep(0.05)
+    raise AssertionError("lif gcs run did not bind its port in time")
+
+
+def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path, store_db):
     """`lif gcs run` killed with SIGKILL mid-stream: committed frames stay; a restart continues the tracks."""
     key_file = tmp_path / "swarm.key"
     generate_key_file(key_file)
-    db = tmp_path / "gcs.sqlite"
+    db = store_db
     port = free_udp_port()
     cmd = [sys.executable, "-m", "lif", "gcs", "run", "--listen", f"udpin:127.0.0.1:{port}", "--key", str(key_file),
            "--db", str(db), "--http-port", "0", "--duration", "60", "--frame-wait-ms", "200"]
@@ -151,33 +169,33 @@ def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path):
 
     def stored() -> int:
         try:
-            with GcsStore(db, create=False) as s:
+            with open_store(db, create=False) as s:
                 return s.counts()["frames"]
         except Exception:
             return 0
 
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        time.sleep(2.0)
+        _wait_bound(port, proc)
         stream(0, 6)
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 30
         while stored() < 4 and time.monotonic() < t_end:  # bounded
             time.sleep(0.1)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-        with GcsStore(db, create=False) as s:
+        with open_store(db, create=False) as s:
             before = [(f.id, f.t_us, [(o.track_id, o.x) for o in s.objects_of(f.id)]) for f in s.frames()]
         assert len(before) >= 4
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-        time.sleep(2.0)
+        _wait_bound(port, proc)
         stream(6, 9)
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 30
         while stored() < len(before) + 3 and time.monotonic() < t_end:  # bounded
             time.sleep(0.1)
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=15)
         assert b"resumed" in out
-        with GcsStore(db, create=False) as s:
+        with open_store(db, create=False) as s:
             frames = s.frames()
             after = [(f.id, f.t_us, [(o.track_id, o.x) for o in s.objects_of(f.id)]) for f in frames]
             assert after[: len(before)] == before  # nothing committed before the kill changed

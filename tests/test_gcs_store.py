@@ -3,7 +3,8 @@
 Round trips, clear errors on bad input, all-or-nothing frames, schema migration from a v1 file made by an
 old-schema script, a newer-schema refusal, the kill -9 durability test (a child writing frames is SIGKILLed
 mid-run, repeatedly; every frame it reported committed is intact, nothing is half written, the next run resumes
-from last_frame()), and the jsonl / csv / GeoJSON exports with their CLI.
+from last_frame(); on SQLite and on a throw-away PostgreSQL server), and the jsonl / csv / GeoJSON exports with
+their CLI. The PostgreSQL store's own tests: tests/test_gcs_store_pg.py.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from gcs.store import (
     StatusRow,
     StoreError,
 )
+from gcs.stores import open_store
 from lif.gcs_cli import parse_origin, register_export
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin, enu_from_geodetic, geodetic_from_enu
 from lifcore.mavlink import codec
@@ -248,12 +250,13 @@ def test_a_failing_migration_changes_nothing(tmp_path, monkeypatch):
 # --- kill -9 durability --------------------------------------------------------------------------------------------
 
 CHILD_SRC = '''
-"""Writes deterministic frames to a GcsStore forever (bounded by a deadline), resuming from last_frame()."""
+"""Writes deterministic frames to a store forever (bounded by a deadline), resuming from last_frame()."""
 import hashlib
 import sys
 import time
 
-from gcs.store import GcsStore, MessageRow, ObjectRow, StatusRow
+from gcs.store import MessageRow, ObjectRow, StatusRow
+from gcs.stores import open_store
 
 T0_US = 1_700_000_000_000_000
 
@@ -272,9 +275,20 @@ def content(k):
 
 if __name__ == "__main__":
     db, slow = sys.argv[1], sys.argv[2] == "slow"
-    store = GcsStore(db)
-    if slow:  # stretch every statement so that a kill lands inside a transaction almost surely
+    store = open_store(db)
+    if slow and store.backend == "sqlite":  # stretch every statement so that a kill lands inside a transaction
         store._conn.set_progress_handler(lambda: time.sleep(0.0005) or 0, 200)
+    elif slow:  # PostgreSQL: a pause before every statement of the transaction (BEGIN is not sent by a cursor)
+        import psycopg
+
+        def slowed(method):
+            def run(self, *args, **kwargs):
+                time.sleep(0.01)
+                return method(self, *args, **kwargs)
+            return run
+
+        psycopg.Cursor.execute = slowed(psycopg.Cursor.execute)
+        psycopg.Cursor.executemany = slowed(psycopg.Cursor.executemany)
     last = store.last_frame()
     k = 0 if last is None else last[2]["next_k"]
     print(f"start {k}", flush=True)
@@ -289,7 +303,7 @@ if __name__ == "__main__":
 '''
 
 
-def _run_child_until(script: Path, db: Path, slow: bool, n_commits: int) -> tuple[int, dict[int, int], bool]:
+def _run_child_until(script: Path, db: str, slow: bool, n_commits: int) -> tuple[int, dict[int, int], bool]:
     """Start the writer, SIGKILL it after it reported ``n_commits`` (+ a random few ms).
 
     -> (start k, {frame id: k} of the commits it reported, whether it died inside commit_frame).
@@ -345,21 +359,22 @@ def _run_child_until(script: Path, db: Path, slow: bool, n_commits: int) -> tupl
     return start_k, committed, last_word == "writing"
 
 
-def _check_db(db: Path, content, reported: dict[int, int]) -> list[int]:
+def _check_db(db: str, content, reported: dict[int, int]) -> list[int]:
     """Every frame intact and consistent, every reported frame present; -> the k of every stored frame."""
-    c = sqlite3.connect(db)
-    try:
-        assert c.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-        assert c.execute("PRAGMA foreign_key_check").fetchall() == []
-        for table in ("objects", "messages", "uav_status"):
-            assert c.execute(f"SELECT COUNT(*) FROM {table} WHERE frame_id IS NULL "
-                             "OR frame_id NOT IN (SELECT id FROM frames)").fetchone()[0] == 0, table
-        assert c.execute("SELECT COUNT(*) FROM frames f WHERE n_objects != "
-                         "(SELECT COUNT(*) FROM objects o WHERE o.frame_id = f.id)").fetchone()[0] == 0
-    finally:
-        c.close()
+    if not gstore.is_postgres_url(db):  # (a server checks its own pages and foreign keys)
+        c = sqlite3.connect(db)
+        try:
+            assert c.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            assert c.execute("PRAGMA foreign_key_check").fetchall() == []
+        finally:
+            c.close()
     ks = []
-    with GcsStore(db) as s:
+    with open_store(db) as s:
+        for table in ("objects", "messages", "uav_status"):
+            assert s._query(f"SELECT COUNT(*) FROM {table} WHERE frame_id IS NULL "
+                            "OR frame_id NOT IN (SELECT id FROM frames)")[0][0] == 0, table
+        assert s._query("SELECT COUNT(*) FROM frames f WHERE n_objects != "
+                        "(SELECT COUNT(*) FROM objects o WHERE o.frame_id = f.id)")[0][0] == 0
         frames = {f.id: f for f in s.frames()}
         for fid, k in reported.items():
             assert fid in frames, f"frame {fid} (k={k}) was reported committed but is gone"
@@ -375,11 +390,11 @@ def _check_db(db: Path, content, reported: dict[int, int]) -> list[int]:
     return ks
 
 
-def test_kill_9_loses_nothing_committed_and_resumes(tmp_path):
+def test_kill_9_loses_nothing_committed_and_resumes(tmp_path, store_db):
     script = tmp_path / "writer.py"
     script.write_text(CHILD_SRC)
     content = runpy.run_path(str(script))["content"]
-    db = tmp_path / "gcs.db"
+    db = store_db
     expect_start = 0
     died_writing = 0
     for round_, (slow, n) in enumerate([(False, 6), (True, 4), (False, 25), (True, 9), (True, 2)]):
@@ -393,12 +408,13 @@ def test_kill_9_loses_nothing_committed_and_resumes(tmp_path):
         expect_start = len(ks)
     # the slow rounds stretch each transaction to tens of ms: the kill lands inside commit_frame there
     assert died_writing >= 1, "no kill landed inside a commit; the test did not test what it claims"
-    with GcsStore(db) as s:  # and a plain GcsStore carries on from where the killed writer stopped
+    with open_store(db) as s:  # and a plain store carries on from where the killed writer stopped
         last = s.last_frame()
         assert last is not None and last[2]["next_k"] == expect_start
         msgs, t_us, objs, uavs, state, stats = content(last[2]["next_k"])
         fid = s.commit_frame(msgs, t_us, objs, uavs, state, stats)
-        assert fid == last[0] + 1 and s.objects_of(fid) == objs
+        # SQLite reuses the id of a rolled-back frame; a PostgreSQL identity skips it (ids only increase)
+        assert (fid == last[0] + 1 if s.backend == "sqlite" else fid > last[0]) and s.objects_of(fid) == objs
     assert _check_db(db, content, {}) == list(range(expect_start + 1))
 
 

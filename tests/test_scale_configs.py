@@ -37,7 +37,8 @@ from lifcore.bev_grid import BevGrid
 ROOT = Path(__file__).resolve().parents[1]
 SCALE = ROOT / "deploy" / "scale"
 ROUTERS = SCALE / "mavlink-router"
-PG = SCALE / "postgres"
+PG = SCALE / "postgres"  # the swarm-wide view over the shards' schemas
+PG_STORE = ROOT / "gcs" / "postgres"  # the store's schema versions, applied by gcs/store_pg.py
 LAYOUT = tomllib.loads((SCALE / "shards.toml").read_text(encoding="utf-8"))
 MESHES = {m["name"]: m for m in LAYOUT["mesh"]}
 SHARDS = {s["name"]: s for s in LAYOUT["shard"]}
@@ -317,11 +318,11 @@ def parse_schema(scripts: list[str]) -> dict:
             elif m := re.match(r"CREATE INDEX (\w+) ON (\w+) \((.*)\)$", stmt, flags=re.S):
                 indices[m.group(1)] = (m.group(2), tuple(c.strip() for c in m.group(3).split(",")))
             else:
-                assert re.fullmatch(r"|BEGIN|COMMIT|INSERT INTO schema_version .*", stmt, flags=re.S), stmt
+                assert re.fullmatch(r"|INSERT INTO schema_version .*", stmt, flags=re.S), stmt
     return {"tables": tables, "indices": indices}
 
 
-PG_FILES = sorted(PG.glob("0*_store_v*.sql"))
+PG_FILES = sorted(PG_STORE.glob("0*_store_v*.sql"))
 
 
 @functools.cache
@@ -376,16 +377,19 @@ def test_postgres_store_mirrors_sqlite_store() -> None:
 
 
 def test_postgres_migrations_follow_the_store_versions() -> None:
+    from gcs.store_pg import PG_MIGRATIONS
+
     assert [p.name for p in PG_FILES] == [f"{v:03d}_store_v{v}.sql" for v in range(1, SCHEMA_VERSION + 1)]
+    assert PG_MIGRATIONS == [p.read_text(encoding="utf-8") for p in PG_FILES]  # what the store runs
     for version, path in enumerate(PG_FILES, start=1):
         text = path.read_text(encoding="utf-8")
         body = _strip_sql(text)
-        assert re.search(r"^BEGIN;", body, flags=re.M) and body.rstrip().endswith("COMMIT;"), path.name
+        # the store runs each file inside its own transaction: a COMMIT in it would end that early
+        assert not re.search(r"^\s*(BEGIN|COMMIT)\s*;", body, flags=re.M | re.I), path.name
         assert re.search(rf"INSERT INTO schema_version \(version, applied_us\)\s*VALUES \({version},", text)
         guard = "already has a schema_version table" if version == 1 else f"version {version} applies to a schema"
         assert guard in text, f"{path.name}: no guard against applying it to the wrong version"
-    script = (PG / "migrate.sh").read_text(encoding="utf-8")
-    assert "0[0-9][0-9]_store_v*.sql" in script and "ON_ERROR_STOP=1" in script
+    assert not list(PG.glob("0*_store_v*.sql")), "the store's versions live in gcs/postgres only (one copy)"
 
 
 def test_postgres_shard_table_is_the_layout() -> None:

@@ -1,8 +1,6 @@
--- LIF ground-station store, schema version 2, for PostgreSQL: the mirror of gcs/store.py _V2 (MIGRATIONS[1]):
+-- LIF ground-station store, schema version 2, for PostgreSQL: gcs/store.py _V2 (MIGRATIONS[1]):
 -- object velocities and the link from messages / statuses to their frame. Applies to a schema at version 1
--- only (checked first); one transaction, as the SQLite migration is.
-
-BEGIN;
+-- only (checked first); one transaction (gcs/store_pg.py), as the SQLite migration is.
 
 DO $$
 DECLARE
@@ -29,5 +27,3 @@ CREATE INDEX uav_status_frame ON uav_status (frame_id);
 
 INSERT INTO schema_version (version, applied_us)
 VALUES (2, floor(extract(epoch FROM clock_timestamp()) * 1000000)::BIGINT);
-
-COMMIT;

@@ -1,12 +1,10 @@
--- LIF ground-station store, schema version 1, for PostgreSQL: the mirror of gcs/store.py _V1 (MIGRATIONS[0]).
+-- LIF ground-station store, schema version 1, for PostgreSQL: gcs/store.py _V1 (MIGRATIONS[0]) on a server.
+-- gcs/store_pg.py applies it (PG_MIGRATIONS[0]) in one transaction when it opens an empty schema.
 -- Same tables, columns (names and order), keys, checks and indices; types mapped as in deploy/scale/SCALE.md
 -- ("The store on a server database"). tests/test_scale_configs.py compares this file with the SQLite schema.
 --
--- One PostgreSQL schema (namespace) per ground-station shard: run with the shard's schema first on the
--- search path, as migrate.sh does (PGOPTIONS="-c search_path=lif_shard_a"). The file is one transaction:
--- on any error nothing of it stays.
-
-BEGIN;
+-- One PostgreSQL schema (namespace) per ground-station shard, first on the search path (the store sets it
+-- from the URL's schema parameter). By hand: PGOPTIONS="-c search_path=lif_shard_a" psql -1 -f 001_store_v1.sql
 
 DO $$
 BEGIN
@@ -65,5 +63,3 @@ CREATE INDEX uav_status_sysid ON uav_status (sysid, t_rx_us);
 
 INSERT INTO schema_version (version, applied_us)
 VALUES (1, floor(extract(epoch FROM clock_timestamp()) * 1000000)::BIGINT);
-
-COMMIT;

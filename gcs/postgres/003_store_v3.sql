@@ -1,9 +1,7 @@
--- LIF ground-station store, schema version 3, for PostgreSQL: the mirror of gcs/store.py _V3 (MIGRATIONS[2]):
+-- LIF ground-station store, schema version 3, for PostgreSQL: gcs/store.py _V3 (MIGRATIONS[2]):
 -- the signed link's last timestamp per (link_id, sysid, compid) stream, so that a restarted station rejects
--- replays of what it stored. Applies to a schema at version 2 only (checked first); one transaction, as the
--- SQLite migration is.
-
-BEGIN;
+-- replays of what it stored. Applies to a schema at version 2 only (checked first); one transaction
+-- (gcs/store_pg.py), as the SQLite migration is.
 
 DO $$
 DECLARE
@@ -31,5 +29,3 @@ CREATE TABLE signing_streams (
 
 INSERT INTO schema_version (version, applied_us)
 VALUES (3, floor(extract(epoch FROM clock_timestamp()) * 1000000)::BIGINT);
-
-COMMIT;

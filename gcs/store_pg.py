@@ -1,0 +1,323 @@
+"""The ground station's store on PostgreSQL: the tables and versions of :mod:`gcs.store`, one schema per station.
+
+    lif gcs run --db 'postgresql://lif@db.ops/lif?schema=lif_shard_a' ...
+
+The URL is libpq's (``postgresql://[user[:password]@][host][:port][/dbname][?param=value&...]``, every libpq
+parameter and environment variable works, a unix socket is ``host=/run/postgresql``) plus one parameter of ours,
+``schema``: the PostgreSQL schema (namespace) that holds this station's tables (default ``lif``; lower-case
+letters, digits and ``_``). It is created on first use, as an SQLite file is.
+
+Schema versions: ``gcs/postgres/00N_store_vN.sql`` is ``PG_MIGRATIONS[N-1]``, the counterpart of
+``gcs.store.MIGRATIONS[N-1]`` (tests/test_scale_configs.py holds the two to the same tables, columns, keys, checks
+and indices). Opening a store applies the missing ones in ONE transaction, under an advisory lock (two stations
+or an exporter opening the same schema at once migrate it once), and refuses a schema newer than this code.
+
+Footprints: where the server has PostGIS, ``objects`` gets ``footprint geometry(Polygon, 0)``, a STORED column
+that PostgreSQL computes from x, y, l, w, yaw (world ENU metres, SRID 0 = the swarm's local frame), with a GiST
+index, so an area query (:meth:`gcs.store.Store.objects_of` with ``bbox``, ``lif gcs export --bbox``) is one SQL
+``ST_Intersects``. It is not a schema version: the writers insert the same rows either way, and a store without
+PostGIS answers the same query with a column filter plus :func:`gcs.footprint.intersects_bbox`.
+
+Durability: every frame is one transaction; COMMIT returns after the server has flushed its WAL (PostgreSQL's
+default ``synchronous_commit = on``; do not turn it off for a station), so a committed frame survives a kill -9
+of the station and a crash of the server. A killed station's open transaction is rolled back by the server.
+Frame ids come from an identity sequence: they increase, and an aborted transaction leaves a gap.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+import threading
+import urllib.parse
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from gcs.footprint import BBox
+from gcs.store import (
+    _OBJECT_COLUMNS,
+    SCHEMA_VERSION,
+    ObjectRow,
+    PreparedFrame,
+    SchemaVersionError,
+    Store,
+    StoreError,
+    _object_rows,
+)
+
+if TYPE_CHECKING:
+    import psycopg
+
+__all__ = ["DEFAULT_SCHEMA", "PG_MIGRATIONS", "PgStore", "parse_url"]
+
+DEFAULT_SCHEMA = "lif"
+CONNECT_TIMEOUT_S = 10
+_SCHEMA_NAME = re.compile(r"[a-z_][a-z0-9_]{0,62}")
+MIGRATION_DIR = Path(__file__).with_name("postgres")
+
+
+def _migration_files() -> list[Path]:
+    return sorted(MIGRATION_DIR.glob("[0-9][0-9][0-9]_store_v*.sql"))
+
+
+# PG_MIGRATIONS[i] takes a schema from version i to i + 1 (each file checks the version it applies to, and ends by
+# inserting its own into schema_version)
+PG_MIGRATIONS: list[str] = [p.read_text(encoding="utf-8") for p in _migration_files()]
+
+# the footprint: the box's l x w rectangle turned by yaw (CCW) about its centre, then moved there -- the corners of
+# gcs.footprint.footprint_enu
+_FOOTPRINT_DDL = """
+ALTER TABLE objects ADD COLUMN footprint geometry(Polygon, 0) GENERATED ALWAYS AS
+    (ST_Translate(ST_Rotate(ST_MakeEnvelope(-0.5 * l, -0.5 * w, 0.5 * l, 0.5 * w, 0), yaw), x, y)) STORED;
+CREATE INDEX objects_footprint ON objects USING gist (footprint);
+"""
+
+_OBJECT_COPY = "frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"
+_MESSAGE_COPY = ("frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, part_index, part_count, "
+                 "n_records, wire_bytes, raw")
+_STATUS_COPY = "frame_id, t_rx_us, sysid, status"
+
+# a mark only grows (GREATEST: PostgreSQL's two-argument MAX of the SQLite store's upsert)
+_UPSERT_STREAM = ("INSERT INTO signing_streams (link_id, sysid, compid, timestamp_10us) VALUES (%s, %s, %s, %s) "
+                  "ON CONFLICT (link_id, sysid, compid) DO UPDATE SET "
+                  "timestamp_10us = GREATEST(signing_streams.timestamp_10us, excluded.timestamp_10us)")
+
+
+def parse_url(url: str) -> tuple[str, str, str]:
+    """``postgresql://...[?schema=NAME]`` -> (libpq URL without ``schema``, schema name, the URL to show: no password).
+
+    ValueError for a malformed schema name (it becomes an SQL identifier)."""
+    parts = urllib.parse.urlsplit(url)
+    query = urllib.parse.parse_qsl(parts.query, keep_blank_values=True)
+    schemas = [v for k, v in query if k == "schema"]
+    schema = schemas[-1] if schemas else DEFAULT_SCHEMA
+    if not _SCHEMA_NAME.fullmatch(schema):
+        raise ValueError(f"schema={schema!r} in the store URL: use lower-case letters, digits and _ (at most 63, "
+                         "not starting with a digit)")
+    rest = urllib.parse.urlencode([(k, v) for k, v in query if k != "schema"], quote_via=urllib.parse.quote)
+    conninfo = urllib.parse.urlunsplit((parts.scheme, parts.netloc, parts.path, rest, parts.fragment))
+    netloc = parts.netloc
+    if "@" in netloc:
+        user, _, host = netloc.rpartition("@")
+        netloc = f"{user.split(':', 1)[0]}{':***' if ':' in user else ''}@{host}"
+    shown = urllib.parse.urlunsplit((parts.scheme, netloc, parts.path, parts.query, ""))
+    return conninfo, schema, shown
+
+
+@functools.lru_cache(maxsize=64)
+def _pg_sql(sql: str) -> str:
+    """The shared ``?`` placeholders of :class:`gcs.store.Store`'s SQL as psycopg's ``%s``."""
+    return sql.replace("%", "%%").replace("?", "%s")
+
+
+def _lock_key(schema: str) -> int:
+    """A stable 32-bit advisory-lock key per schema (the migrations of one schema run one at a time)."""
+    return zlib.crc32(f"lif gcs store {schema}".encode())
+
+
+class PgStore(Store):
+    """A ground-station store in one PostgreSQL schema (module docstring: URL, versions, footprints, durability).
+
+    ``create=False`` refuses a schema that holds no store yet (readers such as the exporter) and adds no
+    footprint column. ``postgis``: None = use PostGIS where the server has it (creating the extension if this
+    role may), True = require it, False = do not add the footprint column (area queries filter in Python).
+    Like :class:`gcs.store.GcsStore`, one connection guarded by a lock, shared by the station's threads.
+    """
+
+    backend = "postgresql"
+
+    def __init__(self, url: str, *, create: bool = True, postgis: bool | None = None) -> None:
+        try:
+            import psycopg
+            from psycopg.types.string import TextLoader
+        except ImportError as exc:
+            raise StoreError("the PostgreSQL store needs psycopg: pip install 'lif-edge[postgres]'") from exc
+        try:
+            conninfo, self.schema, self.path = parse_url(url)
+        except ValueError as exc:
+            raise StoreError(str(exc)) from exc
+        self._lock = threading.RLock()
+        self._conn: psycopg.Connection[Any] | None = None
+        self._error = psycopg.Error
+        self.postgis = False
+        if len(PG_MIGRATIONS) != SCHEMA_VERSION:
+            raise StoreError(f"{MIGRATION_DIR} holds {len(PG_MIGRATIONS)} schema versions, the store has "
+                             f"{SCHEMA_VERSION}: a broken install (every gcs.store migration needs its .sql file)")
+        try:
+            conn = psycopg.connect(conninfo, autocommit=True, connect_timeout=CONNECT_TIMEOUT_S,
+                                   application_name=f"lif gcs {self.schema}")
+        except psycopg.Error as exc:
+            raise StoreError(f"cannot connect to {self.path}: {str(exc).strip()}") from exc
+        try:
+            # JSON columns come back as their text, as SQLite's do: Store's readers json.loads them
+            conn.adapters.register_loader("jsonb", TextLoader)
+            conn.adapters.register_loader("json", TextLoader)
+            self.schema_version = self._migrate(conn, create)
+            self.postgis = self._footprints(conn, postgis, create)
+        except psycopg.Error as exc:
+            conn.close()
+            raise StoreError(f"{self.path} (schema {self.schema}): {str(exc).strip()}") from exc
+        except BaseException:
+            conn.close()
+            raise
+        self._conn = conn
+
+    # -- schema --
+
+    def _set_search_path(self, conn: psycopg.Connection[Any], extra: Sequence[str] = ()) -> None:
+        from psycopg import sql
+
+        names = sql.SQL(", ").join(sql.Identifier(n) for n in (self.schema, *extra))
+        conn.execute(sql.SQL("SET search_path TO {}").format(names))
+
+    def _tables(self, conn: psycopg.Connection[Any]) -> set[str]:
+        return {r[0] for r in conn.execute("SELECT tablename FROM pg_tables WHERE schemaname = %s", (self.schema,))}
+
+    def _migrate(self, conn: psycopg.Connection[Any], create: bool) -> int:
+        """Bring the schema to SCHEMA_VERSION in one transaction; returns the version it is at now."""
+        from psycopg import sql
+
+        where = f"{self.path} schema {self.schema}"
+        with conn.transaction():
+            conn.execute("SELECT pg_advisory_xact_lock(%s)", (_lock_key(self.schema),))
+            known = conn.execute("SELECT 1 FROM pg_namespace WHERE nspname = %s", (self.schema,)).fetchone()
+            if known is None:
+                if not create:
+                    raise StoreError(f"no ground-station store at {where} (no such schema)")
+                conn.execute(sql.SQL("CREATE SCHEMA {}").format(sql.Identifier(self.schema)))
+            self._set_search_path(conn)
+            tables = self._tables(conn)
+            if "schema_version" in tables:
+                row = conn.execute(sql.SQL("SELECT coalesce(max(version), 0) FROM {}.schema_version")
+                                   .format(sql.Identifier(self.schema))).fetchone()
+                version = int(row[0]) if row else 0
+            elif tables:
+                raise SchemaVersionError(f"{where} holds tables {sorted(tables)} but no schema_version: "
+                                         "not a LIF ground-station store")
+            elif not create:
+                raise StoreError(f"no ground-station store at {where} (the schema is empty)")
+            else:
+                version = 0
+            if version > SCHEMA_VERSION:
+                raise SchemaVersionError(f"{where} has schema version {version}, newer than this code's "
+                                         f"{SCHEMA_VERSION}: upgrade lif to read it (the schema was not changed)")
+            for target in range(version + 1, SCHEMA_VERSION + 1):
+                conn.execute(PG_MIGRATIONS[target - 1])  # no parameters: the file's statements run as a script
+            if create:
+                self._identities_past_copied_ids(conn)
+        return SCHEMA_VERSION
+
+    def _identities_past_copied_ids(self, conn: psycopg.Connection[Any]) -> None:
+        """Rows copied in with their ids (an SQLite store moved here: deploy/scale/SCALE.md) leave the identity
+        behind; move it past them, forward only (the writer opens this, and only it draws ids)."""
+        from psycopg import sql
+
+        for table in ("frames", "messages", "uav_status"):
+            seq = conn.execute("SELECT pg_get_serial_sequence(%s, 'id')",
+                               (f"{self.schema}.{table}",)).fetchone()
+            if seq is None or seq[0] is None:
+                continue
+            conn.execute(sql.SQL("SELECT setval(%s, m) FROM (SELECT max(id) AS m FROM {}) q WHERE m >= "
+                                 "coalesce(pg_sequence_last_value(%s::regclass), 0) + 1")
+                         .format(sql.Identifier(self.schema, table)), (seq[0], seq[0]))
+
+    def _footprints(self, conn: psycopg.Connection[Any], want: bool | None, create: bool) -> bool:
+        """Whether area queries can use the PostGIS footprint column (adding it, and the extension, if allowed)."""
+        if want is False:
+            return False
+        with conn.transaction():
+            conn.execute("SELECT pg_advisory_xact_lock(%s)", (_lock_key(self.schema),))
+            where_sql = "SELECT extnamespace::regnamespace::text FROM pg_extension WHERE extname = 'postgis'"
+            ext = conn.execute(where_sql).fetchone()
+            if ext is None and create and conn.execute(
+                    "SELECT 1 FROM pg_available_extensions WHERE name = 'postgis'").fetchone():
+                try:
+                    with conn.transaction():  # a savepoint: a role that may not create it carries on without
+                        conn.execute("CREATE EXTENSION IF NOT EXISTS postgis SCHEMA public")
+                except self._error:
+                    pass
+                ext = conn.execute(where_sql).fetchone()
+            if ext is None:
+                if want:
+                    raise StoreError(f"{self.path}: PostGIS was asked for and the server has no postgis extension "
+                                     "this role may use (Debian: apt-get install postgresql-15-postgis-3)")
+                return False
+            self._set_search_path(conn, [ext[0].strip('"')])
+            has = conn.execute("SELECT 1 FROM information_schema.columns WHERE table_schema = %s AND "
+                               "table_name = 'objects' AND column_name = 'footprint'", (self.schema,)).fetchone()
+            if has is None:
+                if not create:
+                    return False
+                conn.execute(_FOOTPRINT_DDL)
+        return True
+
+    # -- writing --
+
+    def _connection(self) -> psycopg.Connection[Any]:
+        if self._conn is None:
+            raise StoreError(f"store {self.path} is closed")
+        return self._conn
+
+    def _write_frame(self, f: PreparedFrame) -> int:
+        with self._lock:
+            conn = self._connection()
+            try:
+                with conn.transaction(), conn.cursor() as cur:
+                    cur.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (%s, %s, %s, %s) "
+                                "RETURNING id", (f.t_us, len(f.objects), f.uavs_json, f.state_json))
+                    row = cur.fetchone()
+                    frame_id = int(row[0]) if row else 0
+                    # COPY: one message per table for all of its rows (an INSERT per row costs the server a
+                    # statement each, ~5x the time of the whole COPY on the dev machine)
+                    for table, columns, rows in (("objects", _OBJECT_COPY, f.objects),
+                                                 ("messages", _MESSAGE_COPY, f.messages),
+                                                 ("uav_status", _STATUS_COPY, f.statuses)):
+                        if rows:
+                            with cur.copy(f"COPY {table} ({columns}) FROM STDIN") as copy:
+                                for r in rows:
+                                    copy.write_row((frame_id, *r))
+                    if f.streams:
+                        cur.executemany(_UPSERT_STREAM, f.streams)
+            except self._error as exc:
+                raise StoreError(f"frame at t_us={f.t_us} not stored: {str(exc).strip()}") from exc
+        return frame_id
+
+    def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
+        with self._lock:
+            conn = self._connection()
+            try:
+                with conn.transaction(), conn.cursor() as cur:
+                    cur.executemany(_UPSERT_STREAM, rows)
+            except self._error as exc:
+                raise StoreError(f"{self.path}: signing marks not stored: {str(exc).strip()}") from exc
+
+    # -- reading --
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        with self._lock:
+            try:
+                return self._connection().execute(_pg_sql(sql), tuple(params)).fetchall()
+            except self._error as exc:
+                raise StoreError(f"{self.path}: read failed: {str(exc).strip()}") from exc
+
+    def _objects_in(self, frame_id: int, bbox: BBox) -> list[ObjectRow]:
+        if not self.postgis:
+            return super()._objects_in(frame_id, bbox)
+        return _object_rows(self._query(f"SELECT {_OBJECT_COLUMNS} FROM objects WHERE frame_id = ? AND "
+                                        "ST_Intersects(footprint, ST_MakeEnvelope(?, ?, ?, ?, 0)) ORDER BY track_id",
+                                        (frame_id, *bbox)))
+
+    # -- lifetime --
+
+    def close(self) -> None:
+        """Close the connection (idempotent); committed data is already durable."""
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+
+    def __repr__(self) -> str:
+        state = "closed" if self._conn is None else f"schema v{self.schema_version}"
+        return f"PgStore({self.path!r}, {self.schema!r}, {state}{', PostGIS' if self.postgis else ''})"
