@@ -25,6 +25,12 @@ that car with ≥ 30 unoccluded pixels and ≥ 30 % of its unoccluded footprint 
 :mod:`sim_link.world.scene`), in at least one of the UAV's 5 cameras. A car nobody on board
 can see is not a positive (it would teach the head to guess); it is evaluated as today, on
 every car in range. Real UAV3D has no per-camera visibility: every car in range is a target.
+
+With ``unseen_ignored`` (the default) a car in range that no ego camera shows is not a negative
+either: its Gaussian goes into ``heat_ignore``, and the focal loss scales the negative term by
+``(1 − heat_ignore)^4`` (CenterNet's own penalty reduction), so the head is neither taught to find
+it nor to suppress a peak there. The first clean-target run treated such cars as background; its
+No fusion recall at the coarse thresholds fell while localisation improved (README, issue 13).
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ class Stage1Augment:
     contrast: float = 0.25  # per-camera contrast about the mean in [1 − c, 1 + c]
     colour: float = 0.08  # per-channel gain in [1 − c, 1 + c] (white balance)
     visible_targets_only: bool = True  # the clean targets above
+    unseen_ignored: bool = True  # cars in range that no camera shows: ignored, not background (above)
 
 
 ROTATIONS = ((False, False, False), (True, True, False), (False, True, True), (True, False, True))  # 0, 90, 180, 270°
@@ -121,13 +128,19 @@ def augmented_example(ex: dict[str, np.ndarray], aug: Stage1Augment | None, grid
     """
     out = dict(ex)
     boxes = np.array(ex["gt_boxes_world"], dtype=np.float64, copy=True).reshape(-1, 7)
-    if aug is None or aug.visible_targets_only:
-        boxes = boxes[np.asarray(ex["gt_seen"], bool)]
     boxes[:, :2] -= ex["origin_xy"][:2]
+    seen = np.asarray(ex["gt_seen"], bool)
+    ignored = np.zeros((0, 7))
+    if aug is None or aug.visible_targets_only:
+        if aug is not None and aug.unseen_ignored:
+            ignored = boxes[~seen]
+            ignored = ignored[grid.contains(ignored[:, :2])]
+        boxes = boxes[seen]
     boxes = boxes[grid.contains(boxes[:, :2])]
     if aug is not None and aug.bev_symmetries:
         t, fx, fy = random_symmetry(rng, aug.bev_reflections)
         boxes = transform_boxes_bev(boxes, t, fx, fy)
+        ignored = transform_boxes_bev(ignored, t, fx, fy)
         n, dh, w, _ = ex["sample_grid"].shape
         d = ex["sample_valid"].shape[1]
         g = ex["sample_grid"].reshape(n, d, dh // d, w, 2)
@@ -137,4 +150,6 @@ def augmented_example(ex: dict[str, np.ndarray], aug: Stage1Augment | None, grid
     if aug is not None and (aug.brightness or aug.contrast or aug.colour):
         out["images"] = jitter_images(ex["images"], aug, rng)
     out.update(stage1_targets(boxes, grid, len(ex["bev_mask"])))
+    if aug is not None and aug.unseen_ignored:
+        out["heat_ignore"] = encode_targets(ignored, grid)[0][None]
     return out

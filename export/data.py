@@ -265,4 +265,6 @@ def collate(examples: list[dict[str, np.ndarray]], device: torch.device) -> dict
         if key == "images":
             t = t.float() / 255.0
         batch[key] = t.to(device)
+    if all("heat_ignore" in e for e in examples):  # stage 1's ignored cars (export.augment)
+        batch["heat_ignore"] = torch.from_numpy(np.stack([e["heat_ignore"] for e in examples])).to(device)
     return batch

@@ -8,14 +8,19 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from lifcore.box_coding import DIR_CHANNEL
 
 
-def focal_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
+def focal_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-4,
+               ignore: torch.Tensor | None = None) -> torch.Tensor:
     """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), normalised by the peaks.
 
-    ``pred`` after the sigmoid, ``target`` Gaussian heatmaps in [0, 1], same shape.
+    ``pred`` after the sigmoid, ``target`` Gaussian heatmaps in [0, 1], same shape. ``ignore``
+    (same shape, [0, 1]): Gaussians of objects that are neither positives nor background; the
+    negative term is reduced by ``(1 − ignore)^4`` as it is around a positive.
     """
     p = pred.clamp(eps, 1.0 - eps)
     pos = target.eq(1.0).float()
     neg = 1.0 - pos
+    if ignore is not None:
+        neg = neg * (1 - ignore) ** 4
     pos_loss = torch.log(p) * (1 - p) ** 2 * pos
     neg_loss = torch.log(1 - p) * p**2 * (1 - target) ** 4 * neg
     n_pos = pos.sum()
@@ -55,7 +60,7 @@ def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor
     pred = gather_cells(out["reg"], batch["bev_cells"])
     box_ch = [c for c in range(pred.shape[-1]) if c != DIR_CHANNEL]
     losses = {
-        "bev_heat": focal_loss(out["heatmap"], batch["heatmap"]),
+        "bev_heat": focal_loss(out["heatmap"], batch["heatmap"], ignore=batch.get("heat_ignore")),
         "bev_reg": REG_WEIGHT * masked_l1(pred[..., box_ch], batch["bev_reg"][..., box_ch], batch["bev_mask"]),
         "bev_dir": DIR_WEIGHT * masked_bce(pred[..., DIR_CHANNEL], batch["bev_reg"][..., DIR_CHANNEL],
                                            batch["bev_mask"]),

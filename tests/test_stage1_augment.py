@@ -101,3 +101,27 @@ def test_default_draws_only_rotations_so_traffic_keeps_driving_on_the_right():
     from export.config import load_config
 
     assert load_config("export/configs/default.toml").stage1_augment.bev_reflections is False
+
+
+def test_unseen_cars_are_ignored_not_background_and_turn_with_the_grid():
+    """A car no camera shows gets no positive, and a peak on it costs (almost) nothing in the heat loss."""
+    import torch
+
+    from export.losses import focal_loss
+
+    ex = _example()
+    aug = Stage1Augment(brightness=0, contrast=0, colour=0)
+    for seed in range(4):
+        out = augmented_example(ex, aug, GRID, np.random.default_rng(seed))
+        assert out["bev_mask"].sum() == 3
+        ign, heat = out["heat_ignore"][0], out["heatmap"][0]
+        assert (ign == 1.0).sum() == 3 and (heat == 1.0).sum() == 3  # 3 unseen peaks, 3 seen peaks
+        assert not np.any((ign == 1.0) & (heat == 1.0))
+        # a prediction that fires on the unseen cars: background would punish it, ignoring does not
+        t, i = torch.from_numpy(out["heatmap"])[None], torch.from_numpy(out["heat_ignore"])[None]
+        quiet = torch.from_numpy(np.where(heat == 1.0, 0.9, 0.01).astype(np.float32))[None, None]
+        fires = torch.where(i == 1.0, torch.tensor(0.9), quiet)
+        assert focal_loss(fires, t) - focal_loss(quiet, t) > 1.0
+        assert abs(focal_loss(fires, t, ignore=i) - focal_loss(quiet, t, ignore=i)) < 1e-6
+    off = augmented_example(ex, Stage1Augment(unseen_ignored=False), GRID, np.random.default_rng(0))
+    assert "heat_ignore" not in off
