@@ -89,6 +89,30 @@ def grid_from_metadata(meta: dict[str, Any]) -> BevGrid:
     return BevGrid(g["x_min_m"], g["x_max_m"], g["y_min_m"], g["y_max_m"], g["cell_m"])
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters (malloc.h)
+RETAINED_HEAP_BYTES = 32 << 20  # glibc's largest mmap threshold on 64-bit
+
+
+def retain_freed_memory() -> bool:
+    """Keep the memory a frame's arrays free in the process heap, for the next frame's (glibc only).
+
+    By default glibc gives every large array (> 128 KiB at first) its own ``mmap`` and returns it to the
+    kernel when freed, so each frame pays page faults and zeroing for its few MiB of numpy temporaries
+    again (on a loaded 2-core machine a third of the geometry step's time). With arrays up to 32 MiB
+    from the heap and the heap not trimmed, a steady frame loop reuses the same pages. Process-wide and
+    idempotent; returns False where there is no glibc (the node runs as before).
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, RETAINED_HEAP_BYTES)) and \
+            bool(libc.mallopt(M_TRIM_THRESHOLD, 4 * RETAINED_HEAP_BYTES))
+    except (OSError, AttributeError):
+        return False
+
+
 def ort_session(path: str | Path, threads: int = 2, spin: bool = False) -> Any:
     """An onnxruntime CPU session with ``threads`` intra-op threads (the node's compute budget).
 
@@ -150,6 +174,9 @@ class LifDetector:
         self.encoder = encoder
         self.fusion = fusion
         self.name = name
+        # the encoder's image input, written in place every frame (the runners read it before perceive returns)
+        self._images = np.empty((1, self.n_cameras, 3, self.height_px, self.width_px), dtype=np.float32)
+        retain_freed_memory()
 
     def perceive(self, images_bgr: Sequence[NDArray[np.uint8]], cameras: Sequence[Camera],
                  origin_xy_world_m: F64) -> Perception:
@@ -159,14 +186,14 @@ class LifDetector:
                              f"{self.n_cameras} cameras")
         lat: dict[str, float] = {}
         t0 = time.perf_counter()
-        images = preprocess_images(images_bgr, self.width_px, self.height_px)
+        preprocess_images(images_bgr, self.width_px, self.height_px, out=self._images[0])
         lat["images"] = _ms(t0)
         t0 = time.perf_counter()
         g, valid, resized = frame_geometry(cameras, self.grid, origin_xy_world_m, self.width_px, self.height_px)
         slot_grid, count = slot_geometry(g, valid, self.height_px)
         lat["geometry"] = _ms(t0)
         t0 = time.perf_counter()
-        f, heat, reg, h2, r2 = self.encoder({"images": images[None], "sample_grid": slot_grid[None],
+        f, heat, reg, h2, r2 = self.encoder({"images": self._images, "sample_grid": slot_grid[None],
                                              "sample_count": count[None]})
         lat["encoder"] = _ms(t0)
         t0 = time.perf_counter()

@@ -125,12 +125,17 @@ def encode_targets(
 
 
 def local_maxima(heatmap: F32) -> NDArray[np.bool_]:
-    """Cells that equal the maximum of their 3x3 neighbourhood (CenterNet max-pool NMS)."""
+    """Cells that equal the maximum of their 3x3 neighbourhood (CenterNet max-pool NMS).
+
+    The 3x3 maximum is separable (rows, then columns: 4 ``np.maximum`` instead of a stack of 9 shifted
+    copies), exact like any maximum; outside the map counts as −inf.
+    """
     h = np.asarray(heatmap, dtype=np.float32)
+    if h.ndim != 2:
+        raise ValueError(f"heatmap of shape {h.shape}; expected (H, W)")
     pad = np.pad(h, 1, mode="constant", constant_values=-np.inf)
-    neigh = np.max(
-        np.stack([pad[dr : dr + h.shape[0], dc : dc + h.shape[1]] for dr in range(3) for dc in range(3)]), axis=0
-    )
+    rows = np.maximum(np.maximum(pad[:, :-2], pad[:, 1:-1]), pad[:, 2:])
+    neigh = np.maximum(np.maximum(rows[:-2], rows[1:-1]), rows[2:])
     return h >= neigh
 
 

@@ -107,7 +107,8 @@ def rasterize_vpe(points_xy_bev_m: ArrayLike, confidences: ArrayLike, grid: BevG
 SUBSAMPLES = 8  # per cell side, for the covered fraction (0.2 m apart at 1.6 m cells)
 
 
-CHUNK_SUBSAMPLES = 1 << 22  # sub-samples evaluated at once (boxes with similar windows go together)
+CHUNK_SUBSAMPLES = 1 << 22  # sub-samples evaluated at once (bounded memory for any number of boxes)
+_BYTE_SUM = np.uint64(0x0101010101010101)  # x * this >> 56: the sum of x's 8 bytes (each 0 or 1 here)
 
 
 def _windows(corners: F64, grid: BevGrid) -> tuple[NDArray[np.int64], ...]:
@@ -121,49 +122,45 @@ def _windows(corners: F64, grid: BevGrid) -> tuple[NDArray[np.int64], ...]:
     return r0, c0, np.maximum(r1 - r0, 0), np.maximum(c1 - c0, 0)
 
 
-def _coverage(b: F64, r0: NDArray[np.int64], c0: NDArray[np.int64], nr: NDArray[np.int64],
-              nc: NDArray[np.int64], grid: BevGrid) -> F64:
-    """Covered fraction (N, R, C) of each box's window cells (R, C the largest window; 0 outside one)."""
+def _coverage(b: F64, rows: NDArray[np.int64], cols: NDArray[np.int64], grid: BevGrid) -> F64:
+    """Covered fraction (M,) of cells (rows, cols) by boxes b (M, 7), one box per cell: the share of the
+    cell's SUBSAMPLES x SUBSAMPLES sub-samples inside the box's footprint."""
     n = SUBSAMPLES
-    R, C = max(1, int(nr.max())), max(1, int(nc.max()))
     sub = (np.arange(n) + 0.5) / n
-    rows = r0[:, None, None] + np.arange(R)[None, :, None] + sub[None, None, :]  # (N, R, n) in cells
-    cols = c0[:, None, None] + np.arange(C)[None, :, None] + sub[None, None, :]  # (N, C, n)
-    x = grid.x_min_m + cols.reshape(len(b), 1, C * n) * grid.cell_m - b[:, X, None, None]  # (N, 1, C*n)
-    y = grid.y_min_m + rows.reshape(len(b), R * n, 1) * grid.cell_m - b[:, Y, None, None]  # (N, R*n, 1)
-    cy, sy = np.cos(b[:, YAW])[:, None, None], np.sin(b[:, YAW])[:, None, None]
-    along = x * cy + y * sy
-    across = -x * sy + y * cy
+    x = grid.x_min_m + (cols[:, None] + sub[None, :]) * grid.cell_m - b[:, X, None]  # (M, n) across the cell
+    y = grid.y_min_m + (rows[:, None] + sub[None, :]) * grid.cell_m - b[:, Y, None]  # (M, n) up the cell
+    cy, sy = np.cos(b[:, YAW])[:, None], np.sin(b[:, YAW])[:, None]
+    along = (x * cy)[:, None, :] + (y * sy)[:, :, None]  # (M, n rows, n cols)
+    across = (-x * sy)[:, None, :] + (y * cy)[:, :, None]
     inside = (np.abs(along) <= b[:, L, None, None] / 2) & (np.abs(across) <= b[:, W, None, None] / 2)
-    cov = inside.reshape(len(b), R, n, C, n).mean(axis=(2, 4))
-    in_window = (np.arange(R)[None, :, None] < nr[:, None, None]) & (np.arange(C)[None, None, :] < nc[:, None, None])
-    return np.where(in_window, cov, 0.0)
+    # count the inside sub-samples: a row of 8 booleans is one uint64 of 0/1 bytes, summed by one multiply
+    per_row = (inside.view(np.uint8).reshape(len(b), n, n // 8, 8).view(np.uint64)[..., 0] * _BYTE_SUM) >> np.uint64(56)
+    return per_row.reshape(len(b), -1).sum(axis=1) / float(n * n)
 
 
 def _covered_cells(b: F64, sc: F64, grid: BevGrid) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
-    """(flat cell, box index, value = score x coverage as float32) of every cell a box writes."""
+    """(flat cell, box index, value = score x coverage as float32) of every cell a box writes.
+
+    Every (box, cell of its window) pair is evaluated once, all boxes together (no padding to the largest
+    window), boxes in order of window size and each window row-major: the order the sums downstream add in.
+    """
     r0, c0, nr, nc = _windows(bev_corners(b), grid)
     centre_rc, centre_in = grid.xy_to_cell(b[:, :2])
-    cells, boxes, values = [], [], []
-    order = np.argsort(nr * nc, kind="stable")  # similar windows together, bounded memory per chunk
-    start = 0
-    while start < len(order):  # bounded: every pass takes at least one box
-        stop = start + 1
-        while stop < len(order) and (stop + 1 - start) * nr[order[stop]] * nc[order[stop]] * SUBSAMPLES**2 \
-                <= CHUNK_SUBSAMPLES:
-            stop += 1
-        idx = order[start:stop]
-        cov = _coverage(b[idx], r0[idx], c0[idx], nr[idx], nc[idx], grid)
-        # the centre cell is always written (a small box is never lost between sub-samples)
-        k = np.flatnonzero(centre_in[idx] & (nr[idx] > 0) & (nc[idx] > 0))
-        a, c = centre_rc[idx[k], 0] - r0[idx[k]], centre_rc[idx[k], 1] - c0[idx[k]]
-        cov[k, a, c] = np.maximum(cov[k, a, c], 1.0 / SUBSAMPLES**2)
-        j, a, c = np.nonzero(cov)
-        cells.append((r0[idx[j]] + a) * grid.width + (c0[idx[j]] + c))
-        boxes.append(idx[j])
-        values.append((sc[idx[j]] * cov[j, a, c]).astype(np.float32))
-        start = stop
-    return np.concatenate(cells), np.concatenate(boxes), np.concatenate(values)
+    order = np.argsort(nr * nc, kind="stable")
+    order = order[nr[order] * nc[order] > 0]  # a box outside the grid writes nothing
+    per_box = nr[order] * nc[order]
+    box = np.repeat(order, per_box)  # (M,) the box of every (box, window cell) pair
+    local = np.arange(len(box)) - np.repeat(np.cumsum(per_box) - per_box, per_box)
+    a, c = np.divmod(local, nc[box])
+    rows, cols = r0[box] + a, c0[box] + c
+    step = max(1, CHUNK_SUBSAMPLES // SUBSAMPLES**2)
+    cov = np.concatenate([np.zeros(0)] + [_coverage(b[box[k:k + step]], rows[k:k + step], cols[k:k + step], grid)
+                                          for k in range(0, len(box), step)])  # bounded: len(box) / step chunks
+    # the centre cell is always written (a small box is never lost between sub-samples)
+    centre = centre_in[box] & (rows == centre_rc[box, 0]) & (cols == centre_rc[box, 1])
+    cov[centre] = np.maximum(cov[centre], 1.0 / SUBSAMPLES**2)
+    keep = np.flatnonzero(cov)
+    return rows[keep] * grid.width + cols[keep], box[keep], (sc[box[keep]] * cov[keep]).astype(np.float32)
 
 
 def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layout: str = "paper") -> F32:
