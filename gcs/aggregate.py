@@ -31,7 +31,7 @@ leave tracks with kilometre-wide gates.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -470,6 +470,9 @@ class Tracker:
         self._tracks = _TrackTable.from_tracks([])
         self._next_id = 1
         self._last_t_us: int | None = None
+        # where new tracks' ids come from: None = this tracker's counter (ids 1, 2, ...); a sharded station gives
+        # its store's allocate_track_ids (swarm-wide ids: gcs.shards). Not part of the state: wiring, like a link.
+        self.id_source: Callable[[int], Sequence[int]] | None = None
 
     @property
     def last_t_us(self) -> int | None:
@@ -480,6 +483,25 @@ class Tracker:
     def n_live(self) -> int:
         """Live tracks, reported or not (coasting and not yet confirmed included)."""
         return len(self._tracks)
+
+    def relabel(self, mapping: Mapping[int, int]) -> dict[int, int]:
+        """Give live tracks other ids ({old: new}, new >= 1): a shard adopting a neighbour's identity for an object
+        (:mod:`gcs.shards`). A new id that another live track holds (and keeps) is refused, so ids stay distinct;
+        returns what was done. Later ids drawn from the tracker's own counter stay above every id it holds."""
+        ids = self._tracks.ids
+        live = set(ids.tolist())
+        held = live - set(mapping)
+        done: dict[int, int] = {}
+        for old, new in mapping.items():
+            new = int(new)
+            if old not in live or new < 1 or new in held:
+                continue
+            held.add(new)
+            done[int(old)] = new
+        if done:
+            self._tracks.ids = np.array([done.get(i, i) for i in ids.tolist()], dtype=np.int64)
+            self._next_id = max(self._next_id, max(done.values()) + 1)
+        return done
 
     def update(self, t_us: int, merged: Sequence[MergedBox]) -> list[AggObject]:
         """Advance to ``t_us`` (Unix µs) with the instant's merged detections; the reported objects.
@@ -565,10 +587,18 @@ class Tracker:
         fresh = np.array([d for d in range(n_det) if d not in used], dtype=np.int64)
         k = len(fresh)
         ones = np.ones(k, dtype=np.int64)
-        born = _TrackTable(self._next_id + np.arange(k, dtype=np.int64), det_boxes[fresh], det_scores[fresh],
+        if self.id_source is not None and k:
+            new_ids = np.array(self.id_source(k), dtype=np.int64).reshape(-1)
+            if len(new_ids) != k or len(set(new_ids.tolist()) | set(lv.ids.tolist())) != k + n:
+                raise ValueError(f"the track id source gave {new_ids.tolist()} for {k} new tracks (must be {k} ids "
+                                 "no live track holds)")
+            self._next_id = max(self._next_id, int(new_ids.max()) + 1)
+        else:
+            new_ids = self._next_id + np.arange(k, dtype=np.int64)
+            self._next_id += k
+        born = _TrackTable(new_ids, det_boxes[fresh], det_scores[fresh],
                            [seen_by[d] for d in fresh.tolist()], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
                            ones, ones.copy(), np.zeros(k, dtype=np.int64))
-        self._next_id += k
         self._tracks = upd.take(np.flatnonzero(m | (misses <= self.max_misses))).then(born)
         self._last_t_us = t_us
         rep = upd.take(mi).then(born)
@@ -625,16 +655,25 @@ class Tracker:
 class Aggregator:
     """One instant's UAV frames -> :class:`AggregatedFrame` (:func:`merge_views` then :meth:`Tracker.update`)."""
 
-    def __init__(self, radius_m: float = 2.0, min_score: float = 0.0, tracker: Tracker | None = None) -> None:
+    def __init__(self, radius_m: float = 2.0, min_score: float = 0.0, tracker: Tracker | None = None,
+                 area: tuple[float, float, float, float] | None = None) -> None:
         merge_views([], radius_m, min_score)  # validates the parameters
         self.radius_m = float(radius_m)
         self.min_score = float(min_score)
         self.tracker = tracker if tracker is not None else Tracker()
+        # (x_min, x_max, y_min, y_max), half-open, world metres: merged objects centred outside are not tracked
+        # (a shard's core and its handover band: gcs.shards); None = everywhere
+        self.area = area
 
     def aggregate(self, t_us: int, frames: Sequence[UavFrame]) -> AggregatedFrame:
         """Merge and track the frames of instant ``t_us`` (Unix µs). Out-of-order ``t_us`` -> ValueError,
         and the tracker is unchanged."""
         boxes, scores, seen = _merge_arrays(frames, self.radius_m, self.min_score)
+        if self.area is not None and len(boxes):
+            x0, x1, y0, y1 = self.area
+            x, y = boxes[:, 0], boxes[:, 1]
+            keep = np.flatnonzero((x >= x0) & (x < x1) & (y >= y0) & (y < y1))
+            boxes, scores, seen = boxes[keep], scores[keep], [seen[i] for i in keep.tolist()]
         objects = self.tracker._update_arrays(t_us, boxes, scores, seen)  # = tracker.update(t_us, merge_views(...))
         return AggregatedFrame(int(t_us), tuple(objects), tuple(sorted({f.sysid for f in frames})),
                                int(sum(len(f.scores) for f in frames)))

@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from gcs.aggregate import DISPLAY_MIN_SCORE, AggregatedFrame, Aggregator, Tracker, UavFrame
-from gcs.store import MessageRow, ObjectRow, StatusRow, Store
+from gcs.shards import ShardRole
+from gcs.store import HandoverRow, MessageRow, ObjectRow, StatusRow, Store
 from lifcore.clock import now_us
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink import codec
@@ -129,7 +130,7 @@ class GroundStation:
                  aggregator: Aggregator | None = None, frame_wait_ms: int = FRAME_WAIT_MS,
                  match_tolerance_ms: int = 100,
                  origin: GeoOrigin = DEFAULT_ORIGIN, gt_at: Callable[[dict[int, tuple[float, float]]], list] | None
-                 = None, clock_us: Callable[[], int] = now_us) -> None:
+                 = None, clock_us: Callable[[], int] = now_us, shard: ShardRole | None = None) -> None:
         self.link = link
         self.store = store
         self.live = live
@@ -156,6 +157,7 @@ class GroundStation:
         self._next_hb = 0.0
         self._next_pub = 0.0
         self.rcvbuf_bytes = self._grow_rcvbuf()
+        self.shard = shard  # one shard of a layout (gcs.shards): area filter, swarm-wide ids, handover; None: all
         if store is not None:
             last = store.last_frame()
             if last is not None:  # resume where the last run committed
@@ -165,6 +167,13 @@ class GroundStation:
             # MAVLink keeps the last timestamp per stream; ours outlive the process, or replays of frames
             # captured before a restart would pass as new streams within the 60 s window
             link.verifier.restore_streams(store.signing_streams())
+        if shard is not None:  # after the resume: the resumed tracker is the one that draws the swarm-wide ids
+            if store is None:
+                raise ValueError("a shard needs a store: its track ids and handover rows live there")
+            self.aggregator.area = (shard.track_area.x_min, shard.track_area.x_max, shard.track_area.y_min,
+                                    shard.track_area.y_max)
+            self.aggregator.tracker.id_source = store.allocate_track_ids
+            shard.resume(store)
 
     def _grow_rcvbuf(self) -> int | None:
         """Ask for :data:`RCVBUF_BYTES` of receive buffer on a UDP link; the size granted (None: not UDP)."""
@@ -269,11 +278,18 @@ class GroundStation:
     def _commit(self, slot: _Slot) -> AggregatedFrame:
         frames = []
         for f in slot.frames:  # by (sysid, t_capture_us, frame_seq); a missing part only loses its boxes
-            frames.append(UavFrame.from_parts([part for _, part, _ in f.parts_of()]))
+            frame = UavFrame.from_parts([part for _, part, _ in f.parts_of()])
+            if self.shard is not None and not self.shard.hears(frame.origin_xy_world_m):
+                self.counters["outside_area_frames"] += 1  # a UAV too far away to report on this shard's core
+                continue
+            frames.append(frame)
             self.uavs[f.key.sender_sysid].frames += 1
             if not f.complete:
                 self.counters["incomplete_frames"] += 1
         agg = self.aggregator.aggregate(slot.t_us, frames)
+        handover: list[HandoverRow] = []
+        if self.shard is not None:  # the neighbours' ids for the objects they had, then only the owned objects
+            agg, handover = self.shard.resolve(agg, self.aggregator.tracker)
         if self.store is not None:
             objs = [ObjectRow(o.track_id, *o.box_world.tolist(), float(o.score), tuple(o.seen_by),
                               *o.velocity_xy_m_s.tolist()) for o in agg.objects]
@@ -282,7 +298,7 @@ class GroundStation:
             # since the last one, whose rows were lost with them: a replay of those stores them once, not twice.
             marks = self.link.verifier.unsaved_streams()
             self.store.commit_frame(slot.rows(), slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
-                                    self.statuses, marks)
+                                    self.statuses, marks, handover)
             self.link.verifier.mark_saved(marks)
             self.statuses = []
         self.last_t_us = slot.t_us
@@ -313,6 +329,8 @@ class GroundStation:
             {"id": o.track_id, "x": float(o.box_world[0]), "y": float(o.box_world[1]), "l": float(o.box_world[3]),
              "w": float(o.box_world[4]), "yaw": float(o.box_world[6]), "score": float(o.score),
              "seen_by": list(o.seen_by)} for o in agg.objects if o.score >= self.display_min_score]
+        if self.shard is not None:  # the swarm-wide picture: each neighbour's own objects (each object once)
+            objects += self.shard.remote_objects(self.display_min_score)
         gt = []
         if self.gt_at is not None:
             origins = {s: st.xy for s, st in self.uavs.items() if st.xy is not None}

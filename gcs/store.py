@@ -14,6 +14,10 @@ Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from
   box centre x, y, z, size l, w, h with l along the heading, yaw radians counter-clockwise from +x (east)),
   ``seen_by`` (JSON list of sysids), velocity ``vx``, ``vy`` m/s (v2; 0 for v1 rows).
 - ``uav_status``: LIF_NODE_STATUS reports, the NodeStatus fields as a JSON object (``frame_id`` from v2).
+- ``handover`` (v4): a sharded station's tracks near a neighbour's core at each frame (``track_id`` the swarm-wide
+  id, centre ``x``, ``y`` m and velocity ``vx``, ``vy`` m/s world ENU, ``owned`` 1 when the centre is in this
+  shard's core), written with the frame; neighbouring shards read them to keep one identity per object across
+  the border (:mod:`gcs.shards`). Empty for a station that is not a shard.
 - ``signing_streams`` (v3): the receiver's MAVLink signing high-water mark per (``link_id``, ``sysid``, ``compid``)
   stream, ``timestamp_10us`` in 10 µs units since 2015-01-01 (the signing clock). Written in the same transaction
   as the frame those messages admitted, and on shutdown; a restarted station resumes them, so a frame at or
@@ -54,6 +58,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "FrameRecord",
     "GcsStore",
+    "HandoverRow",
     "MessageRow",
     "ObjectRow",
     "SchemaVersionError",
@@ -137,8 +142,22 @@ CREATE TABLE signing_streams (
 );
 """
 
+# v4: the tracks a shard hands over to its neighbours (gcs.shards), one row per track near a border per frame.
+_V4 = """
+CREATE TABLE handover (
+    frame_id INTEGER NOT NULL REFERENCES frames (id) ON DELETE CASCADE,
+    track_id INTEGER NOT NULL,
+    t_us INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL,
+    vx REAL NOT NULL, vy REAL NOT NULL,
+    owned INTEGER NOT NULL CHECK (owned IN (0, 1)),
+    PRIMARY KEY (frame_id, track_id)
+);
+CREATE INDEX handover_t_us ON handover (t_us);
+"""
+
 # Ordered: MIGRATIONS[i] upgrades a db at version i to version i + 1 (version 0 = empty file). Append only.
-MIGRATIONS: list[str] = [_V1, _V2, _V3]
+MIGRATIONS: list[str] = [_V1, _V2, _V3, _V4]
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -338,6 +357,24 @@ class FrameRecord:
     tracker_state: dict[str, Any]
 
 
+@dataclass(frozen=True)
+class HandoverRow:
+    """One track a shard hands over (:mod:`gcs.shards`): swarm-wide ``track_id``, centre ``x``, ``y`` (m) and
+    velocity ``vx``, ``vy`` (m/s) in the world frame, ``owned`` when the centre lies in this shard's core."""
+
+    track_id: int
+    x: float
+    y: float
+    vx: float
+    vy: float
+    owned: bool
+
+    def row(self) -> tuple[int, float, float, float, float, int]:
+        """Checked values, the ``owned`` flag as 0 / 1 (StoreError naming a bad one)."""
+        return (_int(self.track_id, "handover track_id", 1), *(_float(getattr(self, n), f"handover {n}")
+                                                                for n in ("x", "y", "vx", "vy")), int(bool(self.owned)))
+
+
 # --- the store ------------------------------------------------------------------------------------------------------
 
 # a stream's mark only grows: a late or repeated write of an older mark never lowers it
@@ -406,11 +443,13 @@ class PreparedFrame:
     messages: list[tuple[Any, ...]]
     statuses: list[tuple[Any, ...]]
     streams: list[tuple[int, int, int, int]]
+    handover: list[tuple[Any, ...]] = field(default_factory=list)  # (track_id, t_us, x, y, vx, vy, owned)
 
 
 def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow], uavs: Sequence[int],
                   tracker_state: Mapping[str, Any], statuses: Sequence[StatusRow] = (),
-                  streams: Mapping[tuple[int, int, int], int] | None = None) -> PreparedFrame:
+                  streams: Mapping[tuple[int, int, int], int] | None = None,
+                  handover: Sequence[HandoverRow] = ()) -> PreparedFrame:
     """The rows of :meth:`Store.commit_frame`, checked (StoreError naming the first bad value)."""
     stream_rows = _stream_rows(streams)
     t = _int(t_us, "frame t_us")
@@ -434,7 +473,14 @@ def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[O
                  o.vx, o.vy) for o in objects]
     msg_rows = [(m.t_rx_us, m.sender_sysid, m.msg_type, m.t_capture_us, m.frame_seq, m.part_index, m.part_count,
                  m.n_records, m.wire_bytes, m.raw) for m in messages]
-    return PreparedFrame(t, json.dumps(uav_list), state_json, obj_rows, msg_rows, status_rows, stream_rows)
+    hand_rows = []
+    for h in handover:
+        if not isinstance(h, HandoverRow):
+            raise StoreError(f"handover must hold HandoverRow, got {type(h).__name__}")
+        tid, *rest = h.row()
+        hand_rows.append((tid, t, *rest))
+    return PreparedFrame(t, json.dumps(uav_list), state_json, obj_rows, msg_rows, status_rows, stream_rows,
+                         hand_rows)
 
 
 _OBJECT_COLUMNS = "track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"
@@ -461,14 +507,22 @@ class Store:
     def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
                      uavs: Sequence[int], tracker_state: dict[str, Any],
                      statuses: Sequence[StatusRow] = (),
-                     streams: Mapping[tuple[int, int, int], int] | None = None) -> int:
+                     streams: Mapping[tuple[int, int, int], int] | None = None,
+                     handover: Sequence[HandoverRow] = ()) -> int:
         """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
 
         ``streams``: signing marks {(link_id, sysid, compid): timestamp_10us} written in the same transaction (each
-        stream keeps the larger of the stored and the given mark). When this returns, everything is durable; on any
+        stream keeps the larger of the stored and the given mark). ``handover``: a shard's tracks near its
+        neighbours (:mod:`gcs.shards`), in the same transaction. When this returns, everything is durable; on any
         error nothing of the frame is stored (StoreError).
         """
-        return self._write_frame(prepare_frame(messages, t_us, objects, uavs, tracker_state, statuses, streams))
+        return self._write_frame(prepare_frame(messages, t_us, objects, uavs, tracker_state, statuses, streams,
+                                               handover))
+
+    def allocate_track_ids(self, n: int) -> list[int]:
+        """``n`` new track ids, never handed out before by this store (PostgreSQL: by any store of the database,
+        from one sequence in its global schema: the swarm-wide ids of sharded stations)."""
+        raise NotImplementedError
 
     def save_signing_streams(self, streams: Mapping[tuple[int, int, int], int]) -> None:
         """Store signing marks {(link_id, sysid, compid): timestamp_10us} on their own (at shutdown); per stream the
@@ -573,6 +627,23 @@ class Store:
                            (_int(frame_id, "frame_id"),))
         return [StatusRow(r[0], r[1], json.loads(r[2])) for r in rows]
 
+    def handover_rows(self, t0_us: int, t1_us: int, bbox: BBox | None = None) -> list[tuple[Any, ...]]:
+        """Handover rows ``(t_us, track_id, x, y, vx, vy, owned)`` of frames with ``t0_us <= t_us <= t1_us``, centres
+        in ``bbox`` (x_min, y_min, x_max, y_max, world metres) when given, by time then track id."""
+        sql = ("SELECT t_us, track_id, x, y, vx, vy, owned FROM handover WHERE t_us >= ? AND t_us <= ?")
+        params: list[Any] = [_int(t0_us, "t0_us", -_INT64_MAX), _int(t1_us, "t1_us", -_INT64_MAX)]
+        if bbox is not None:
+            x0, y0, x1, y1 = check_bbox(bbox)
+            sql += " AND x >= ? AND x <= ? AND y >= ? AND y <= ?"
+            params += [x0, x1, y0, y1]
+        return [(int(r[0]), int(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5]), bool(r[6]))
+                for r in self._query(sql + " ORDER BY t_us, track_id", params)]
+
+    def newest_frame(self) -> tuple[int, int] | None:
+        """(id, t_us) of the newest frame; None for an empty store."""
+        rows = self._query("SELECT id, t_us FROM frames ORDER BY id DESC LIMIT 1")
+        return (int(rows[0][0]), int(rows[0][1])) if rows else None
+
     def counts(self) -> dict[str, int]:
         """Row counts: {"frames", "objects", "messages", "uav_status"}."""
         rows = self._query("SELECT (SELECT COUNT(*) FROM frames), (SELECT COUNT(*) FROM objects), "
@@ -609,6 +680,7 @@ class GcsStore(Store):
         self.path = str(path)
         self._lock = threading.RLock()
         self._conn: sqlite3.Connection | None = None
+        self._next_track_id: int | None = None
         memory = self.path == ":memory:"
         if not memory and not create and not Path(self.path).is_file():
             raise StoreError(f"no ground-station database at {self.path}")
@@ -692,7 +764,26 @@ class GcsStore(Store):
                                  [(frame_id, *r) for r in f.statuses])
                 if f.streams:
                     conn.executemany(_UPSERT_STREAM, f.streams)
+                if f.handover:
+                    conn.executemany("INSERT INTO handover (frame_id, track_id, t_us, x, y, vx, vy, owned) "
+                                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", [(frame_id, *r) for r in f.handover])
         return frame_id
+
+    def allocate_track_ids(self, n: int) -> list[int]:
+        """``n`` new ids from a counter in this process, started past every id the file holds (stored objects and
+        handover rows, and the last frame's tracker state): one SQLite file is one station, whose ids need only be
+        unique in it. Ids handed out but never committed (a crash) are not reused by this process only."""
+        n = _int(n, "n")
+        with self._lock:
+            if self._next_track_id is None:
+                top = self._query("SELECT max(m) FROM (SELECT max(track_id) AS m FROM objects UNION ALL "
+                                  "SELECT max(track_id) FROM handover)")[0][0]
+                last = self.last_frame()
+                state_next = int(last[2].get("next_id", 1)) if last and isinstance(last[2], dict) else 1
+                self._next_track_id = max(int(top or 0) + 1, state_next)
+            first = self._next_track_id
+            self._next_track_id += n
+        return list(range(first, first + n))
 
     def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
         with self._lock:

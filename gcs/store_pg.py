@@ -5,7 +5,10 @@
 The URL is libpq's (``postgresql://[user[:password]@][host][:port][/dbname][?param=value&...]``, every libpq
 parameter and environment variable works, a unix socket is ``host=/run/postgresql``) plus one parameter of ours,
 ``schema``: the PostgreSQL schema (namespace) that holds this station's tables (default ``lif``; lower-case
-letters, digits and ``_``). It is created on first use, as an SQLite file is.
+letters, digits and ``_``). It is created on first use, as an SQLite file is. And ``global``: the schema of what
+the whole swarm shares (default ``lif_global``): the sequence ``track_ids`` that
+:meth:`PgStore.allocate_track_ids` draws the sharded stations' track ids from (:mod:`gcs.shards`), created on
+first use.
 
 Schema versions: ``gcs/postgres/00N_store_vN.sql`` is ``PG_MIGRATIONS[N-1]``, the counterpart of
 ``gcs.store.MIGRATIONS[N-1]`` (tests/test_scale_configs.py holds the two to the same tables, columns, keys, checks
@@ -50,9 +53,10 @@ from gcs.store import (
 if TYPE_CHECKING:
     import psycopg
 
-__all__ = ["DEFAULT_SCHEMA", "PG_MIGRATIONS", "PgStore", "parse_url"]
+__all__ = ["DEFAULT_GLOBAL_SCHEMA", "DEFAULT_SCHEMA", "PG_MIGRATIONS", "PgStore", "parse_url"]
 
 DEFAULT_SCHEMA = "lif"
+DEFAULT_GLOBAL_SCHEMA = "lif_global"
 CONNECT_TIMEOUT_S = 10
 _SCHEMA_NAME = re.compile(r"[a-z_][a-z0-9_]{0,62}")
 MIGRATION_DIR = Path(__file__).with_name("postgres")
@@ -78,6 +82,7 @@ _OBJECT_COPY = "frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, v
 _MESSAGE_COPY = ("frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, part_index, part_count, "
                  "n_records, wire_bytes, raw")
 _STATUS_COPY = "frame_id, t_rx_us, sysid, status"
+_HANDOVER_COPY = "frame_id, track_id, t_us, x, y, vx, vy, owned"
 
 # a mark only grows (GREATEST: PostgreSQL's two-argument MAX of the SQLite store's upsert)
 _UPSERT_STREAM = ("INSERT INTO signing_streams (link_id, sysid, compid, timestamp_10us) VALUES (%s, %s, %s, %s) "
@@ -91,12 +96,10 @@ def parse_url(url: str) -> tuple[str, str, str]:
     ValueError for a malformed schema name (it becomes an SQL identifier)."""
     parts = urllib.parse.urlsplit(url)
     query = urllib.parse.parse_qsl(parts.query, keep_blank_values=True)
-    schemas = [v for k, v in query if k == "schema"]
-    schema = schemas[-1] if schemas else DEFAULT_SCHEMA
-    if not _SCHEMA_NAME.fullmatch(schema):
-        raise ValueError(f"schema={schema!r} in the store URL: use lower-case letters, digits and _ (at most 63, "
-                         "not starting with a digit)")
-    rest = urllib.parse.urlencode([(k, v) for k, v in query if k != "schema"], quote_via=urllib.parse.quote)
+    schema = _schema_param(query, "schema", DEFAULT_SCHEMA)
+    _schema_param(query, "global", DEFAULT_GLOBAL_SCHEMA)
+    rest = urllib.parse.urlencode([(k, v) for k, v in query if k not in ("schema", "global")],
+                                  quote_via=urllib.parse.quote)
     conninfo = urllib.parse.urlunsplit((parts.scheme, parts.netloc, parts.path, rest, parts.fragment))
     netloc = parts.netloc
     if "@" in netloc:
@@ -104,6 +107,22 @@ def parse_url(url: str) -> tuple[str, str, str]:
         netloc = f"{user.split(':', 1)[0]}{':***' if ':' in user else ''}@{host}"
     shown = urllib.parse.urlunsplit((parts.scheme, netloc, parts.path, parts.query, ""))
     return conninfo, schema, shown
+
+
+def _schema_param(query: list[tuple[str, str]], name: str, default: str) -> str:
+    """The last ``name=`` of a URL's query, checked as a schema name (it becomes an SQL identifier)."""
+    values = [v for k, v in query if k == name]
+    schema = values[-1] if values else default
+    if not _SCHEMA_NAME.fullmatch(schema):
+        raise ValueError(f"{name}={schema!r} in the store URL: use lower-case letters, digits and _ (at most 63, "
+                         "not starting with a digit)")
+    return schema
+
+
+def global_schema(url: str) -> str:
+    """The ``global=`` schema of a store URL (default :data:`DEFAULT_GLOBAL_SCHEMA`); ValueError when malformed."""
+    return _schema_param(urllib.parse.parse_qsl(urllib.parse.urlsplit(url).query, keep_blank_values=True),
+                         "global", DEFAULT_GLOBAL_SCHEMA)
 
 
 @functools.lru_cache(maxsize=64)
@@ -136,12 +155,14 @@ class PgStore(Store):
             raise StoreError("the PostgreSQL store needs psycopg: pip install 'lif-edge[postgres]'") from exc
         try:
             conninfo, self.schema, self.path = parse_url(url)
+            self.global_schema = global_schema(url)
         except ValueError as exc:
             raise StoreError(str(exc)) from exc
         self._lock = threading.RLock()
         self._conn: psycopg.Connection[Any] | None = None
         self._error = psycopg.Error
         self.postgis = False
+        self._id_sequence = False  # the global schema's track_ids sequence is known to exist
         if len(PG_MIGRATIONS) != SCHEMA_VERSION:
             raise StoreError(f"{MIGRATION_DIR} holds {len(PG_MIGRATIONS)} schema versions, the store has "
                              f"{SCHEMA_VERSION}: a broken install (every gcs.store migration needs its .sql file)")
@@ -273,7 +294,8 @@ class PgStore(Store):
                     # statement each, ~5x the time of the whole COPY on the dev machine)
                     for table, columns, rows in (("objects", _OBJECT_COPY, f.objects),
                                                  ("messages", _MESSAGE_COPY, f.messages),
-                                                 ("uav_status", _STATUS_COPY, f.statuses)):
+                                                 ("uav_status", _STATUS_COPY, f.statuses),
+                                                 ("handover", _HANDOVER_COPY, f.handover)):
                         if rows:
                             with cur.copy(f"COPY {table} ({columns}) FROM STDIN") as copy:
                                 for r in rows:
@@ -283,6 +305,35 @@ class PgStore(Store):
             except self._error as exc:
                 raise StoreError(f"frame at t_us={f.t_us} not stored: {str(exc).strip()}") from exc
         return frame_id
+
+    def allocate_track_ids(self, n: int) -> list[int]:
+        """``n`` ids from the sequence ``<global>.track_ids``, which every store of the database shares (created on
+        first use, under an advisory lock). A sequence never hands an id out twice and never takes one back, not
+        even when a transaction rolls back: drawing the ids before the frame's transaction (the tracker needs them
+        to make the frame) is as safe as drawing them in it, and a crash between the two only leaves a gap."""
+        from psycopg import sql
+
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise StoreError(f"allocate_track_ids needs a count >= 0, got {n!r}")
+        if n == 0:
+            return []
+        seq = sql.Identifier(self.global_schema, "track_ids")
+        with self._lock:
+            conn = self._connection()
+            try:
+                if not self._id_sequence:
+                    with conn.transaction():
+                        conn.execute("SELECT pg_advisory_xact_lock(%s)", (_lock_key(self.global_schema),))
+                        conn.execute(sql.SQL("CREATE SCHEMA IF NOT EXISTS {}").format(
+                            sql.Identifier(self.global_schema)))
+                        conn.execute(sql.SQL("CREATE SEQUENCE IF NOT EXISTS {}").format(seq))
+                    self._id_sequence = True
+                rows = conn.execute(sql.SQL("SELECT nextval({}) FROM generate_series(1, %s)").format(
+                    sql.Literal(f"{self.global_schema}.track_ids")), (n,)).fetchall()
+            except self._error as exc:
+                raise StoreError(f"{self.path}: no track ids from {self.global_schema}.track_ids: "
+                                 f"{str(exc).strip()}") from exc
+        return sorted(int(r[0]) for r in rows)
 
     def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
         with self._lock:

@@ -27,13 +27,15 @@ def register(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("run", help="receive every UAV's fused results, aggregate, store, serve the live page",
                        description="The ground station: signed LIF messages in, an aggregated world picture per "
                                    "instant into its store (SQLite or PostgreSQL) and onto a live web page.")
-    p.add_argument("--listen", default="udpin:0.0.0.0:14550",
-                   help="link URL (udpin:HOST:PORT, or udpout:HOST:PORT to a radio emulator / router)")
+    p.add_argument("--listen", default=None,
+                   help="link URL (udpin:HOST:PORT, or udpout:HOST:PORT to a radio emulator / router; default "
+                        "udpin:0.0.0.0:14550, or the shard's listen of --shards)")
     p.add_argument("--key", default="", help="32-byte signing key file of the swarm (lif mavlink keygen)")
     p.add_argument("--db", default="out/gcs.sqlite", metavar="FILE|URL",
                    help="the store, created or resumed: an SQLite file (default out/gcs.sqlite), or a PostgreSQL "
                         "URL postgresql://[user@]host[:port]/dbname[?schema=NAME] (README, the station's database)")
-    p.add_argument("--http-port", type=int, default=8765, help="port of the live page (0 = none)")
+    p.add_argument("--http-port", type=int, default=None,
+                   help="port of the live page (0 = none; default 8765, or the shard's http_port of --shards)")
     p.add_argument("--http-host", default="127.0.0.1",
                    help="address of the live page (default loopback only; to reach it from elsewhere use an SSH "
                         "tunnel or a TLS reverse proxy: README, live page, 'Who may see it')")
@@ -51,6 +53,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default="", help="UAV3D-format dataset being replayed: its GT on the live page")
     p.add_argument("--split", default="val")
     p.add_argument("--scene", default="", help="the replayed scene (with --dataset)")
+    p.add_argument("--shards", default="", metavar="FILE",
+                   help="the shard layout (deploy/scale/shards.toml): run as one shard of it (with --shard); --db is "
+                        "then the shards' PostgreSQL database, without schema= (the layout names each schema)")
+    p.add_argument("--shard", default="", metavar="NAME", help="this station's shard in --shards")
     p.set_defaults(func=_run)
     register_export(sub)
     m = sub.add_parser("migrate", help="create a store or bring it to this version's schema (what run does first)",
@@ -59,6 +65,34 @@ def register(parser: argparse.ArgumentParser) -> None:
     m.add_argument("--db", required=True, metavar="FILE|URL", help="an SQLite file or a postgresql://... URL")
     m.set_defaults(func=_cmd_migrate)
     register_score(sub)
+    pl = sub.add_parser("plot", help="draw a swarm-wide export (lif gcs export --shards ... --format jsonl) as a PNG",
+                        description="The world plane of a sharded run: each object's centres over time, one colour "
+                                    "per swarm-wide track id, one marker per shard that stored it, the shards' "
+                                    "borders and handover bands.")
+    pl.add_argument("--jsonl", required=True, metavar="FILE",
+                    help="the export (lif gcs export --shards --format jsonl)")
+    pl.add_argument("--shards", required=True, metavar="FILE", help="the layout it was run with")
+    pl.add_argument("--out", required=True, metavar="PNG")
+    pl.set_defaults(func=_cmd_plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    import json
+
+    from gcs.shards import LayoutError, load_layout, plot_swarm
+
+    try:
+        layout = load_layout(args.shards)
+        lines = Path(args.jsonl).read_text(encoding="utf-8").splitlines()
+        records = [json.loads(line) for line in lines if line.strip()]
+        if records and "shard" not in records[0]:
+            raise ValueError(f"{args.jsonl} has no shard column: export it with --shards")
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        n = plot_swarm(records, layout, args.out)
+    except (LayoutError, OSError, ValueError) as exc:
+        raise CliError(f"lif gcs plot: {exc}") from None
+    print(f"lif gcs plot: {n} tracks, {len(records)} records drawn into {args.out}", file=sys.stderr)
+    return 0
 
 
 def gt_provider(dataset: str, split: str, scene: str) -> Any:
@@ -107,6 +141,11 @@ def _run(args: argparse.Namespace) -> int:
 
     if not args.key:
         raise CliError("--key is required: the ground station accepts only signed LIF messages")
+    shard = _shard_role(args)
+    if args.listen is None:
+        args.listen = shard.spec.listen if shard is not None and shard.spec.listen else "udpin:0.0.0.0:14550"
+    if args.http_port is None:
+        args.http_port = shard.spec.http_port if shard is not None else 8765
     try:
         key = load_key(args.key)
     except KeyFileError as exc:
@@ -130,7 +169,7 @@ def _run(args: argparse.Namespace) -> int:
         link.close()
         raise CliError(str(exc)) from None
     gt = gt_provider(args.dataset, args.split, args.scene) if args.dataset and args.scene else None
-    station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt)
+    station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt, shard=shard)
     if station.counters["resumed"]:
         print(f"lif gcs: resumed {store.path} after t = {station.last_t_us} us", file=sys.stderr, flush=True)
     stop = threading.Event()
@@ -147,9 +186,30 @@ def _run(args: argparse.Namespace) -> int:
               f"rejected {c['rejected']} ({reasons}), late {station.counters['late']}", file=sys.stderr, flush=True)
         store.close()
         link.close()
+        if shard is not None:
+            shard.close()
         if live is not None:
             live.close()
     return 0
+
+
+def _shard_role(args: argparse.Namespace) -> Any:
+    """The station's :class:`gcs.shards.ShardRole` (None without --shard); ``args.db`` becomes its schema's URL."""
+    if bool(args.shards) != bool(args.shard):
+        raise CliError("--shards FILE and --shard NAME go together")
+    if not args.shard:
+        return None
+    from gcs.shards import LayoutError, ShardRole, load_layout, shard_url
+
+    try:
+        layout = load_layout(args.shards)
+        spec = layout.shard(args.shard)
+        base = args.db
+        args.db = shard_url(base, spec.pg_schema, layout.global_schema)
+    except (LayoutError, ValueError) as exc:
+        raise CliError(f"--shards/--shard/--db: {exc}") from None
+    return ShardRole(layout, spec.name,
+                     lambda nb: shard_url(base, nb.pg_schema, layout.global_schema, strict=False))
 
 
 # --- lif gcs export ---------------------------------------------------------------------------------------------
@@ -188,13 +248,21 @@ def _format_of(args: argparse.Namespace) -> str:
 def _cmd_export(args: argparse.Namespace) -> int:
     fmt = _format_of(args)
     try:
-        n = gexport.export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us, bbox=args.bbox)
+        layout = None
+        if args.shards:
+            from gcs.shards import load_layout
+
+            layout = load_layout(args.shards)
+        n = gexport.export(args.db, fmt, args.out, args.origin, since_t_us=args.since_us, bbox=args.bbox,
+                           layout=layout)
     except (gstore.StoreError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from exc
     where = "stdout" if args.out == "-" else args.out
     shown = parse_url_shown(args.db)
     area = "" if args.bbox is None else " in x,y [{}, {}] x [{}, {}] m".format(*args.bbox[0::2], *args.bbox[1::2])
-    print(f"lif gcs export: {n} object records{area} from {shown} written to {where} as {fmt}", file=sys.stderr)
+    whose = f"every shard of {args.shards} in " if args.shards else ""
+    print(f"lif gcs export: {n} object records{area} from {whose}{shown} written to {where} as {fmt}",
+          file=sys.stderr)
     return 0
 
 
@@ -238,6 +306,10 @@ def register_export(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--bbox", type=parse_bbox, default=None, metavar="X_MIN,Y_MIN,X_MAX,Y_MAX",
                    help="only objects whose ground footprint meets this rectangle (world ENU metres; in SQL with "
                         "PostGIS)")
+    p.add_argument("--shards", default="", metavar="FILE",
+                   help="the swarm-wide export: every shard of this layout (deploy/scale/shards.toml) in the "
+                        "PostgreSQL database --db (no schema=), each object once (the shard that owns it), with a "
+                        "shard column")
     p.set_defaults(func=_cmd_export)
     return p
 

@@ -218,9 +218,9 @@ def test_migration_from_a_v1_file(tmp_path):
     db = tmp_path / "v1.db"
     _make_v1(db)
     with GcsStore(db) as s:
-        assert s.schema_version == SCHEMA_VERSION == 3
+        assert s.schema_version == SCHEMA_VERSION == 4
         assert s._conn is not None
-        assert [r[0] for r in s._conn.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3]
+        assert [r[0] for r in s._conn.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4]
         assert s.last_frame() == (1, T0_US, {"next_track": 8})
         old = s.objects_of(1)
         assert [o.track_id for o in old] == [3, 7] and old[0].vx == 0.0 and old[1].seen_by == (1, 2)
@@ -229,7 +229,7 @@ def test_migration_from_a_v1_file(tmp_path):
         fid = s.commit_frame([_msg()], T0_US + 1, [_obj(3)], [1], {"next_track": 8})
         assert fid == 2 and s.messages_of(fid) == [_msg()] and s.objects_of(fid)[0].vy == -0.25
     with GcsStore(db) as s:  # reopening a current file applies nothing
-        assert s._conn is not None and s._conn.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 3
+        assert s._conn is not None and s._conn.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 4
 
 
 def test_a_failing_migration_changes_nothing(tmp_path, monkeypatch):
