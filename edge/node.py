@@ -43,6 +43,7 @@ from lifcore.mavlink.secure_link import SecureLink
 F64 = NDArray[np.float64]
 LIF_NODE_STATE_RUNNING, LIF_NODE_STATE_DEGRADED = 1, 2
 RECENT_FRAMES = 32  # frames behind the status message's rate and latency
+DRAIN_MAX = 1024  # datagrams a pump takes past its end time: what already arrived, bounded against a flood
 
 
 @dataclass
@@ -58,6 +59,7 @@ class FrameState:
     latency_ms: dict[str, float] = field(default_factory=dict)
     bytes_out: Counter[str] = field(default_factory=Counter)
     selection: Selection | None = None
+    late: bool = False  # its perceive + answer ended after t + deadline_ms (see EdgeNode.process)
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,7 @@ class FrameRecord:
     capture_to_output_ms: float
     bytes_in: int = 0  # radio bytes received since the previous frame (framing and signatures included)
     drops: dict[str, int] = field(default_factory=dict)  # cumulative: rejected packets, dropped messages, frames
+    late: bool = False  # its perceive + answer ended after t + deadline_ms (counted in counters["frames_late"])
 
     @property
     def bytes_to_peers(self) -> int:
@@ -100,6 +103,7 @@ class FrameRecord:
             "sent_centres": self.sent_centres, "ranking": self.ranking,
             "latency_ms": {k: round(v, 2) for k, v in self.latency_ms.items()}, "bytes_out": self.bytes_out,
             "bytes_in": self.bytes_in, "drops": self.drops, "capture_to_output_ms": round(self.capture_to_output_ms, 1),
+            "late": self.late,
         }, sort_keys=True)
 
     def predictions_line(self) -> str:
@@ -172,7 +176,9 @@ class EdgeNode:
         return kept
 
     def pump(self, timeout_s: float) -> int:
-        """Receive from the radio link for up to ``timeout_s`` (bounded); returns the items kept."""
+        """Receive from the radio link for up to ``timeout_s``, then what is already queued (at most
+        :data:`DRAIN_MAX` datagrams more, so a node that is behind its deadlines still hears every answer that
+        came in time, not one datagram per wait); returns the items kept."""
         t_end = time.monotonic() + max(0.0, timeout_s)
         kept = 0
         while True:  # bounded by t_end
@@ -180,7 +186,13 @@ class EdgeNode:
             if data:
                 kept += self.receive(data)
             if time.monotonic() >= t_end:
-                return kept
+                break
+        for _ in range(DRAIN_MAX):
+            data = self.link.transport.recv(0.0)
+            if not data:
+                break
+            kept += self.receive(data)
+        return kept
 
     def pump_until(self, t_us: int) -> int:
         """Receive until the clock reaches ``t_us`` (returns at once if it has)."""
@@ -263,7 +275,7 @@ class EdgeNode:
             sent_boxes=len(sel.box_indices) if sel else 0, sent_centres=len(sel.centre_indices) if sel else 0,
             ranking=sel.ranking if sel else "", latency_ms=dict(st.latency_ms), bytes_out=dict(st.bytes_out),
             capture_to_output_ms=(end - st.t_capture_us) / 1e3, bytes_in=self._bytes_in_since_last(),
-            drops=self.drops(),
+            drops=self.drops(), late=st.late,
         )
         self.history.append(rec)
         self._recent.append((end, rec.capture_to_output_ms))
@@ -292,17 +304,28 @@ class EdgeNode:
         return {k: v for k, v in out.items() if v}
 
     def process(self, frame: CameraFrame, world_from_body: F64) -> FrameRecord:
-        """All steps of one frame in real time: waits for requests and answers up to the deadlines."""
+        """All steps of one frame in real time: waits for requests and answers up to the deadlines.
+
+        It takes max(``deadline_ms`` after the capture, the node's own work) plus the fusion, so the node runs
+        at most at 1000 / ``deadline_ms`` Hz. A frame whose perceive and answer end after t + ``deadline_ms`` is
+        late (``counters["frames_late"]``, ``"late"`` in its log line): the peers fused that instant without
+        its answer (they count it ``stale``), and it fuses at once with what has arrived.
+        """
         st = self.perceive(frame, world_from_body)
         self.pump_until(st.t_capture_us + self.timing.request_wait_ms * 1000)
         self.answer(st)
-        self.pump_until(st.t_capture_us + self.timing.deadline_ms * 1000)
+        deadline_us = st.t_capture_us + self.timing.deadline_ms * 1000
+        if self.clock_us() > deadline_us:
+            st.late = True
+            self.counters["frames_late"] += 1
+        self.pump_until(deadline_us)
         rec = self.finish(st)
         self.inbox.prune(self.clock_us())
         return rec
 
     def drop_frame(self, reason: str) -> None:
-        """Count a camera frame that was not processed (no pose, busy, bad images)."""
+        """Count a camera frame that was not processed (``busy``: a newer frame came before the node could start
+        it; ``no_pose``, ``stale_pose``)."""
         self.counters["frames_dropped"] += 1
         self.counters[f"dropped_{reason}"] += 1
 

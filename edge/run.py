@@ -8,8 +8,13 @@ stopped (SIGTERM/SIGINT, ``--duration``, ``--frames`` or ``timing.frame_timeout_
 receive from the radio, turn camera frames into :meth:`EdgeNode.process` calls with the pose at
 their capture time, and send LIF_NODE_STATUS every ``node.status_period_s``. A frame whose pose is
 not available within :data:`POSE_WAIT_US` is dropped and counted (``no_pose``); one whose pose would
-be older than ``autopilot.max_pose_age_ms`` is dropped at once (``stale_pose``); when frames queue
-up, only the newest is processed (the rest are counted as ``busy``).
+be older than ``autopilot.max_pose_age_ms`` is dropped at once (``stale_pose``).
+
+Under load the node never queues frames (:func:`newest_frame`): at most one waits, the newest; every
+frame that came while the node was busy and is not the newest is dropped and counted (``busy``), so a
+frame starts at most one frame's work after its capture and the latency does not grow. The counts are
+in every frame's log line (``drops``: ``dropped_busy``...), LIF_NODE_STATUS (``frames_dropped``) and the
+exit summary; frames that missed their own deadline are counted as ``frames_late`` (:meth:`EdgeNode.process`).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,7 +50,8 @@ class RunSummary:
 
     startup: list[str]
     frames: int = 0
-    dropped: dict[str, int] = field(default_factory=dict)
+    dropped: dict[str, int] = field(default_factory=dict)  # camera frames not processed, by reason
+    late: int = 0  # frames processed whose perceive + answer ended after their deadline
     link: dict[str, int] = field(default_factory=dict)
     inbox: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -85,6 +91,15 @@ def frame_pose(pose_source: Any, t_capture_us: int) -> tuple[Any, str | None]:
         return None, "stale_pose"
     except PoseUnavailableError:
         return None, None
+
+
+def newest_frame(waiting: CameraFrame | None, polled: Sequence[CameraFrame]) -> tuple[CameraFrame | None, int]:
+    """The one frame to keep (the newest by capture time of the one waiting and those just polled) and how
+    many older ones to drop: the node works on the newest frame and never builds a queue."""
+    frames = [*([waiting] if waiting is not None else []), *polled]
+    if not frames:
+        return None, 0
+    return max(frames, key=lambda f: f.t_capture_us), len(frames) - 1
 
 
 def open_camera(cfg: EdgeConfig, pose_source: Any) -> Any:
@@ -139,7 +154,7 @@ class NodeRunner:
         t_end = t_start + duration_s if duration_s else float("inf")
         next_status = time.monotonic() + cfg.node.status_period_s
         last_frame = time.monotonic()
-        pending: list[CameraFrame] = []
+        waiting: CameraFrame | None = None  # the newest frame not processed yet (its pose may still come)
         reason = "stopped"
         while not self.stop_event.is_set():  # bounded by t_end / stop / frame limits
             now = time.monotonic()
@@ -152,30 +167,31 @@ class NodeRunner:
             if cfg.timing.frame_timeout_s and now - last_frame > cfg.timing.frame_timeout_s:
                 reason = f"no camera frame for {cfg.timing.frame_timeout_s:g} s"
                 break
-            node.pump(IDLE_POLL_S)
-            pending.extend(self.camera.poll(0.0))
-            while len(pending) > 1:  # behind: keep the newest frame only
-                pending.pop(0)
+            waiting, skipped = newest_frame(waiting, self.camera.poll(0.0))
+            for _ in range(skipped):
                 node.drop_frame("busy")
-            if pending:
-                frame = pending[0]
-                pose, drop = frame_pose(self.pose_source, frame.t_capture_us)
+            pose = None
+            if waiting is not None:
+                pose, drop = frame_pose(self.pose_source, waiting.t_capture_us)
                 if pose is not None:
-                    pending.pop(0)
+                    frame, waiting = waiting, None
                     rec = node.process(frame, pose)
                     self.summary.frames += 1
                     last_frame = time.monotonic()
                     if self.on_frame is not None:
                         self.on_frame(rec)
-                elif drop is not None or now_us() - frame.t_capture_us > POSE_WAIT_US:
-                    pending.pop(0)
+                elif drop is not None or now_us() - waiting.t_capture_us > POSE_WAIT_US:
                     node.drop_frame(drop or "no_pose")
+                    waiting = None
+            if pose is None:  # nothing was processed: listen to the radio before looking again
+                node.pump(IDLE_POLL_S)
             if time.monotonic() >= next_status:
                 next_status += cfg.node.status_period_s
                 node.send_status()
         self.summary.reason = reason
         self.summary.wall_s = time.monotonic() - t_start
         self.summary.dropped = {k[8:]: v for k, v in node.counters.items() if k.startswith("dropped_")}
+        self.summary.late = node.counters["frames_late"]
         self.summary.link = node.link.counters()
         self.summary.inbox = dict(node.inbox.counters)
         self.summary.autopilot = self.pose_source.status()

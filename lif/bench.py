@@ -1,7 +1,7 @@
 """``lif bench``: benchmarks that print tables (and write them as JSON).
 
     lif bench edge [--models DIR] [--weights DIR] [--dataset DIR --split val] [--frames 30] [--warmup 3]
-                   [--threads 2] [--backends ort-fp32,ort-int8,torch] [--json FILE]
+                   [--threads 2] [--backends ort-fp32,ort-int8,torch] [--busy-cores 0] [--json FILE]
 
     lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--json FILE]
 
@@ -52,6 +52,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="compute threads per backend (default 2)")
     p.add_argument("--backends", default=",".join(_BACKENDS),
                    help=f"comma-separated, from {', '.join(_BACKENDS)} (default all)")
+    p.add_argument("--busy-cores", type=int, default=0, metavar="N",
+                   help="keep N other cores busy (one spinning process each) while each backend measures: "
+                        "the frame under load (default 0)")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=edge_main)
     g = sub.add_parser("gcs", help="the ground station on one core against N simulated UAVs (msgs/s, p99, CPU)",
@@ -131,7 +134,7 @@ def edge_main(args: argparse.Namespace) -> int:
     _check_paths(args, backends)
     try:
         doc = run_bench(backends, args.models, args.weights, args.dataset, args.split, args.frames, args.warmup,
-                        args.threads)
+                        args.threads, busy=args.busy_cores)
     except (CameraSourceError, FileNotFoundError, ValueError) as exc:  # ModelFileError is a ValueError
         raise CliError(str(exc)) from None
     print(format_table(doc))

@@ -2,7 +2,7 @@
 
     lif bench edge [--models edge/models/default] [--weights export/weights/default]
                    [--dataset data/val10 --split val] [--frames 30] [--warmup 3] [--threads 2]
-                   [--backends ort-fp32,ort-int8,torch] [--json FILE]
+                   [--backends ort-fp32,ort-int8,torch] [--busy-cores 0] [--json FILE]
 
 What one iteration measures: the ego's node (UAV 0 of one keyframe of 5 UAVs, an :class:`~edge.node.EdgeNode`
 in a :class:`~edge.swarm.Lockstep` with the other four) through its steps -- ``perceive`` (image resize,
@@ -19,9 +19,15 @@ Backends (the same :class:`~edge.detector.LifDetector` numpy code; only the two 
 subprocess (``python -m lif.bench_edge --worker``), so its peak RSS (:func:`peak_rss_mib`) is its own. Latencies are
 wall-clock milliseconds (``time.perf_counter``): median, 90th percentile and minimum over ``--frames``
 iterations after ``--warmup``; Hz = 1000 / median frame ms. Each row also says how many cores other
-processes kept busy while it was measured (from /proc/stat): on a shared machine that, not the backend,
-can double a row's times (torch's OpenMP spin-waiting suffers most; ``OMP_WAIT_POLICY=PASSIVE`` is passed
-through to the workers and recorded).
+processes kept busy while it was measured (from /proc/stat, ``others_cores``): on a shared machine that, not
+the backend, can double a row's times (torch's OpenMP spin-waiting suffers most; ``OMP_WAIT_POLICY=PASSIVE``
+is passed through to the workers and recorded).
+
+``--busy-cores N`` measures under a known load instead: the worker starts N processes that each spin one
+core (:class:`BusyCores`, a Python busy loop) after loading its backend and before the warm-up, and stops
+them after the last frame -- the node sharing its cores with another process, as in the demo's 5 nodes on
+2 cores. Their CPU is read from /proc/PID/stat and reported apart (``busy_cores``: the load that was added,
+about N); ``others_cores`` never counts it, so it still shows only load nobody asked for.
 
 Model cost is counted from the FP32 ONNX graphs at the frame's real input shapes (:func:`graph_gflop`);
 achieved GFLOP/s = (encoder + fusion GFLOP) / (encoder + fusion median seconds), beside DESIGN §7's
@@ -37,6 +43,7 @@ import itertools
 import json
 import os
 import resource
+import select
 import subprocess
 import sys
 import tempfile
@@ -80,6 +87,9 @@ TORCH_MISSING = "torch not installed"
 # which costs torch most when other work shares the cores); recorded with the machine
 THREAD_ENV = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "MKL_NUM_THREADS",
               "OPENBLAS_NUM_THREADS")
+# one busy core (--busy-cores): says it is spinning (one byte), then never sleeps or does I/O again
+SPIN = "import sys; sys.stdout.write('.'); sys.stdout.flush()\nwhile True: pass"
+SPIN_START_S = 60.0  # an interpreter's start on a loaded machine; a spinner not spinning by then is an error
 
 
 # --- inputs --------------------------------------------------------------------------------------------------------
@@ -298,8 +308,60 @@ def make_backend(backend: str, model_dir: str | Path, weights: str | Path, threa
     raise ValueError(f"unknown backend {backend!r}: expected one of {', '.join(BACKENDS)}")
 
 
-def _cpu_snapshot() -> tuple[float, float | None, float]:
-    """(wall s, CPU s every process spent busy on all cores -- None without /proc/stat --, this process's CPU s)."""
+class BusyCores:
+    """``n`` processes that each keep one core busy (:data:`SPIN`) until :meth:`stop`: ``--busy-cores``' load.
+
+    A context manager; the processes are this one's children and only they are stopped. Returns once every
+    one is spinning (its interpreter has started), so the load is there from the first measured frame.
+    Raises RuntimeError if one is not spinning within :data:`SPIN_START_S`.
+    """
+
+    def __init__(self, n: int) -> None:
+        if n < 0:
+            raise ValueError(f"busy cores must be >= 0, got {n}")
+        self.procs = [subprocess.Popen([sys.executable, "-c", SPIN], stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.PIPE) for _ in range(n)]
+        t_end = time.monotonic() + SPIN_START_S
+        for p in self.procs:
+            assert p.stdout is not None
+            ready, _, _ = select.select([p.stdout], [], [], max(0.0, t_end - time.monotonic()))
+            if not ready or p.stdout.read(1) != b".":
+                self.stop()
+                raise RuntimeError(f"a --busy-cores process did not start spinning within {SPIN_START_S:g} s")
+
+    def cpu_s(self) -> float | None:
+        """CPU seconds the spinning processes used so far (utime + stime of /proc/PID/stat; None without /proc)."""
+        total = 0.0
+        for p in self.procs:
+            try:
+                with open(f"/proc/{p.pid}/stat", encoding="utf-8") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()  # after "(comm)", which may hold spaces
+                total += (float(fields[11]) + float(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+            except (OSError, ValueError, IndexError):
+                return None
+        return total
+
+    def stop(self) -> None:
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            p.wait(timeout=10)
+            if p.stdout is not None:
+                p.stdout.close()
+
+    def __enter__(self) -> BusyCores:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+Snapshot = tuple[float, float | None, float, float | None]
+
+
+def _cpu_snapshot(load: BusyCores | None = None) -> Snapshot:
+    """(wall s, CPU s every process spent busy on all cores -- None without /proc/stat --, this process's CPU s,
+    the CPU s of ``load``'s spinning processes -- 0 without a load, None where it cannot be read)."""
     busy = None
     try:
         with open("/proc/stat", encoding="utf-8") as f:
@@ -309,19 +371,29 @@ def _cpu_snapshot() -> tuple[float, float | None, float]:
     except (OSError, ValueError, IndexError):
         pass
     ru = resource.getrusage(resource.RUSAGE_SELF)
-    return time.perf_counter(), busy, ru.ru_utime + ru.ru_stime
+    return time.perf_counter(), busy, ru.ru_utime + ru.ru_stime, load.cpu_s() if load is not None else 0.0
 
 
-def others_cores(start: tuple[float, float | None, float], end: tuple[float, float | None, float]) -> float | None:
-    """Cores other processes kept busy on average between two :func:`_cpu_snapshot` (0 = the machine was ours)."""
+def busy_cores(start: Snapshot, end: Snapshot) -> float | None:
+    """Cores the ``--busy-cores`` processes kept busy on average between two :func:`_cpu_snapshot`."""
     wall = end[0] - start[0]
-    if start[1] is None or end[1] is None or wall <= 0:
+    if start[3] is None or end[3] is None or wall <= 0:
         return None
-    return max(0.0, ((end[1] - start[1]) - (end[2] - start[2])) / wall)
+    return (end[3] - start[3]) / wall
+
+
+def others_cores(start: Snapshot, end: Snapshot) -> float | None:
+    """Cores other processes kept busy on average between two :func:`_cpu_snapshot` (0 = the machine was ours),
+    neither this process nor the ``--busy-cores`` load counted."""
+    wall, added = end[0] - start[0], busy_cores(start, end)
+    if start[1] is None or end[1] is None or wall <= 0 or added is None:
+        return None
+    return max(0.0, ((end[1] - start[1]) - (end[2] - start[2])) / wall - added)
 
 
 def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup: int,
-            exchange: ExchangeConfig, progress: Callable[[], None] | None = None) -> dict[str, Any]:
+            exchange: ExchangeConfig, progress: Callable[[], None] | None = None,
+            load: BusyCores | None = None) -> dict[str, Any]:
     """Run the ego's node through ``warmup + frames`` frames; latencies (ms) per stage of the last ``frames``.
 
     The ego is an :class:`~edge.node.EdgeNode` with ``det`` in a :class:`~edge.swarm.Lockstep` with the peers'
@@ -329,7 +401,8 @@ def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup
     requests, answers them, receives their answers and fuses -- the node's own steps, signing and decoding
     included. Only the ego's calls are timed. Returns {"samples_ms": {stage: [ms per frame]}, "fused_boxes":
     boxes of the last frame, "fused_method", "peer_boxes", "peer_centres" (received in the last frame),
-    "others_cores": cores other processes used meanwhile (:func:`others_cores`)}.
+    "others_cores": cores other processes used meanwhile (:func:`others_cores`), "busy_cores": cores ``load``'s
+    spinning processes used meanwhile (:func:`busy_cores`; 0 without one)}.
     """
     frame = _frame_from_inputs(inputs)
     pose = np.asarray(inputs["world_from_body"], dtype=np.float64)
@@ -338,10 +411,10 @@ def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup
     empty = CameraFrame(0, 0, (), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), "peer")
     samples: dict[str, list[float]] = {s: [] for s in (*STAGES, FRAME)}
     rec = None
-    start = _cpu_snapshot()
+    start = _cpu_snapshot(load)
     for i in range(warmup + frames):
         if i == warmup:
-            start = _cpu_snapshot()
+            start = _cpu_snapshot(load)
         t_us = int(inputs["t_capture_us"]) + i * 100_000  # a new frame every 100 ms (replay protection)
         frames_i = [SwarmFrame(dataclasses.replace(frame, t_capture_us=t_us, frame_index=i), pose, np.zeros((0, 7)))]
         frames_i += [SwarmFrame(dataclasses.replace(empty, t_capture_us=t_us, frame_index=i), p, np.zeros((0, 7)))
@@ -355,9 +428,11 @@ def measure(det: LifDetector, inputs: dict[str, np.ndarray], frames: int, warmup
         if progress is not None:
             progress()
     swarm.close()
-    return {"samples_ms": samples, "fused_boxes": len(rec.fused_scores) if rec else 0,
+    out = {"samples_ms": samples, "fused_boxes": len(rec.fused_scores) if rec else 0,
             "fused_method": rec.method if rec else "", "peer_boxes": rec.peer_boxes if rec else 0,
-            "peer_centres": rec.peer_centres if rec else 0, "others_cores": others_cores(start, _cpu_snapshot())}
+            "peer_centres": rec.peer_centres if rec else 0}
+    end = _cpu_snapshot(load)
+    return {**out, "others_cores": others_cores(start, end), "busy_cores": busy_cores(start, end)}
 
 
 def peak_rss_mib() -> float:
@@ -387,6 +462,7 @@ def worker_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--busy-cores", type=int, default=0, help="processes that spin one core each while it measures")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     out: dict[str, Any] = {"backend": a.worker}
@@ -400,8 +476,8 @@ def worker_main(argv: Sequence[str] | None = None) -> int:
         from tqdm import tqdm
 
         with tqdm(total=a.warmup + a.frames, desc=f"{a.worker:<8}", unit="frame", disable=a.no_progress,
-                  file=sys.stderr, leave=True) as bar:
-            out.update(measure(det, inputs, a.frames, a.warmup, ExchangeConfig(), lambda: bar.update(1)))
+                  file=sys.stderr, leave=True) as bar, BusyCores(a.busy_cores) as load:
+            out.update(measure(det, inputs, a.frames, a.warmup, ExchangeConfig(), lambda: bar.update(1), load))
     except ImportError as exc:
         if a.worker == "torch" and (exc.name or "").split(".")[0] == "torch":
             out["error"] = TORCH_MISSING
@@ -426,11 +502,12 @@ def _worker_env(threads: int) -> dict[str, str]:
 
 
 def run_worker(backend: str, inputs_npz: Path, out_json: Path, model_dir: str | Path, weights: str | Path,
-               frames: int, warmup: int, threads: int, progress: bool = True) -> dict[str, Any]:
-    """One backend in its own ``python -m lif.bench_edge --worker`` process; its raw result (or {"error": ...})."""
+               frames: int, warmup: int, threads: int, progress: bool = True, busy: int = 0) -> dict[str, Any]:
+    """One backend in its own ``python -m lif.bench_edge --worker`` process (with ``busy`` cores kept busy
+    while it measures); its raw result (or {"error": ...})."""
     cmd = [sys.executable, "-m", "lif.bench_edge", "--worker", backend, "--inputs", str(inputs_npz), "--out",
            str(out_json), "--models", str(Path(model_dir).resolve()), "--weights", str(Path(weights).resolve()),
-           "--frames", str(frames), "--warmup", str(warmup), "--threads", str(threads)]
+           "--frames", str(frames), "--warmup", str(warmup), "--threads", str(threads), "--busy-cores", str(busy)]
     if not progress:
         cmd.append("--no-progress")
     r = subprocess.run(cmd, env=_worker_env(threads), cwd=str(REPO), check=False)
@@ -460,7 +537,7 @@ def summarise(raw: dict[str, Any], gflop: dict[str, Any]) -> dict[str, Any]:
             "pct_of_peak": 100.0 * gflops / PEAK_GFLOPS_FP32 if gflops else None, "frames": len(s[FRAME]),
             "fused_boxes": raw.get("fused_boxes"), "peer_boxes": raw.get("peer_boxes"),
             "peer_centres": raw.get("peer_centres"), "load_s": raw.get("load_s"), "load_avg_1m": raw.get("load_avg_1m"),
-            "others_cores": raw.get("others_cores")}
+            "others_cores": raw.get("others_cores"), "busy_cores": raw.get("busy_cores")}
 
 
 def _received(doc: dict[str, Any]) -> str:
@@ -493,8 +570,9 @@ def _ratio(rows: dict[str, Any], a: str, b: str) -> float | None:
 
 def run_bench(backends: Sequence[str], model_dir: str | Path = DEFAULT_MODELS, weights: str | Path = DEFAULT_WEIGHTS,
               dataset: str | Path | None = None, split: str = "val", frames: int = 30, warmup: int = 3,
-              threads: int = 2, progress: bool = True) -> dict[str, Any]:
-    """The whole benchmark (see the module docstring); returns the JSON document.
+              threads: int = 2, progress: bool = True, busy: int = 0) -> dict[str, Any]:
+    """The whole benchmark (see the module docstring), ``busy`` cores kept busy while each backend measures;
+    returns the JSON document.
 
     Raises ValueError for an unknown backend or bad counts, :class:`~edge.model_files.ModelFileError` for
     bad models and :class:`~edge.camera.CameraSourceError` for a dataset that cannot be read.
@@ -504,8 +582,9 @@ def run_bench(backends: Sequence[str], model_dir: str | Path = DEFAULT_MODELS, w
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:
         raise ValueError(f"unknown backend(s) {unknown or '(none given)'}: choose from {', '.join(BACKENDS)}")
-    if frames < 1 or warmup < 0 or threads < 1:
-        raise ValueError(f"need frames >= 1, warmup >= 0, threads >= 1 (got {frames}, {warmup}, {threads})")
+    if frames < 1 or warmup < 0 or threads < 1 or busy < 0:
+        raise ValueError(f"need frames >= 1, warmup >= 0, threads >= 1, busy cores >= 0 "
+                         f"(got {frames}, {warmup}, {threads}, {busy})")
     fr, source = dataset_frames(dataset, split) if dataset else synthetic_frames()
     inputs = prepare_inputs(fr, model_dir, threads)
     meta = read_metadata(Path(model_dir) / ENCODER_FILE)
@@ -519,14 +598,16 @@ def run_bench(backends: Sequence[str], model_dir: str | Path = DEFAULT_MODELS, w
                    "peer_detections": {str(u): [len(inputs[f"peer{u}_box_scores"]),
                                                 len(inputs[f"peer{u}_centre_scores"])]
                                        for u in inputs["peers"].tolist()},
-                   "frames": frames, "warmup": warmup, "threads": threads, "fusion_variant": FUSION_VARIANT},
+                   "frames": frames, "warmup": warmup, "threads": threads, "busy_cores": busy,
+                   "fusion_variant": FUSION_VARIANT},
         "gflop": gflop, "backends": {}, "ratios": {},
     }
     with tempfile.TemporaryDirectory(prefix="lif-bench-") as tmp:
         npz = Path(tmp) / "inputs.npz"
         np.savez(npz, **inputs)
         for b in backends:
-            raw = run_worker(b, npz, Path(tmp) / f"{b}.json", model_dir, weights, frames, warmup, threads, progress)
+            raw = run_worker(b, npz, Path(tmp) / f"{b}.json", model_dir, weights, frames, warmup, threads, progress,
+                             busy)
             doc["backends"][b] = summarise(raw, gflop)
     rows = doc["backends"]
     doc["ratios"] = {"torch_over_ort_fp32": _ratio(rows, "torch", "ort-fp32"),
@@ -545,7 +626,7 @@ def format_table(doc: dict[str, Any]) -> str:
     stage_w = 9
     head = (f"{'backend':<10}{'frame ms':>9}{'p90 ms':>8}{'min ms':>8}{'Hz':>7} |"
             + "".join(f"{s[:stage_w - 1]:>{stage_w}}" for s in STAGES)
-            + f" |{'RSS MiB':>8}{'GFLOP/s':>9}{'% peak':>7}{'boxes':>6}{'others':>7}")
+            + f" |{'RSS MiB':>8}{'GFLOP/s':>9}{'% peak':>7}{'boxes':>6}{'busy':>6}{'others':>7}")
     lines = [head, "-" * len(head)]
     for name, r in doc["backends"].items():
         if "error" in r:
@@ -554,14 +635,16 @@ def format_table(doc: dict[str, Any]) -> str:
         lines.append(f"{name:<10}{r['median_ms']:>9.1f}{r['p90_ms']:>8.1f}{r['min_ms']:>8.1f}{r['hz']:>7.1f} |"
                      + "".join(f"{r['stages'][s]['median_ms']:>{stage_w}.1f}" for s in STAGES)
                      + f" |{_f(r['peak_rss_mib'], '.0f'):>8}{_f(r['gflops_per_s'], '.0f'):>9}"
-                     + f"{_f(r['pct_of_peak'], '.0f'):>7}{r['fused_boxes']:>6}{_f(r['others_cores'], '.2f'):>7}")
+                     + f"{_f(r['pct_of_peak'], '.0f'):>7}{r['fused_boxes']:>6}{_f(r.get('busy_cores'), '.2f'):>6}"
+                     + f"{_f(r['others_cores'], '.2f'):>7}")
     g, i, m = doc["gflop"], doc["inputs"], doc["machine"]
     floor_ms = 1e3 * g["total"] / PEAK_GFLOPS_FP32
     lines += [
         "",
         f"stage columns: median ms; frame = cameras in -> fused boxes out, {i['frames']} frames after "
-        f"{i['warmup']} warm-up, {i['threads']} threads; boxes = fused boxes; others = cores other processes "
-        "kept busy meanwhile (above 0: the row was measured on shared cores)",
+        f"{i['warmup']} warm-up, {i['threads']} threads, {i.get('busy_cores', 0)} core(s) kept busy "
+        "(--busy-cores); boxes = fused boxes; busy = cores the --busy-cores processes used meanwhile (the load "
+        "added on purpose); others = cores any other process used meanwhile (above 0: load nobody asked for)",
         f"model: encoder {g['encoder']:.2f} + fusion {g['fusion']:.2f} = {g['total']:.2f} GFLOP per UAV frame "
         f"({g['sample_grid_rows']} sample_grid rows); DESIGN §7 peak ~{PEAK_GFLOPS_FP32:.0f} GFLOP/s fp32 matmul "
         f"-> networks >= {floor_ms:.0f} ms",
@@ -576,7 +659,8 @@ def format_table(doc: dict[str, Any]) -> str:
     lines.append(f"full frame: torch / ORT-FP32 = {_f(r['torch_over_ort_fp32'], '.2f')}x, "
                  f"ORT-FP32 / ORT-INT8 = {_f(r['ort_fp32_over_ort_int8'], '.2f')}x")
     ok = r["meets_target"]
-    lines.append(f">= {TARGET_HZ:.0f} Hz on {i['threads']} threads: {', '.join(ok) if ok else 'no backend'}")
+    busy = f", {i['busy_cores']} other core(s) kept busy" if i.get("busy_cores") else ""
+    lines.append(f">= {TARGET_HZ:.0f} Hz on {i['threads']} threads{busy}: {', '.join(ok) if ok else 'no backend'}")
     return "\n".join(lines)
 
 

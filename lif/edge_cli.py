@@ -50,7 +50,8 @@ def _run(args: argparse.Namespace) -> int:
             print(f"lif edge: error: {exc}", file=sys.stderr)
             return EXIT_AUTOPILOT_SILENT
         raise CliError(str(exc)) from None
-    print(f"lif edge: {s.frames} frames in {s.wall_s:.1f} s ({s.reason}); dropped {s.dropped or 'none'}; "
+    print(f"lif edge: {s.frames} frames in {s.wall_s:.1f} s ({s.reason}), {s.late} late; dropped "
+          f"{s.dropped or 'none'}; "
           f"link {s.link}; inbox {s.inbox}", file=sys.stderr)
     ap = s.autopilot
     rejects = {k: v for k, v in ap.items() if k.startswith("rejected_") or k in ("foreign_source", "pose_too_old")}
