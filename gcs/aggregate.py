@@ -484,6 +484,10 @@ class Tracker:
         """Live tracks, reported or not (coasting and not yet confirmed included)."""
         return len(self._tracks)
 
+    def track_ids(self) -> list[int]:
+        """The ids of the live tracks (reported or not)."""
+        return self._tracks.ids.tolist()
+
     def relabel(self, mapping: Mapping[int, int]) -> dict[int, int]:
         """Give live tracks other ids ({old: new}, new >= 1): a shard adopting a neighbour's identity for an object
         (:mod:`gcs.shards`). A new id that another live track holds (and keeps) is refused, so ids stay distinct;

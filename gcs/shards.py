@@ -27,7 +27,8 @@ tables) and relabels (:meth:`gcs.aggregate.Tracker.relabel`):
 Neither depends on which shard commits an instant first: a shard that has not seen its neighbour's row for an
 instant keeps its own id for that track, which it does not store while the neighbour owns the object, and takes
 the owner's at the next instant or when the object crosses in. A restarted shard resumes its tracks and their
-ids from its store (the tracker state), so a kill -9 changes no id.
+ids from its store, so a kill -9 changes no id: the newest tracker snapshot, then the instants after it replayed
+(:meth:`ShardRole.replay`: each track takes the id that the instant's stored rows give it, none is drawn).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ BIRTH_WINDOW_S = 2.0  # rows this old at most name a track born in our core near
 FUTURE_US = 100_000  # a neighbour's instant this much after ours is the same capture (the slot tolerance)
 REMOTE_PERIOD_S = 0.5  # the live page's copy of the neighbours' objects is this fresh at most
 REOPEN_PERIOD_S = 0.5  # a neighbour whose store cannot be opened (not started yet) is tried again this often
+REPLAY_MATCH_M = 0.01  # a replayed object is the stored one at its centre (same boxes; the stores keep doubles)
 
 
 class LayoutError(LifError):
@@ -263,11 +265,38 @@ class ShardRole:
         return bool(self.hear_area.contains(origin_xy_world_m)[0])
 
     def resume(self, store: Store) -> None:
-        """Remember which tracks the last committed instant of this shard's ``store`` owned (after a restart, a
-        track of its own is not taken for one entering the core)."""
+        """Remember which tracks this shard's ``store`` holds as its own in the last :data:`BIRTH_WINDOW_S` before
+        its newest instant: what :meth:`resolve` had kept when the last run stopped (after a restart, a track of
+        its own is not taken for one entering the core)."""
         ref = store.newest_frame()
-        if ref is not None:
-            self._owned = {o.track_id: ref[1] for o in store.objects_of(ref[0])}
+        if ref is None:
+            return
+        owned: dict[int, int] = {}
+        for f in store.iter_frames(ref[1] - int(BIRTH_WINDOW_S * 1e6)):  # by id = by time: the newest t wins
+            owned.update((o.track_id, f.t_us) for o in store.objects_of(f.id))
+        self._owned = owned
+
+    def replay(self, agg: AggregatedFrame, tracker: Tracker, store: Store, frame_id: int) -> AggregatedFrame:
+        """Instant ``frame_id`` of this shard's ``store``, aggregated again after a restart (``agg``; ``tracker``
+        drawing placeholder ids, not the swarm's sequence): its tracks take the ids that the instant's stored
+        objects and handover rows hold, matched by centre (the replay computes the same boxes), then the owned
+        objects are kept as :meth:`resolve` kept them. The neighbours' rows are not read again: they may hold
+        more now than then, and the stored ids already say what they gave."""
+        objs = list(agg.objects)
+        xy = np.array([o.box_world[:2] for o in objs], dtype=np.float64).reshape(-1, 2)
+        stored = {o.track_id: (o.x, o.y) for o in store.objects_of(frame_id)}
+        stored.update((r[1], (r[2], r[3])) for r in store.handover_rows(agg.t_us, agg.t_us, self.track_area.bbox))
+        mapping: dict[int, int] = {}
+        if len(objs) and stored:
+            sxy = np.array(list(stored.values()), dtype=np.float64)
+            d = np.hypot(xy[:, None, 0] - sxy[None, :, 0], xy[:, None, 1] - sxy[None, :, 1])  # (N, S)
+            for j, tid in enumerate(stored):
+                i = int(np.argmin(d[:, j]))
+                if d[i, j] <= REPLAY_MATCH_M and objs[i].track_id != tid:
+                    mapping[objs[i].track_id] = tid
+        done = tracker.relabel(mapping) if mapping else {}
+        objs = [replace(o, track_id=done[o.track_id]) if o.track_id in done else o for o in objs]
+        return self._keep_owned(agg, objs, xy)
 
     def _store(self, spec: ShardSpec) -> Store | None:
         from gcs.stores import open_store
@@ -329,11 +358,17 @@ class ShardRole:
         rows = [HandoverRow(o.track_id, float(o.box_world[0]), float(o.box_world[1]), float(o.velocity_xy_m_s[0]),
                             float(o.velocity_xy_m_s[1]), bool(own[i]))
                 for i, o in enumerate(objs) if in_band[i]]
+        return self._keep_owned(agg, objs, xy), rows
+
+    def _keep_owned(self, agg: AggregatedFrame, objs: list[AggObject], xy: np.ndarray) -> AggregatedFrame:
+        """The instant with only the objects (named as they are stored) whose centres ``xy`` lie in the core, by
+        track id, remembered as owned at this instant."""
+        own = self.spec.core.contains(xy)
         kept: tuple[AggObject, ...] = tuple(sorted((o for i, o in enumerate(objs) if own[i]),
                                                    key=lambda o: o.track_id))
-        horizon = t - int(BIRTH_WINDOW_S * 1e6)
-        self._owned = {k: v for k, v in self._owned.items() if v >= horizon} | {o.track_id: t for o in kept}
-        return AggregatedFrame(agg.t_us, kept, agg.uavs, agg.n_input_boxes), rows
+        horizon = agg.t_us - int(BIRTH_WINDOW_S * 1e6)
+        self._owned = {k: v for k, v in self._owned.items() if v >= horizon} | {o.track_id: agg.t_us for o in kept}
+        return AggregatedFrame(agg.t_us, kept, agg.uavs, agg.n_input_boxes)
 
     def remote_objects(self, min_score: float) -> list[dict[str, Any]]:
         """The neighbours' owned objects of their newest instants, for the live page (refreshed at most every

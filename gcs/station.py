@@ -13,13 +13,22 @@ counted (one reject per datagram, by reason) and nothing they carried reaches th
 is drained in batches, a datagram's first bytes reject junk and unsigned frames before any HMAC or
 parse, and each source address has a budget for the rest (small until one of its frames verified),
 so a flood from one or many ports does not crowd out the UAVs; the heartbeat goes only to a source
-whose frame verified. After a crash (even ``kill -9``) the station resumes from the store's last
-committed frame and tracker state, and from the signing marks stored with it: a datagram captured
-before the restart and sent again is rejected as a replay.
+whose frame verified. A batch of datagrams (what one wake-up read) is verified in one pass and its box
+frames are decoded together (:func:`lifcore.mavlink.codec.decode_box_frames`: every record of the batch in
+one numpy pass, no pymavlink parse per box packet).
+
+Every instant is one store transaction (its messages, objects, statuses, signing marks); the tracker itself
+(~1 MB of JSON at 200 UAVs) is stored as a snapshot every ``snapshot_every`` instants, written when no instant
+is waiting (or before the next commit at the latest), not with every instant. After a crash (even ``kill -9``)
+the station resumes from the newest snapshot and replays the instants committed after it from their stored
+messages -- the same decode, merge and track, so the tracker and its track ids are exactly those of a station
+that never stopped (each replayed instant is checked against its stored objects) -- and from the signing marks
+stored with them: a datagram captured before the restart and sent again is rejected as a replay.
 """
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 from collections import Counter, deque
@@ -27,12 +36,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from gcs.aggregate import DISPLAY_MIN_SCORE, AggregatedFrame, Aggregator, Tracker, UavFrame
 from gcs.shards import ShardRole
-from gcs.store import HandoverRow, MessageRow, ObjectRow, StatusRow, Store
+from gcs.store import HandoverRow, MessageRow, ObjectRow, StatusRow, Store, StoreError
 from lifcore.clock import now_us
+from lifcore.errors import LifError
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from lifcore.mavlink import codec
 from lifcore.mavlink.admission import Source, SourceBudgets
@@ -43,6 +51,9 @@ from lifcore.mavlink.transport import RECV_BATCH
 GCS_SYSID, GCS_COMPID = 255, 190
 HEARTBEAT_PERIOD_S = 1.0
 FRAME_WAIT_MS = 600  # an instant closes this long after its first packet at the latest (lif gcs run's default)
+# instants between tracker snapshots: a restart replays at most this many (~1 s of CPU at 200 UAVs); the snapshot
+# (~30 ms of JSON at 200 UAVs) is then written once per 10 s at 10 Hz instead of with every instant
+SNAPSHOT_EVERY = 100
 PUBLISH_PERIOD_S = 0.25
 RATE_WINDOW_S = 5.0
 TRAIL_POINTS = 40
@@ -59,6 +70,12 @@ SLOT_MAX_FRAMES = 4 * 256
 # collector outcome -> station counter
 _PART_DROPS = {"duplicate": "duplicate_parts", "inconsistent": "inconsistent_parts", "invalid": "invalid_parts",
                "stale": "late", "evicted": "evicted_parts"}
+
+
+class ResumeError(LifError):
+    """Replaying the instants after the last tracker snapshot did not give what the store holds (a store written
+    by another aggregator configuration, or a changed decoder): the station refuses to start rather than go on
+    with track ids that differ from the stored ones."""
 
 
 @dataclass
@@ -85,9 +102,9 @@ class UavLinkStats:
         self.n_bytes += nbytes
 
     def note_origin(self, xy: tuple[float, float]) -> None:
-        if self.xy is not None and np.hypot(xy[0] - self.xy[0], xy[1] - self.xy[1]) > 0.5:
+        if self.xy is not None and math.hypot(xy[0] - self.xy[0], xy[1] - self.xy[1]) > 0.5:
             self.prev_xy = self.xy
-            self.heading_rad = float(np.arctan2(xy[1] - self.prev_xy[1], xy[0] - self.prev_xy[0]))
+            self.heading_rad = math.atan2(xy[1] - self.prev_xy[1], xy[0] - self.prev_xy[0])
         self.xy = xy
 
     def panel(self, t_us: int) -> dict[str, Any]:
@@ -130,7 +147,8 @@ class GroundStation:
                  aggregator: Aggregator | None = None, frame_wait_ms: int = FRAME_WAIT_MS,
                  match_tolerance_ms: int = 100,
                  origin: GeoOrigin = DEFAULT_ORIGIN, gt_at: Callable[[dict[int, tuple[float, float]]], list] | None
-                 = None, clock_us: Callable[[], int] = now_us, shard: ShardRole | None = None) -> None:
+                 = None, clock_us: Callable[[], int] = now_us, shard: ShardRole | None = None,
+                 snapshot_every: int = SNAPSHOT_EVERY) -> None:
         self.link = link
         self.store = store
         self.live = live
@@ -140,6 +158,12 @@ class GroundStation:
         self.origin = origin
         self.gt_at = gt_at
         self.clock_us = clock_us
+        if isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int) or snapshot_every < 1:
+            raise ValueError(f"snapshot_every must be an integer >= 1 (instants), got {snapshot_every!r}")
+        self.snapshot_every = snapshot_every
+        self._since_snapshot = 0  # instants committed since the last snapshot (or the start)
+        self._pending_snapshot: tuple[int, dict[str, Any]] | None = None  # (frame id, tracker state after it)
+        self._box_ids = codec.box_message_ids()
         # what the live page draws; the store and the score keep every object, with its score
         self.display_min_score = DISPLAY_MIN_SCORE
         self.counters: Counter[str] = Counter()
@@ -158,22 +182,60 @@ class GroundStation:
         self._next_pub = 0.0
         self.rcvbuf_bytes = self._grow_rcvbuf()
         self.shard = shard  # one shard of a layout (gcs.shards): area filter, swarm-wide ids, handover; None: all
-        if store is not None:
-            last = store.last_frame()
-            if last is not None:  # resume where the last run committed
-                _, self.last_t_us, tracker_state = last
-                self.aggregator.tracker = Tracker.from_state(tracker_state)
-                self.counters["resumed"] += 1
-            # MAVLink keeps the last timestamp per stream; ours outlive the process, or replays of frames
-            # captured before a restart would pass as new streams within the 60 s window
-            link.verifier.restore_streams(store.signing_streams())
-        if shard is not None:  # after the resume: the resumed tracker is the one that draws the swarm-wide ids
+        if shard is not None:
             if store is None:
                 raise ValueError("a shard needs a store: its track ids and handover rows live there")
             self.aggregator.area = (shard.track_area.x_min, shard.track_area.x_max, shard.track_area.y_min,
                                     shard.track_area.y_max)
+        if store is not None:
+            self._resume(store)
+            # MAVLink keeps the last timestamp per stream; ours outlive the process, or replays of frames
+            # captured before a restart would pass as new streams within the 60 s window
+            link.verifier.restore_streams(store.signing_streams())
+        if shard is not None and store is not None:  # the resumed tracker is the one that draws the swarm-wide ids
             self.aggregator.tracker.id_source = store.allocate_track_ids
             shard.resume(store)
+
+    def _resume(self, store: Store) -> None:
+        """Continue where the last run committed: the newest tracker snapshot, then every instant after it replayed
+        from its stored messages (ResumeError if one does not give the stored track ids). A shard's replay names
+        its tracks from the instant's stored rows (:meth:`gcs.shards.ShardRole.replay`), its tracker drawing
+        placeholder ids meanwhile: a replay takes nothing from the swarm's id sequence but the ids of the tracks
+        that no stored row names (born after the snapshot, never stored, still alive), drawn at the end."""
+        snap = store.last_snapshot()
+        after_id = 0
+        if snap is not None:
+            after_id, self.last_t_us, state = snap
+            self.aggregator.tracker = Tracker.from_state(state)
+        tracker = self.aggregator.tracker
+        placeholders = iter(range(-1, -(1 << 62), -1))  # below every real id (>= 1): never stored, never matched
+        if self.shard is not None:
+            tracker.id_source = lambda n: [next(placeholders) for _ in range(n)]
+        replayed = 0
+        for frame in store.iter_frames(after_id=after_id):
+            uav_frames = replay_frames(store.messages_of(frame.id))
+            if self.shard is not None:  # as _commit heard them
+                uav_frames = [f for f in uav_frames if self.shard.hears(f.origin_xy_world_m)]
+            agg = self.aggregator.aggregate(frame.t_us, uav_frames)
+            if self.shard is not None:
+                agg = self.shard.replay(agg, tracker, store, frame.id)
+            stored = [o.track_id for o in store.objects_of(frame.id)]
+            if [o.track_id for o in agg.objects] != stored:
+                raise ResumeError(f"{store.path}: replaying frame {frame.id} (t_us={frame.t_us}) after the snapshot "
+                                  f"of frame {after_id} gives track ids {[o.track_id for o in agg.objects][:8]}..., "
+                                  f"the store holds {stored[:8]}...: not resuming with different track ids (was "
+                                  "it written with other aggregator settings?)")
+            self.last_t_us = frame.t_us
+            replayed += 1
+        if self.shard is not None:
+            unnamed = [i for i in tracker.track_ids() if i < 0]
+            if unnamed:
+                tracker.relabel(dict(zip(unnamed, store.allocate_track_ids(len(unnamed)), strict=True)))
+            tracker.id_source = None
+        if snap is not None or replayed:
+            self.counters["resumed"] += 1
+            self.counters["replayed_frames"] += replayed
+        self._since_snapshot = replayed
 
     def _grow_rcvbuf(self) -> int | None:
         """Ask for :data:`RCVBUF_BYTES` of receive buffer on a UDP link; the size granted (None: not UDP)."""
@@ -192,26 +254,41 @@ class GroundStation:
     def receive(self, data: bytes, source: Source | None = None) -> None:
         """Check and use one datagram from ``source`` (host, port; None: unknown), or a chunk of a byte stream on a
         TCP or serial link (never raises on its content)."""
-        if self.link.transport.is_datagram:  # whole frames, one reject per bad datagram, budgets per source
-            msgs = self.link.accept_datagram(data, source, self.budgets)
-        else:
-            msgs = self.link.accept_frames(data)
-        if not msgs:  # what a flood mostly is: nothing more to do
-            return
+        self.receive_batch([(data, source)])
+
+    def receive_batch(self, batch: list[tuple[bytes, Source | None]]) -> None:
+        """Check and use a batch of (datagram, source) pairs, as :meth:`receive` would one at a time: one verify
+        pass (one reject per bad datagram, budgets per source), the box frames decoded together. The arrival time
+        of the batch is read once, before any of it is checked."""
         now = self.clock_us()
+        if not self.link.transport.is_datagram:  # a byte stream: chunks, parsed as they complete
+            for data, _ in batch:
+                self._use_messages(self.link.accept_frames(data), now)
+            return
+        msgs, raw = self.link.accept_datagrams(batch, self.budgets, self._box_ids)
+        if msgs:
+            self._use_messages([m for m, _ in msgs], now)
+        if raw:  # what a flood mostly is not: verified box frames
+            frames = [f for f, _ in raw]
+            for frame, part in zip(frames, codec.decode_box_frames(frames, self.decode_rejects), strict=True):
+                if part is not None:
+                    self._use_item(part, frame, part.header.sender_sysid, now)
+
+    def _use_messages(self, msgs: list[Any], now: int) -> None:
         for msg, item in codec.decode_accepted(msgs, self.decode_rejects, self.counters):
-            raw = bytes(msg.get_msgbuf())
-            sysid = int(msg.get_srcSystem())
-            stats = self.uavs.get(sysid) or self.uavs.setdefault(sysid, UavLinkStats(sysid))  # built once
-            stats.note(now, len(raw))
-            if isinstance(item, codec.NodeStatus):
-                stats.status = item
-                self.statuses.append(StatusRow.from_status(now, sysid, item))
-                self.counters["status"] += 1
-            elif isinstance(item, codec.BoxesPart) and item.fused:
-                self._add_part(item, raw, now, stats)
-            else:
-                self.counters[f"ignored_{item.kind}"] += 1  # peer-to-peer traffic on a shared radio
+            self._use_item(item, bytes(msg.get_msgbuf()), int(msg.get_srcSystem()), now)
+
+    def _use_item(self, item: Any, raw: bytes, sysid: int, now: int) -> None:
+        stats = self.uavs.get(sysid) or self.uavs.setdefault(sysid, UavLinkStats(sysid))  # built once
+        stats.note(now, len(raw))
+        if isinstance(item, codec.BoxesPart) and item.fused:
+            self._add_part(item, raw, now, stats)
+        elif isinstance(item, codec.NodeStatus):
+            stats.status = item
+            self.statuses.append(StatusRow.from_status(now, sysid, item))
+            self.counters["status"] += 1
+        else:
+            self.counters[f"ignored_{item.kind}"] += 1  # peer-to-peer traffic on a shared radio
 
     def _add_part(self, part: codec.BoxesPart, raw: bytes, now: int, stats: UavLinkStats) -> None:
         h = part.header
@@ -227,8 +304,9 @@ class GroundStation:
             slot = _Slot(h.t_capture_us, time.monotonic())
             self.slots.append(slot)
         key = FrameKey(h.sender_sysid, h.t_capture_us, h.frame_seq)
-        outcome = slot.frames.add(key, (slot.n_rx, part, MessageRow.from_decoded(now, raw, part)), h.part_index,
-                                  h.part_count, now)
+        row = MessageRow(now, h.sender_sysid, part.kind, raw, h.t_capture_us, h.frame_seq, h.part_index,
+                         h.part_count, len(part.scores))  # = MessageRow.from_decoded(now, raw, part)
+        outcome = slot.frames.add(key, (slot.n_rx, part, row), h.part_index, h.part_count, now)
         if outcome not in KEPT:
             self.counters[_PART_DROPS[outcome]] += 1
             return
@@ -291,16 +369,21 @@ class GroundStation:
         if self.shard is not None:  # the neighbours' ids for the objects they had, then only the owned objects
             agg, handover = self.shard.resolve(agg, self.aggregator.tracker)
         if self.store is not None:
+            self.save_snapshot()  # one still waiting goes first: the snapshots stay in frame order
             objs = [ObjectRow(o.track_id, *o.box_world.tolist(), float(o.score), tuple(o.seen_by),
                               *o.velocity_xy_m_s.tolist()) for o in agg.objects]
             # the signing marks go in the same transaction: every message and status in it was accepted before
             # now, so its timestamp is <= its stream's mark. A crash between commits loses only frames accepted
             # since the last one, whose rows were lost with them: a replay of those stores them once, not twice.
             marks = self.link.verifier.unsaved_streams()
-            self.store.commit_frame(slot.rows(), slot.t_us, objs, agg.uavs, self.aggregator.tracker.state(),
-                                    self.statuses, marks, handover)
+            fid = self.store.commit_frame(slot.rows(), slot.t_us, objs, agg.uavs, None, self.statuses, marks,
+                                          handover)
             self.link.verifier.mark_saved(marks)
             self.statuses = []
+            self._since_snapshot += 1
+            if self._since_snapshot >= self.snapshot_every:  # the state now; written when nothing waits
+                self._pending_snapshot = (fid, self.aggregator.tracker.state())
+                self._since_snapshot = 0
         self.last_t_us = slot.t_us
         self.last_frame = agg
         self.history.append(agg)
@@ -356,13 +439,16 @@ class GroundStation:
         heartbeat and publish when due."""
         recv_batch = getattr(self.link.transport, "recv_batch", None)
         if recv_batch is not None:  # one wake-up drains a burst: a flood is read as fast as it is rejected
-            for data, source in recv_batch(timeout_s, RECV_BATCH):
-                self.receive(data, source)
+            batch = recv_batch(timeout_s, RECV_BATCH)
+            if batch:
+                self.receive_batch(batch)
         else:
             data = self.link.transport.recv(timeout_s)
             if data:
                 self.receive(data)
         self.close_due()
+        if self._pending_snapshot is not None and not self.slots:  # no instant is waiting for us
+            self.save_snapshot()
         now = time.monotonic()
         if now >= self._next_hb:  # a GCS heartbeat: routers and the radio emulator learn where we are
             self._next_hb = now + HEARTBEAT_PERIOD_S
@@ -385,9 +471,23 @@ class GroundStation:
         while time.monotonic() < t_end and not stop():  # bounded by t_end
             self.step(min(0.05, max(0.0, t_end - time.monotonic())))
         self.close_due(force=True)
+        self.save_snapshot()
         self.save_signing_streams()
         if self.live is not None:
             self.publish()
+
+    def save_snapshot(self) -> None:
+        """Write the tracker snapshot taken at the last due instant, if one waits (a failure is counted and costs
+        only a longer replay after a restart: the instants themselves are committed)."""
+        pending, self._pending_snapshot = self._pending_snapshot, None
+        if pending is None or self.store is None:
+            return
+        try:
+            self.store.save_snapshot(*pending)
+            self.counters["snapshots"] += 1
+        except StoreError as exc:
+            self.counters["snapshot_errors"] += 1
+            self.last_error = str(exc)
 
     def save_signing_streams(self) -> None:
         """Store the signing marks that moved since the last commit (at shutdown: heartbeats and the like commit
@@ -399,3 +499,16 @@ class GroundStation:
             self.store.save_signing_streams(marks)
             self.link.verifier.mark_saved(marks)
 
+
+
+def replay_frames(rows: list[MessageRow]) -> list[UavFrame]:
+    """The UAV frames of one committed instant from its stored messages, as the station built them: the fused box
+    parts grouped per (sender, capture time, frame seq) in that order, each frame's parts by part index (a slot
+    stores only the parts it kept, so each index once)."""
+    raws = [m.raw for m in rows if m.msg_type == "fused_boxes"]
+    groups: dict[tuple[int, int, int], list[codec.BoxesPart]] = {}
+    for part in codec.decode_box_frames(raws):
+        if part is not None:
+            h = part.header
+            groups.setdefault((h.sender_sysid, h.t_capture_us, h.frame_seq), []).append(part)
+    return [UavFrame.from_parts(sorted(groups[k], key=lambda p: p.header.part_index)) for k in sorted(groups)]

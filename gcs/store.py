@@ -9,7 +9,10 @@ Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from
   signature included); ``frame_id`` = the aggregated frame it was committed with (v2; NULL for v1 rows).
   Times are Unix microseconds (``t_rx_us`` ground-station receive time, ``t_capture_us`` the UAV's capture time).
 - ``frames``: one aggregated world picture: ``t_us`` (Unix µs), ``n_objects``, ``uavs`` (JSON list of the
-  contributing sysids), ``tracker_state`` (JSON object: what the aggregator needs to resume after a restart).
+  contributing sysids), ``tracker_state``: a snapshot of the tracker after this frame (JSON object), or JSON
+  ``null`` (v5) for a frame between snapshots. A restart resumes from the newest snapshot and replays the frames
+  after it from their stored messages (:meth:`Store.last_snapshot`; the ground station snapshots every few
+  instants: the whole tracker is ~1 MB of JSON at 200 UAVs, too much to write with every instant).
 - ``objects``: the frame's aggregated objects in the world frame (local ENU metres around the geodetic origin;
   box centre x, y, z, size l, w, h with l along the heading, yaw radians counter-clockwise from +x (east)),
   ``seen_by`` (JSON list of sysids), velocity ``vx``, ``vy`` m/s (v2; 0 for v1 rows).
@@ -22,6 +25,12 @@ Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from
   stream, ``timestamp_10us`` in 10 µs units since 2015-01-01 (the signing clock). Written in the same transaction
   as the frame those messages admitted, and on shutdown; a restarted station resumes them, so a frame at or
   before its stream's mark is rejected as a replay (and a known stream gets no 60 s new-stream window again).
+
+Indices (v5): only on keys that grow with time (ids, ``t_us``, ``t_rx_us``, ``frame_id``), so that the rows of
+one instant land on the last page of each index. v1's per-track and per-sender indices (``objects_track``,
+``messages_sender``, ``uav_status_sysid``) took one scattered page per track / UAV per instant (~2000 pages of
+WAL per commit at 100 UAVs, growing with the file) and no reader used them; a per-track or per-UAV query now
+goes through ``frame_id`` or scans.
 
 Durability: ``journal_mode=WAL`` + ``synchronous=FULL``: when :meth:`GcsStore.commit_frame` returns, the frame,
 its objects, messages and statuses are on disk (the WAL is fsynced at every COMMIT) and survive a kill -9 or a
@@ -156,8 +165,16 @@ CREATE TABLE handover (
 CREATE INDEX handover_t_us ON handover (t_us);
 """
 
+# v5: the write path at swarm scale. The indices whose keys scatter one instant's rows over the file go (nothing
+# read through them); frames.tracker_state may be JSON null (a frame between tracker snapshots).
+_V5 = """
+DROP INDEX objects_track;
+DROP INDEX messages_sender;
+DROP INDEX uav_status_sysid;
+"""
+
 # Ordered: MIGRATIONS[i] upgrades a db at version i to version i + 1 (version 0 = empty file). Append only.
-MIGRATIONS: list[str] = [_V1, _V2, _V3, _V4]
+MIGRATIONS: list[str] = [_V1, _V2, _V3, _V4, _V5]
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -354,7 +371,7 @@ class FrameRecord:
     t_us: int
     n_objects: int
     uavs: tuple[int, ...]
-    tracker_state: dict[str, Any]
+    tracker_state: dict[str, Any] | None  # None: a frame between tracker snapshots
 
 
 @dataclass(frozen=True)
@@ -431,6 +448,15 @@ def _statements(script: str) -> Iterator[str]:
         raise ValueError(f"incomplete SQL statement at the end of a migration: {buf.strip()!r}")
 
 
+NO_SNAPSHOT = "null"  # frames.tracker_state of a frame between snapshots (JSON null, not SQL NULL: v1's NOT NULL)
+
+
+def _state_json(tracker_state: Any) -> str:
+    if not isinstance(tracker_state, Mapping):
+        raise StoreError(f"tracker_state must be a dict (or None: no snapshot), got {type(tracker_state).__name__}")
+    return _to_json(dict(tracker_state), "tracker_state")
+
+
 @dataclass(frozen=True)
 class PreparedFrame:
     """One frame's checked rows, ready for any backend's INSERTs (JSON as text; each row tuple lacks only the
@@ -447,16 +473,14 @@ class PreparedFrame:
 
 
 def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow], uavs: Sequence[int],
-                  tracker_state: Mapping[str, Any], statuses: Sequence[StatusRow] = (),
+                  tracker_state: Mapping[str, Any] | None, statuses: Sequence[StatusRow] = (),
                   streams: Mapping[tuple[int, int, int], int] | None = None,
                   handover: Sequence[HandoverRow] = ()) -> PreparedFrame:
     """The rows of :meth:`Store.commit_frame`, checked (StoreError naming the first bad value)."""
     stream_rows = _stream_rows(streams)
     t = _int(t_us, "frame t_us")
     uav_list = list(_sysids(uavs, "frame uavs"))
-    if not isinstance(tracker_state, Mapping):
-        raise StoreError(f"tracker_state must be a dict, got {type(tracker_state).__name__}")
-    state_json = _to_json(dict(tracker_state), "tracker_state")
+    state_json = NO_SNAPSHOT if tracker_state is None else _state_json(tracker_state)
     for kind, rows, cls in (("messages", messages, MessageRow), ("objects", objects, ObjectRow),
                             ("statuses", statuses, StatusRow)):
         for r in rows:
@@ -505,11 +529,14 @@ class Store:
     schema_version = 0
 
     def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
-                     uavs: Sequence[int], tracker_state: dict[str, Any],
+                     uavs: Sequence[int], tracker_state: dict[str, Any] | None,
                      statuses: Sequence[StatusRow] = (),
                      streams: Mapping[tuple[int, int, int], int] | None = None,
                      handover: Sequence[HandoverRow] = ()) -> int:
         """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
+
+        ``tracker_state``: the tracker after this frame (a snapshot), or None for a frame between snapshots (a
+        resume replays it from its messages; :meth:`save_snapshot` may add its snapshot later).
 
         ``streams``: signing marks {(link_id, sysid, compid): timestamp_10us} written in the same transaction (each
         stream keeps the larger of the stored and the given mark). ``handover``: a shard's tracks near its
@@ -531,7 +558,15 @@ class Store:
         if rows:
             self._write_streams(rows)
 
+    def save_snapshot(self, frame_id: int, tracker_state: Mapping[str, Any]) -> None:
+        """Store the tracker state after frame ``frame_id`` (committed earlier without one) as its snapshot, in
+        one transaction, durable on return; StoreError (nothing changed) for an unknown frame or a bad state."""
+        self._write_snapshot(_int(frame_id, "frame_id"), _state_json(tracker_state))
+
     def _write_frame(self, f: PreparedFrame) -> int:
+        raise NotImplementedError
+
+    def _write_snapshot(self, frame_id: int, state_json: str) -> None:
         raise NotImplementedError
 
     def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
@@ -554,9 +589,19 @@ class Store:
     def _frame(row: tuple[Any, ...]) -> FrameRecord:
         return FrameRecord(int(row[0]), int(row[1]), int(row[2]), tuple(json.loads(row[3])), json.loads(row[4]))
 
-    def last_frame(self) -> tuple[int, int, dict[str, Any]] | None:
-        """(frame id, t_us, tracker_state) of the newest frame, for resuming; None for an empty store."""
+    def last_frame(self) -> tuple[int, int, dict[str, Any] | None] | None:
+        """(frame id, t_us, tracker_state or None) of the newest frame; None for an empty store."""
         rows = self._query("SELECT id, t_us, tracker_state FROM frames ORDER BY id DESC LIMIT 1")
+        if not rows:
+            return None
+        return int(rows[0][0]), int(rows[0][1]), json.loads(rows[0][2])
+
+    def last_snapshot(self) -> tuple[int, int, dict[str, Any]] | None:
+        """(frame id, t_us, tracker_state) of the newest frame with a tracker snapshot, for resuming (then
+        replay the frames after it); None when no frame has one. Reads back by id from the newest frame, so it
+        touches the frames since the last snapshot only."""
+        rows = self._query("SELECT id, t_us, tracker_state FROM frames WHERE tracker_state <> 'null' "
+                           "ORDER BY id DESC LIMIT 1")
         if not rows:
             return None
         return int(rows[0][0]), int(rows[0][1]), json.loads(rows[0][2])
@@ -771,19 +816,27 @@ class GcsStore(Store):
 
     def allocate_track_ids(self, n: int) -> list[int]:
         """``n`` new ids from a counter in this process, started past every id the file holds (stored objects and
-        handover rows, and the last frame's tracker state): one SQLite file is one station, whose ids need only be
+        handover rows, and the newest tracker snapshot): one SQLite file is one station, whose ids need only be
         unique in it. Ids handed out but never committed (a crash) are not reused by this process only."""
         n = _int(n, "n")
         with self._lock:
             if self._next_track_id is None:
                 top = self._query("SELECT max(m) FROM (SELECT max(track_id) AS m FROM objects UNION ALL "
                                   "SELECT max(track_id) FROM handover)")[0][0]
-                last = self.last_frame()
-                state_next = int(last[2].get("next_id", 1)) if last and isinstance(last[2], dict) else 1
+                snap = self.last_snapshot()
+                state_next = int(snap[2].get("next_id", 1)) if snap and isinstance(snap[2], dict) else 1
                 self._next_track_id = max(int(top or 0) + 1, state_next)
             first = self._next_track_id
             self._next_track_id += n
         return list(range(first, first + n))
+
+    def _write_snapshot(self, frame_id: int, state_json: str) -> None:
+        with self._lock:
+            conn = self._connection()
+            with _write_transaction(conn, f"{self.path}: tracker snapshot of frame {frame_id} not stored"):
+                if conn.execute("UPDATE frames SET tracker_state = ? WHERE id = ?", (state_json, frame_id)
+                                ).rowcount != 1:
+                    raise sqlite3.DatabaseError(f"no frame {frame_id}")
 
     def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
         with self._lock:

@@ -335,6 +335,19 @@ class PgStore(Store):
                                  f"{str(exc).strip()}") from exc
         return sorted(int(r[0]) for r in rows)
 
+    def _write_snapshot(self, frame_id: int, state_json: str) -> None:
+        with self._lock:
+            conn = self._connection()
+            try:
+                with conn.transaction(), conn.cursor() as cur:
+                    cur.execute("UPDATE frames SET tracker_state = %s WHERE id = %s", (state_json, frame_id))
+                    if cur.rowcount != 1:
+                        raise StoreError(f"{self.path}: tracker snapshot of frame {frame_id} not stored: no such "
+                                         "frame")
+            except self._error as exc:
+                raise StoreError(f"{self.path}: tracker snapshot of frame {frame_id} not stored: "
+                                 f"{str(exc).strip()}") from exc
+
     def _write_streams(self, rows: list[tuple[int, int, int, int]]) -> None:
         with self._lock:
             conn = self._connection()

@@ -3,7 +3,8 @@
     lif bench edge [--models DIR] [--weights DIR] [--dataset DIR --split val] [--frames 30] [--warmup 3]
                    [--threads 2] [--backends ort-fp32,ort-int8,torch] [--busy-cores 0] [--json FILE]
 
-    lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--json FILE]
+    lif bench gcs [--uavs 10,50,100,200,500] [--store sqlite,postgresql] [--db URL]
+                  [--rate-hz 10] [--duration 10] [--warmup 2] [--json FILE]
 
     lif bench gcs --flood 4000,47000,max [--flood-kind mix] [--flood-ports 4] [--uavs 4] [--duration 3]
 
@@ -63,7 +64,12 @@ def register(parser: argparse.ArgumentParser) -> None:
                                    "pinned to one core: ingest rate, arrival-to-commit p50/p99, station CPU, "
                                    "kernel drops and whether it falls behind, per UAV count.")
     g.add_argument("--uavs", default=None,
-                   help="comma-separated UAV counts (default 10,50,100,200; with --flood one count, default 4)")
+                   help="comma-separated UAV counts (default 10,50,100,200,500; with --flood one count, default 4)")
+    g.add_argument("--store", default="sqlite,postgresql",
+                   help="the stores to measure, comma-separated (default sqlite,postgresql; PostgreSQL on a "
+                        "throw-away cluster unless --db names a server)")
+    g.add_argument("--db", default=None, metavar="postgresql://...",
+                   help="the PostgreSQL server for the postgresql rows (a fresh schema per row)")
     g.add_argument("--rate-hz", type=float, default=10.0, help="frames per second per UAV (default 10)")
     g.add_argument("--duration", type=float, default=None,
                    help="measured seconds per UAV count (default 10; with --flood: genuine seconds per rate, "
@@ -157,15 +163,18 @@ def gcs_main(args: argparse.Namespace) -> int:
     if args.flood is not None:
         return gcs_flood_main(args)
     try:
-        uavs = [int(n) for n in (args.uavs or "10,50,100,200").split(",") if n.strip()]
+        uavs = [int(n) for n in (args.uavs or "10,50,100,200,500").split(",") if n.strip()]
     except ValueError:
         raise CliError(f"--uavs: expected comma-separated integers, got {args.uavs!r}") from None
-    if not uavs or any(not 1 <= n <= 254 for n in uavs):
-        raise CliError(f"--uavs: counts must be in 1..254 (MAVLink sysids; the station is 255), got {args.uavs!r}")
+    if not uavs or any(not 1 <= n <= 64770 for n in uavs):
+        raise CliError(f"--uavs: counts must be in 1..64770 (254 sysids x 255 component ids), got {args.uavs!r}")
+    stores = [x.strip() for x in args.store.split(",") if x.strip()]
+    if args.db is not None and not args.db.startswith(("postgresql://", "postgres://")):
+        raise CliError(f"--db: a postgresql:// URL (the SQLite rows use a temporary file), got {args.db!r}")
     try:
         doc = run_bench(uavs, args.rate_hz, 10.0 if args.duration is None else args.duration, args.warmup,
                         args.boxes, args.spread_ms,
-                        args.frame_wait_ms, args.profile)
+                        args.frame_wait_ms, args.profile, stores=stores, db=args.db)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
     print(format_table(doc))

@@ -1,14 +1,23 @@
 """``lif bench gcs``: the ground station at swarm scale -- N simulated UAVs at 10 Hz over loopback, as a table.
 
-    lif bench gcs [--uavs 10,50,100,200] [--rate-hz 10] [--duration 10] [--warmup 2] [--boxes 30]
+    lif bench gcs [--uavs 10,50,100,200,500] [--store sqlite,postgresql] [--db postgresql://...]
+                  [--rate-hz 10] [--duration 10] [--warmup 2] [--boxes 30]
                   [--spread-ms 10] [--frame-wait-ms 600] [--json FILE] [--profile DIR]
+
+Each UAV count runs once per store: ``sqlite`` (a file in a temporary folder) and ``postgresql`` (a schema of its
+own on the server ``--db`` names, or on a throw-away cluster the bench starts and removes -- :mod:`gcs.pg_cluster`,
+the tests' -- when ``--db`` is not given; the PostgreSQL rows are left out, saying why, where no server can start).
+MAVLink has 254 UAV system ids: above 254 UAVs, UAV u sends as sysid ``1 + u % 254`` with component id
+``191 + u // 254`` and its own frame numbers, right after the UAV it shares the id with, so the station receives,
+merges and stores the traffic of N UAVs (its live panel sees 254).
 
 Per UAV count N, three processes (``python -m lif.bench_gcs --station | --load``, started by :func:`run_bench`):
 
 * **the station**, pinned to ONE core (``os.sched_setaffinity``): a :class:`~gcs.station.GroundStation` built as
   ``lif gcs run`` builds it -- a :class:`~lifcore.mavlink.secure_link.SecureLink` on ``udpin:127.0.0.1:PORT``
-  (every packet through the hardened signed receive path), a :class:`~gcs.store.GcsStore` in a temporary folder
-  (WAL, ``synchronous=FULL``: one fsynced transaction per instant), no live page (``--http-port 0``),
+  (every packet through the hardened signed receive path), the store (SQLite: WAL, ``synchronous=FULL``;
+  PostgreSQL: ``synchronous_commit`` on; one durable transaction per instant, a tracker snapshot every
+  :data:`~gcs.station.SNAPSHOT_EVERY` instants), no live page (``--http-port 0``),
   ``frame_wait_ms`` 600 (``lif gcs run``'s default) -- driven by ``GroundStation.step`` in a loop;
 * **the load**, pinned to another core: N UAVs, sysid 1..N, each its own ``SecureLink`` (its own link id, signing
   key of the swarm, timestamps) over one shared UDP socket. Every ``1 / rate`` seconds each UAV sends one fused
@@ -48,16 +57,14 @@ measured on a shared machine), the median time to merge, track and store one ins
 ``store_p50_ms``, the SQLite part) and the load's send lag (p99 ms behind its schedule). ``--profile DIR`` runs the
 station under cProfile and writes ``station_N.prof`` and ``station_N.txt`` (top functions) into DIR.
 
-What one instant costs at 100 UAVs (2010 objects, 200 fused parts; CPU ms on the 2-core dev machine, whose speed
-varies by ~30 % with the host's load): receiving ~20 ms (~70 us per message in the signed link's verify +
-pymavlink's parse + the LIF decode of :mod:`lifcore.mavlink.codec`, ~20 us in the station's own bookkeeping);
-the commit ~45-85 ms: merge + track ~12, the tracker state (every live track, ~540 KB of JSON per instant) ~15,
-object rows / UAV frames / trails ~11, and SQLite 10 ms on an empty database growing to ~60 ms within a minute:
-the ``objects_track`` index (track_id, frame_id) takes one scattered page write per track per instant, so every
-commit rewrites ~2000 index pages once the table is big (``store_trend_ms`` shows the growth inside a row).
-Python's cyclic GC adds ~8 ms per instant, with full collections that grow with the 1024-frame
-``GroundStation.history`` (~50 ms after 60 instants). A message waits for its instant's last UAV and then for that
-commit, so p99 stays above 50 ms at 100 UAVs with the store as it is (see ``store_p50_ms``, ``commit_p50_ms``).
+What one instant costs at 200 UAVs (4,010 objects, 400 fused parts; CPU ms in one in-process run on the 2-core dev
+machine while a training job ran, so ratios rather than figures): receiving ~12 ms (~31 us per message: the batch
+verify of :meth:`~lifcore.mavlink.secure_link.SecureLink.accept_datagrams`, the numpy decode of
+:func:`~lifcore.mavlink.codec.decode_box_frames`, the station's bookkeeping; ~137 us per message one datagram at a
+time); the commit ~100 ms: merge + track ~35, joining parts into UAV frames ~10, object rows / trails ~25 and the
+SQLite store ~26, flat as the file grows since schema v5 dropped the scattered per-track / per-UAV indices. The
+tracker snapshot (~30 ms of JSON) is written every :data:`~gcs.station.SNAPSHOT_EVERY` instants when no instant
+waits. A message waits for its instant's last UAV and then for that commit.
 """
 
 from __future__ import annotations
@@ -81,7 +88,9 @@ from gcs.station import FRAME_WAIT_MS
 from lifcore.clock import now_us
 
 REPO = Path(__file__).resolve().parent.parent
-DEFAULT_UAVS = (10, 50, 100, 200)
+DEFAULT_UAVS = (10, 50, 100, 200, 500)
+STORES = ("sqlite", "postgresql")
+MAX_SYSID = 254  # MAVLink system ids of UAVs (the station is 255)
 DEFAULT_RATE_HZ = 10.0
 DEFAULT_DURATION_S = 10.0
 DEFAULT_WARMUP_S = 2.0
@@ -95,7 +104,7 @@ UAV_STRIDE = 20  # UAV u sees objects UAV_STRIDE * u .. + boxes - 1: neighbours 
 VIEW_VARIANTS = 8
 NOISE_M = 0.15
 SEED = 0
-TARGET_UAVS, TARGET_P99_MS = 100, 50.0  # issue 7: 100 UAVs x 10 Hz on one core with p99 < 50 ms
+TARGET_UAVS, TARGET_P99_MS = 200, 50.0  # issue 15: 200 UAVs x 10 Hz on one core with p99 < 50 ms
 BUSY_WINDOW_FRACTION = 0.2  # behind: capture-to-commit growth from the first to the last fifth of the window
 BEHIND_GROWTH_MS = 100.0
 READY_TIMEOUT_S = 60.0
@@ -210,10 +219,18 @@ def machine_info() -> dict[str, Any]:
 # --- the station worker -----------------------------------------------------------------------------------------
 
 def _timed_store(path: str) -> Any:
-    """A GcsStore that notes, per committed fused-box message, commit time - arrival and - capture (us)."""
-    from gcs.store import GcsStore
+    """The store ``path`` names (SQLite file or PostgreSQL URL), noting per committed fused-box message commit time
+    - arrival and - capture (us)."""
+    from gcs.store import GcsStore, is_postgres_url
 
-    class TimedStore(GcsStore):
+    if is_postgres_url(path):
+        from gcs.store_pg import PgStore
+
+        base: type = PgStore
+    else:
+        base = GcsStore
+
+    class TimedStore(base):  # type: ignore[valid-type,misc]
         window_us = (0, 0)
 
         def __init__(self, p: str) -> None:
@@ -346,12 +363,12 @@ def load_worker(a: argparse.Namespace) -> int:
     rate = float(a.rate_hz)
     uavs = []
     for u, (origin, views) in enumerate(swarm_views(a.uavs, a.boxes)):
-        sysid = u + 1
-        link = SecureLink(tx, key, sysid % 256, sysid, 191)
+        sysid, shared = 1 + u % MAX_SYSID, u // MAX_SYSID  # above 254 UAVs: another component of a used sysid
+        link = SecureLink(tx, key, (u + 1) % 256, sysid, 191 + shared)
         frames = [codec.encode_fused_boxes(b, s, origin, 0, 0) for b, s in views]
         status = codec.encode_node_status(codec.NodeStatus(frame_rate_hz=rate, peers_heard=min(a.uavs - 1, 255),
                                                            latency_p50_ms=80))
-        uavs.append((link, frames, status))
+        uavs.append((link, frames, status, shared))
     rng = np.random.default_rng(SEED + 1)
     print("ready", flush=True)
     t0 = float(sys.stdin.readline().split()[1])
@@ -366,6 +383,7 @@ def load_worker(a: argparse.Namespace) -> int:
     for k in range(n_instants):
         t_cap_us = t0_us + k * period_us
         offsets = rng.uniform(0.0, a.spread_ms * 1e-3, len(uavs))
+        offsets = offsets[np.arange(len(uavs)) % MAX_SYSID]  # UAVs sharing a sysid send back to back
         for u in np.argsort(offsets, kind="stable"):
             due = t_cap_us / 1e6 + float(offsets[u])
             while True:  # bounded: sleeps until due
@@ -374,11 +392,11 @@ def load_worker(a: argparse.Namespace) -> int:
                     break
                 time.sleep(dt if dt > 0.002 else dt / 2)
             lags.append(time.time() - due)
-            link, frames, status = uavs[u]
+            link, frames, status, shared = uavs[u]
             msgs = frames[k % len(frames)]
             for m in msgs:
                 m.t_capture_us = t_cap_us
-                m.frame_seq = k % 65536
+                m.frame_seq = (k + 16384 * shared) % 65536  # its own frames, not its sysid-sharer's
                 link.send(m)
             n = len(msgs)
             if k % per_status == u % per_status:
@@ -429,7 +447,7 @@ def ready_line(p: subprocess.Popen[str], what: str) -> str:
 
 
 def summarise(n_uavs: int, rate_hz: float, duration_s: float, st: dict[str, Any], ld: dict[str, Any],
-              others: float | None, spread_ms: float, boxes: int) -> dict[str, Any]:
+              others: float | None, spread_ms: float, boxes: int, store: str = "sqlite") -> dict[str, Any]:
     """One row of the table from the two workers' JSON."""
     wall = max(1e-9, st["wall_s"])
     msgs_per_s = st["accepted"] / wall
@@ -456,7 +474,7 @@ def summarise(n_uavs: int, rate_hz: float, duration_s: float, st: dict[str, Any]
         reasons.append(f"capture-to-commit grew {growth:.0f} ms")
     cpu_frac = st["cpu_s"] / wall
     return {
-        "uavs": n_uavs, "rate_hz": rate_hz, "boxes_per_frame": boxes, "spread_ms": spread_ms,
+        "store": store, "uavs": n_uavs, "rate_hz": rate_hz, "boxes_per_frame": boxes, "spread_ms": spread_ms,
         "offered_msgs_per_s": offered_msgs_per_s(n_uavs, rate_hz, boxes), "sent_msgs_per_s": ld["sent_window"] / wall,
         "msgs_per_s": msgs_per_s, "p50_ms": _pct(rx, 50), "p99_ms": _pct(rx, 99),
         "max_ms": float(rx.max()) if len(rx) else None,
@@ -469,12 +487,13 @@ def summarise(n_uavs: int, rate_hz: float, duration_s: float, st: dict[str, Any]
         "objects_per_frame": float(np.median(st["objects"])) if st["objects"] else 0.0,
         "commit_p50_ms": _pct(st["commit_ms"], 50), "commit_p99_ms": _pct(st["commit_ms"], 99),
         "store_p50_ms": _pct(st["store_ms"], 50), "store_p99_ms": _pct(st["store_ms"], 99),
-        # the store's median commit in the window's first and last fifth: it grows with the database (the
-        # objects_track index takes one scattered page write per track per instant)
+        # the store's median commit in the window's first and last fifth (it grew with the database while the
+        # store had per-track / per-UAV indices: one scattered page per track per instant; schema v5 dropped them)
         "store_trend_ms": _trend(st["store_ms"]),
         "behind": bool(reasons), "behind_why": "; ".join(reasons),
         "station_counters": {k: v for k, v in st["counters"].items() if k in (
-            "late", "incomplete_frames", "duplicate_parts", "refused_frames", "frames", "fused_parts", "status")},
+            "late", "incomplete_frames", "duplicate_parts", "refused_frames", "frames", "fused_parts", "status",
+            "snapshots")},
         "link_rejects": {k: v for k, v in st["link"].items() if k not in ("accepted", "bytes_received", "bytes_sent")
                          and v},
         "station_cores": st["cores"], "rcvbuf_bytes": st.get("rcvbuf_bytes"), "station_peak_rss_mib": st["rss_mib"],
@@ -485,12 +504,17 @@ def summarise(n_uavs: int, rate_hz: float, duration_s: float, st: dict[str, Any]
 
 def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = DEFAULT_DURATION_S,
             warmup_s: float = DEFAULT_WARMUP_S, boxes: int = DEFAULT_BOXES, spread_ms: float = DEFAULT_SPREAD_MS,
-            frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None) -> dict[str, Any]:
-    """One UAV count: station + load processes (see the module docstring); the row's dict."""
+            frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None, db: str | None = None
+            ) -> dict[str, Any]:
+    """One UAV count on one store: station + load processes (see the module docstring); the row's dict. ``db``:
+    a PostgreSQL URL (its ``schema`` replaced by a fresh one), or None for an SQLite file in a temporary folder."""
+    import uuid
+
+    from gcs.store import is_postgres_url
     from lifcore.mavlink.secure_link import generate_key_file
 
-    if not 1 <= n_uavs <= 254:
-        raise ValueError(f"UAV count must be in 1..254 (sysids; the station is 255), got {n_uavs}")
+    if not 1 <= n_uavs <= 255 * MAX_SYSID:
+        raise ValueError(f"UAV count must be in 1..{255 * MAX_SYSID}, got {n_uavs}")
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     st_cpu = cores[0] if cores else None
     ld_cpu = cores[1] if len(cores) > 1 else st_cpu
@@ -499,7 +523,18 @@ def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = D
         generate_key_file(d / "swarm.key")
         common = ["--key", str(d / "swarm.key"), "--uavs", str(n_uavs), "--warmup", str(warmup_s),
                   "--duration", str(duration_s)]
-        st_args = ["--station", *common, "--db", str(d / "gcs.sqlite"), "--out", str(d / "station.json"),
+        store = "postgresql" if db is not None and is_postgres_url(db) else "sqlite"
+        if store == "postgresql":
+            assert db is not None
+            import urllib.parse
+
+            parts = urllib.parse.urlsplit(db)
+            query = [(k, v) for k, v in urllib.parse.parse_qsl(parts.query) if k != "schema"]
+            query.append(("schema", f"bench_{n_uavs}_{uuid.uuid4().hex[:8]}"))
+            db_arg = urllib.parse.urlunsplit(parts._replace(query=urllib.parse.urlencode(query)))
+        else:
+            db_arg = str(d / "gcs.sqlite")
+        st_args = ["--station", *common, "--db", db_arg, "--out", str(d / "station.json"),
                    "--frame-wait-ms", str(frame_wait_ms)]
         if st_cpu is not None:
             st_args += ["--cpu", str(st_cpu)]
@@ -540,41 +575,66 @@ def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = D
         # busy core-seconds of everything else: all busy time minus the station's and the load's own
         own = st["cpu_s"] + ld["cpu_percent"] / 100.0 * (wall1 - wall0)
         others = max(0.0, ((busy1 - busy0) - own) / max(1e-9, wall1 - wall0))
-    return summarise(n_uavs, rate_hz, duration_s, st, ld, others, spread_ms, boxes)
+    return summarise(n_uavs, rate_hz, duration_s, st, ld, others, spread_ms, boxes, store)
 
 
-def run_bench(uavs: Sequence[int] = DEFAULT_UAVS, rate_hz: float = DEFAULT_RATE_HZ,
-              duration_s: float = DEFAULT_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
-              boxes: int = DEFAULT_BOXES, spread_ms: float = DEFAULT_SPREAD_MS,
-              frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None,
-              progress: bool = True) -> dict[str, Any]:
-    """The whole sweep; returns the JSON document ``{"counts": {N: row}, "machine", "settings", "verdict"}``."""
-    if not uavs or rate_hz <= 0 or duration_s <= 0 or warmup_s < 0 or boxes < 1 or spread_ms < 0:
-        raise ValueError(f"need UAV counts, rate > 0, duration > 0, warm-up >= 0, boxes >= 1, spread >= 0 (got "
-                         f"{list(uavs)}, {rate_hz}, {duration_s}, {warmup_s}, {boxes}, {spread_ms})")
-    doc: dict[str, Any] = {
-        "machine": machine_info(),
-        "settings": {"uavs": list(uavs), "rate_hz": rate_hz, "duration_s": duration_s, "warmup_s": warmup_s,
-                     "boxes_per_frame": boxes, "spread_ms": spread_ms, "frame_wait_ms": frame_wait_ms,
-                     "status_period_s": STATUS_PERIOD_S},
-        "counts": {},
-    }
-    for n in uavs:
-        if progress:
-            print(f"lif bench gcs: {n} UAVs ...", file=sys.stderr, flush=True)
-        doc["counts"][str(n)] = run_one(n, rate_hz, duration_s, warmup_s, boxes, spread_ms, frame_wait_ms,
-                                        profile_dir)
-    rows = doc["counts"]
+def _verdict(rows: dict[str, dict[str, Any]], rate_hz: float) -> dict[str, Any]:
     behind = [int(n) for n, r in rows.items() if r["behind"]]
     held = [int(n) for n, r in rows.items() if not r["behind"]]
     t = rows.get(str(TARGET_UAVS))
-    doc["verdict"] = {
+    return {
         "falls_behind_at_uavs": min(behind) if behind else None,
         "max_held_uavs": max((n for n in held if not behind or n < min(behind)), default=None),
         "target": f"{TARGET_UAVS} UAVs x {rate_hz:g} Hz on one core, p99 < {TARGET_P99_MS:g} ms",
         "target_met": None if t is None else bool(not t["behind"] and t["p99_ms"] is not None
                                                   and t["p99_ms"] < TARGET_P99_MS),
     }
+
+
+def run_bench(uavs: Sequence[int] = DEFAULT_UAVS, rate_hz: float = DEFAULT_RATE_HZ,
+              duration_s: float = DEFAULT_DURATION_S, warmup_s: float = DEFAULT_WARMUP_S,
+              boxes: int = DEFAULT_BOXES, spread_ms: float = DEFAULT_SPREAD_MS,
+              frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None,
+              progress: bool = True, stores: Sequence[str] = STORES, db: str | None = None) -> dict[str, Any]:
+    """The whole sweep, per store; returns the JSON document ``{"stores": {store: {"counts": {N: row},
+    "verdict"}}, "skipped": {store: why}, "machine", "settings"}``. ``db``: the PostgreSQL server to use (None: a
+    throw-away cluster, :func:`gcs.pg_cluster.pg_cluster`)."""
+    from contextlib import ExitStack
+
+    if not uavs or rate_hz <= 0 or duration_s <= 0 or warmup_s < 0 or boxes < 1 or spread_ms < 0:
+        raise ValueError(f"need UAV counts, rate > 0, duration > 0, warm-up >= 0, boxes >= 1, spread >= 0 (got "
+                         f"{list(uavs)}, {rate_hz}, {duration_s}, {warmup_s}, {boxes}, {spread_ms})")
+    unknown = sorted(set(stores) - set(STORES))
+    if not stores or unknown:
+        raise ValueError(f"stores must be some of {', '.join(STORES)}, got {list(stores)}")
+    doc: dict[str, Any] = {
+        "machine": machine_info(),
+        "settings": {"uavs": list(uavs), "rate_hz": rate_hz, "duration_s": duration_s, "warmup_s": warmup_s,
+                     "boxes_per_frame": boxes, "spread_ms": spread_ms, "frame_wait_ms": frame_wait_ms,
+                     "status_period_s": STATUS_PERIOD_S, "stores": list(stores)},
+        "stores": {}, "skipped": {},
+    }
+    with ExitStack() as stack:
+        for store in stores:
+            url = None
+            if store == "postgresql":
+                url = db
+                if url is None:
+                    from gcs.pg_cluster import pg_cluster, skip_reason
+
+                    why = skip_reason()
+                    if why:
+                        doc["skipped"][store] = why
+                        print(f"lif bench gcs: no PostgreSQL rows: {why}", file=sys.stderr, flush=True)
+                        continue
+                    url = stack.enter_context(pg_cluster()).url()
+            rows: dict[str, dict[str, Any]] = {}
+            for n in uavs:
+                if progress:
+                    print(f"lif bench gcs: {store}, {n} UAVs ...", file=sys.stderr, flush=True)
+                rows[str(n)] = run_one(n, rate_hz, duration_s, warmup_s, boxes, spread_ms, frame_wait_ms,
+                                       profile_dir, url)
+            doc["stores"][store] = {"counts": rows, "verdict": _verdict(rows, rate_hz)}
     return doc
 
 
@@ -584,18 +644,21 @@ def _f(v: Any, fmt: str) -> str:
 
 def format_table(doc: dict[str, Any]) -> str:
     """The benchmark document as a fixed-width table, with the verdict."""
-    head = (f"{'UAVs':>5}{'offered/s':>10}{'ingest/s':>10}{'p50 ms':>8}{'p99 ms':>8}{'cap p99':>9}{'CPU %':>7}"
+    head = (f"{'store':>11}{'UAVs':>5}{'offered/s':>10}{'ingest/s':>10}{'p50 ms':>8}{'p99 ms':>8}{'cap p99':>9}"
+            f"{'CPU %':>7}"
             f"{'ms/1k':>7}{'drops':>7}{'behind':>7}{'objs':>6}{'commit':>7}{'others':>7}{'lag p99':>8}{'calib':>6}")
     lines = [head, "-" * len(head)]
-    for n, r in doc["counts"].items():
-        lines.append(f"{n:>5}{r['offered_msgs_per_s']:>10.0f}{r['msgs_per_s']:>10.0f}{_f(r['p50_ms'], '.1f'):>8}"
+    every = [(store, n, r) for store, d in doc["stores"].items() for n, r in d["counts"].items()]
+    for store, n, r in every:
+        lines.append(f"{store:>11}{n:>5}{r['offered_msgs_per_s']:>10.0f}{r['msgs_per_s']:>10.0f}"
+                     f"{_f(r['p50_ms'], '.1f'):>8}"
                      f"{_f(r['p99_ms'], '.1f'):>8}{_f(r['capture_p99_ms'], '.1f'):>9}{r['cpu_percent']:>7.1f}"
                      f"{_f(r['cpu_ms_per_1000_msgs'], '.0f'):>7}{_f(r['kernel_drops'], 'd'):>7}"
                      f"{'yes' if r['behind'] else 'no':>7}{r['objects_per_frame']:>6.0f}"
                      f"{_f(r['commit_p50_ms'], '.1f'):>7}"
                      f"{_f(r['others_cores'], '.2f'):>7}{_f(r['load']['lag_p99_ms'], '.1f'):>8}"
                      f"{max(r['calibration_ms']):>6.0f}")
-    s, m, v = doc["settings"], doc["machine"], doc["verdict"]
+    s, m = doc["settings"], doc["machine"]
     lines += [
         "",
         f"{s['rate_hz']:g} Hz per UAV, {s['boxes_per_frame']} boxes per frame (fused parts) + 1 status/s; sends spread "
@@ -608,13 +671,17 @@ def format_table(doc: dict[str, Any]) -> str:
         "busy (above ~0.1: shared machine); lag p99: load behind its schedule; calib: ms of a fixed Python loop on "
         "the station's core, before/after the row (worse of the two; the host's speed varies)",
     ]
-    for n, r in doc["counts"].items():
+    for store, n, r in every:
         if r["behind"]:
-            lines.append(f"  {n} UAVs behind: {r['behind_why']}")
+            lines.append(f"  {store}, {n} UAVs behind: {r['behind_why']}")
+    for store, why in doc.get("skipped", {}).items():
+        lines.append(f"  {store}: not measured ({why})")
     lines.append(f"machine: {m['cpu']}, {m['usable_cores']}/{m['cores']} cores, Python {m['python']}, numpy "
                  f"{m['numpy']}, SQLite {m['sqlite']}, load average {_f(m['load_avg_1m'], '.2f')} at the start")
-    lines.append(f"falls behind at: {_f(v['falls_behind_at_uavs'], 'd')} UAVs; {v['target']}: "
-                 f"{'-' if v['target_met'] is None else 'yes' if v['target_met'] else 'no'}")
+    for store, d in doc["stores"].items():
+        v = d["verdict"]
+        lines.append(f"{store}: falls behind at {_f(v['falls_behind_at_uavs'], 'd')} UAVs; {v['target']}: "
+                     f"{'-' if v['target_met'] is None else 'yes' if v['target_met'] else 'no'}")
     return "\n".join(lines)
 
 

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +20,14 @@ import pytest
 
 from gcs.aggregate import Aggregator, Tracker, UavFrame
 from gcs.shards import Layout, LayoutError, ShardRole, load_layout, match_rows, shard_url
+from gcs.station import GroundStation
 from gcs.store import GcsStore, HandoverRow, ObjectRow
 from gcs.stores import open_store
 from lifcore.mavlink import codec
 from lifcore.mavlink.secure_link import SecureLink, generate_key_file, load_key
 from lifcore.mavlink.transport import CaptureTransport
 from tests.net_helpers import free_udp_port
-from tests.test_gcs_station import _wait_bound
+from tests.test_gcs_station import KEY, _wait_bound
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT_FILE = ROOT / "deploy" / "scale" / "shards.toml"
@@ -151,14 +153,17 @@ def _layout_copy(tmp_path: Path, tag: str) -> tuple[Path, Layout]:
 class Swarm:
     """The UAVs: each signs its frames once and sends every datagram to both shards (what the backhaul does)."""
 
-    def __init__(self, key: bytes, ports: list[int]) -> None:
+    def __init__(self, key: bytes, ports: list[int], cars: Callable[[int], np.ndarray] = car_xy) -> None:
+        self.cars = cars  # the cars' world (x, y) at instant k
         self.sinks = {s: CaptureTransport() for s in UAVS}
         self.links = {s: SecureLink(self.sinks[s], key, 0, s, 191) for s in UAVS}
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.ports = ports
 
-    def send(self, k: int) -> None:
-        cars = car_xy(k)
+    def datagrams(self, k: int) -> list[bytes]:
+        """The signed datagrams of instant ``k``, every UAV's."""
+        cars = self.cars(k)
+        out = []
         for s, origin in UAVS.items():
             seen = cars[np.all(np.abs(cars - origin) < 102.4, axis=1)]
             off = 0.1 if s == 1 else -0.1  # the two views differ a little
@@ -167,9 +172,13 @@ class Swarm:
             sink.sent.clear()
             for m in codec.encode_fused_boxes(boxes, np.full(len(boxes), 0.8), origin, T0 + k * STEP_US, k):
                 self.links[s].send(m)
-            for data in sink.sent:
-                for port in self.ports:
-                    self.sock.sendto(data, ("127.0.0.1", port))
+            out += sink.sent
+        return out
+
+    def send(self, k: int) -> None:
+        for data in self.datagrams(k):
+            for port in self.ports:
+                self.sock.sendto(data, ("127.0.0.1", port))
 
     def close(self) -> None:
         self.sock.close()
@@ -274,3 +283,78 @@ def test_two_shards_hand_cars_over_at_the_border_and_survive_a_kill_9(tmp_path, 
     assert shards_of_car[0] == shards_of_car[1] == {"a", "b"}  # the two cars did cross
     assert all(len(ids) == 1 for ids in ids_of_car.values()), ids_of_car  # one identity each, border and kill
     assert len(set().union(*ids_of_car.values())) == len(CARS)
+
+
+def _car_ids(stores: list, cars: Callable[[int], np.ndarray], n_instants: int) -> dict[int, set[int]]:
+    """{car (its index in ``cars(k)``): the track ids the shards' stores gave it}, checking that every instant
+    holds each car once."""
+    ids: dict[int, set[int]] = {}
+    objects = [(f.t_us, o) for st in stores for f in st.frames() for o in st.objects_of(f.id)]
+    for k in range(n_instants):
+        truth, got = cars(k), []
+        for o in (o for t, o in objects if t == T0 + k * STEP_US):
+            d = np.hypot(truth[:, 0] - o.x, truth[:, 1] - o.y)
+            assert d.min() < 1.0, (k, o)
+            got.append(int(np.argmin(d)))
+            ids.setdefault(got[-1], set()).add(o.track_id)
+        assert sorted(got) == list(range(len(truth))), f"instant {k}: cars {sorted(got)} stored"
+    return ids
+
+
+def _two_more_cars(k: int) -> np.ndarray:
+    """:data:`CARS`, and from instant 4 on two parked cars more: one in b's core, one in a's core within b's band
+    (b follows it under a's id)."""
+    return np.vstack([car_xy(k), [(40.0, -30.0), (-10.0, -30.0)]]) if k >= 4 else car_xy(k)
+
+
+def test_a_shard_restarted_long_after_its_snapshot_replays_its_instants_with_the_ids_it_committed(tmp_path,
+                                                                                                  pg_server):
+    """Shard b snapshots its tracker every 3 instants and stops as kill -9 leaves it after instant 5: its newest
+    snapshot is of instant 2; after it, the cars crossed the border (b adopting a's ids) and two cars appeared (b
+    drew an id for each from the swarm's sequence, then took a's for the one in a's core). Started again, b
+    replays instants 3..5 to the tracker it had -- the same tracks with the same swarm-wide ids, the same owned
+    tracks -- without drawing an id from the sequence, and goes on with one id per car."""
+    tag = f"r{uuid.uuid4().hex[:10]}"
+    _, layout = _layout_copy(tmp_path, tag)
+    base = pg_server.url().split("&schema=")[0]
+    url = {s.name: shard_url(base, s.pg_schema, layout.global_schema) for s in layout.shards}
+    swarm = Swarm(KEY, [], _two_more_cars)
+
+    def station(name: str) -> GroundStation:
+        return GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), open_store(url[name]),
+                             clock_us=lambda: T0 + 10**9, snapshot_every=3,
+                             shard=ShardRole(layout, name, lambda spec: url[spec.name]))
+
+    def feed(k0: int, k1: int) -> None:
+        for k in range(k0, k1):
+            data = [(d, ("127.0.0.1", 5000)) for d in swarm.datagrams(k)]
+            for st in stations.values():  # a commits each instant first, then b
+                st.receive_batch(data)
+                st.close_due(force=True)
+
+    def drawn() -> int:
+        return int(stations["a"].store._query(f"SELECT last_value FROM {layout.global_schema}.track_ids")[0][0])
+
+    stations = {n: station(n) for n in ("a", "b")}
+    try:
+        feed(0, 6)
+        b = stations["b"]
+        assert b.shard.counters["handover_adopted"] >= 1  # b took a's id for a car crossing into its core
+        tracks, last_t, owned = b.aggregator.tracker.state()["tracks"], b.last_t_us, dict(b.shard._owned)
+        b.store.close()  # what kill -9 leaves: the committed instants, the snapshot of instant 2
+        b.shard.close()
+        before = drawn()
+        stations["b"] = b = station("b")
+        assert b.store.last_snapshot()[0] == 3 and b.counters["replayed_frames"] == 3
+        assert b.aggregator.tracker.state()["tracks"] == tracks and b.last_t_us == last_t
+        assert b.shard._owned == owned
+        assert drawn() == before  # the replay took its ids from the store, none from the sequence
+        feed(6, 13)
+        ids = _car_ids([s.store for s in stations.values()], _two_more_cars, 13)
+        assert all(len(v) == 1 for v in ids.values()), ids  # one identity per car: border, snapshot and restart
+        assert len(set().union(*ids.values())) == len(CARS) + 2
+    finally:
+        swarm.close()
+        for st in stations.values():
+            st.store.close()
+            st.shard.close()

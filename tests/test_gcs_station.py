@@ -11,8 +11,9 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
-from gcs.station import GroundStation
+from gcs.station import GroundStation, ResumeError
 from gcs.store import GcsStore
 from gcs.stores import open_store
 from lifcore.mavlink import codec
@@ -206,3 +207,84 @@ def test_kill_9_loses_nothing_committed_and_the_station_resumes(tmp_path, store_
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+# --- resume = the last tracker snapshot + the instants after it, replayed ------------------------------------------
+
+def _instants(n_instants: int, n_uavs: int = 3) -> list[list[bytes]]:
+    """Signed datagrams of each instant: cars that drive, appear and leave (tracks born, coasting and ended),
+    seen by overlapping UAVs with their own noise."""
+    from lif.bench_gcs import swarm_views
+
+    cap = CaptureTransport()
+    links = [SecureLink(cap, KEY, u + 1, u + 1, 191) for u in range(n_uavs)]
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(n_instants):
+        cap.sent.clear()
+        for u, link in enumerate(links):
+            # 10 cars, then 4 for three instants: six tracks end (missed > max_misses) and come back as new ones
+            (origin, views), = swarm_views(1, boxes=10 if (k // 3) % 2 == 0 else 4, seed=u)
+            boxes, scores = views[k % len(views)]
+            boxes = boxes.copy()
+            boxes[:, 0] += 2.0 * k + rng.normal(0, 0.1, len(boxes))  # driving east at 20 m/s
+            for m in codec.encode_fused_boxes(boxes, scores, (origin[0] + 2.0 * k, origin[1]), T0 + k * 100_000, k):
+                link.send(m)
+        out.append(list(cap.sent))
+    return out
+
+
+def _feed(station: GroundStation, instants: list[list[bytes]]) -> list[dict]:
+    states = []
+    for datagrams in instants:
+        station.receive_batch([(d, ("127.0.0.1", 5000)) for d in datagrams])
+        station.close_due(force=True)
+        states.append(station.aggregator.tracker.state())
+    return states
+
+
+def _gcs(db, snapshot_every: int) -> GroundStation:
+    return GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), open_store(db),
+                         clock_us=lambda: T0 + 10**9, snapshot_every=snapshot_every)
+
+
+def test_a_station_stopped_anywhere_resumes_to_the_tracker_of_one_that_never_stopped(tmp_path, store_db):
+    """Killed after any instant (before or after a snapshot was written, or with one still waiting), a restarted
+    station has the same tracker -- state, track ids, id counter -- as one that ran through, and goes on to commit
+    the same objects."""
+    instants = _instants(14)
+    reference = _gcs(tmp_path / "reference.sqlite", 4)
+    expect = _feed(reference, instants)
+    ref_store = reference.store
+    ref_objects = [[(o.track_id, o.x, o.y) for o in ref_store.objects_of(f.id)] for f in ref_store.frames()]
+    assert len({o[0] for f in ref_objects for o in f}) > 15  # tracks were born and ended on the way
+    db = store_db
+    station = _gcs(db, 4)
+    done = 0
+    for stop_after, flush in ((2, False), (5, True), (8, False), (9, False), (12, True)):
+        _feed(station, instants[done:stop_after])
+        if flush:  # the waiting snapshot written (as when nothing was arriving); otherwise lost with the process
+            station.save_snapshot()
+        station.store.close()  # what kill -9 leaves: the committed instants only
+        station = _gcs(db, 4)
+        assert station.counters["resumed"] == 1 and station.last_t_us == T0 + (stop_after - 1) * 100_000
+        assert station.aggregator.tracker.state() == expect[stop_after - 1], f"stopped after {stop_after}"
+        done = stop_after
+    _feed(station, instants[done:])
+    assert station.aggregator.tracker.state() == expect[-1]
+    got = [[(o.track_id, o.x, o.y) for o in station.store.objects_of(f.id)] for f in station.store.frames()]
+    assert got == ref_objects
+    assert 0 < station.store.last_snapshot()[0] and station.counters["replayed_frames"] <= 4
+    station.store.close()
+    ref_store.close()
+
+
+def test_resume_refuses_a_store_its_replay_does_not_reproduce(tmp_path):
+    db = tmp_path / "gcs.sqlite"
+    station = _gcs(db, 100)
+    _feed(station, _instants(3))
+    station.store.close()
+    with GcsStore(db) as s:  # as if another aggregator had written it: a track id that replay cannot give
+        s._conn.execute("UPDATE objects SET track_id = track_id + 1000 WHERE frame_id = 2")
+    with pytest.raises(ResumeError, match="replaying frame 2"):
+        _gcs(db, 100)

@@ -94,6 +94,25 @@ def test_frame_round_trip_and_pragmas(tmp_path):
         s.counts()
 
 
+def test_snapshots_between_frames_without_one(store_db):
+    """Frames committed without a tracker state; a snapshot added to one later; the newest snapshot found."""
+    with open_store(store_db) as s:
+        assert s.last_snapshot() is None
+        f1 = s.commit_frame([_msg(0)], T0_US, [_obj(1)], [1], {"k": 1})
+        f2 = s.commit_frame([_msg(1)], T0_US + 10, [_obj(1)], [1], None)
+        f3 = s.commit_frame([], T0_US + 20, [], [1], None)
+        assert s.last_snapshot() == (f1, T0_US, {"k": 1}) and s.last_frame() == (f3, T0_US + 20, None)
+        assert [f.tracker_state for f in s.frames()] == [{"k": 1}, None, None]
+        s.save_snapshot(f2, {"k": 2, "tracks": np.array([1.5])})
+        assert s.last_snapshot() == (f2, T0_US + 10, {"k": 2, "tracks": [1.5]})
+        with pytest.raises(StoreError, match=r"no such frame|no frame"):
+            s.save_snapshot(f3 + 100, {"k": 9})
+        with pytest.raises(StoreError, match="tracker_state"):
+            s.save_snapshot(f3, {"x": float("nan")})
+        assert s.last_snapshot()[0] == f2 and s.frame(f3).tracker_state is None  # nothing changed by either
+        assert s.messages_of(f2) == [_msg(1)] and s.objects_of(f2) == [_obj(1)]
+
+
 def test_paged_iteration_covers_every_frame(tmp_path):
     with GcsStore(tmp_path / "g.db") as s:
         ids = [s.commit_frame([], T0_US + k, [], [], {"k": k}) for k in range(23)]
@@ -218,9 +237,12 @@ def test_migration_from_a_v1_file(tmp_path):
     db = tmp_path / "v1.db"
     _make_v1(db)
     with GcsStore(db) as s:
-        assert s.schema_version == SCHEMA_VERSION == 4
+        assert s.schema_version == SCHEMA_VERSION == 5
         assert s._conn is not None
-        assert [r[0] for r in s._conn.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4]
+        assert [r[0] for r in s._conn.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4, 5]
+        indices = {r[0] for r in s._conn.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
+        assert not indices & {"objects_track", "messages_sender", "uav_status_sysid"}  # v5: the write path
+        assert s.last_snapshot() == (1, T0_US, {"next_track": 8})  # every frame before v5 is a snapshot
         assert s.last_frame() == (1, T0_US, {"next_track": 8})
         old = s.objects_of(1)
         assert [o.track_id for o in old] == [3, 7] and old[0].vx == 0.0 and old[1].seen_by == (1, 2)
@@ -229,7 +251,7 @@ def test_migration_from_a_v1_file(tmp_path):
         fid = s.commit_frame([_msg()], T0_US + 1, [_obj(3)], [1], {"next_track": 8})
         assert fid == 2 and s.messages_of(fid) == [_msg()] and s.objects_of(fid)[0].vy == -0.25
     with GcsStore(db) as s:  # reopening a current file applies nothing
-        assert s._conn is not None and s._conn.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 4
+        assert s._conn is not None and s._conn.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 5
 
 
 def test_a_failing_migration_changes_nothing(tmp_path, monkeypatch):

@@ -122,12 +122,12 @@ def test_migration_from_a_v1_schema_and_refusals(pg_url, pg_server):
     with pytest.raises(Exception, match="already has a schema_version"):  # a version file guards itself
         conn.execute(PG_MIGRATIONS[0])
     with PgStore(pg_url) as s:
-        assert s.schema_version == 4
-        assert [r[0] for r in s._query("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4]
+        assert s.schema_version == 5
+        assert [r[0] for r in s._query("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4, 5]
         assert s.last_frame() == (1, T0_US, {"next_track": 8}) and s.objects_of(1)[0].vx == 0.0
         assert s.commit_frame(*_frame(1)) == 2  # the identity goes on after the copied ids
     with PgStore(pg_url) as s:  # reopening a current schema applies nothing
-        assert s._query("SELECT COUNT(*) FROM schema_version")[0][0] == 4
+        assert s._query("SELECT COUNT(*) FROM schema_version")[0][0] == 5
     conn.execute("INSERT INTO schema_version VALUES (%s, 0)", (SCHEMA_VERSION + 1,))
     with pytest.raises(SchemaVersionError, match=f"schema version {SCHEMA_VERSION + 1}, newer"):
         PgStore(pg_url)
@@ -172,7 +172,8 @@ def test_stations_opening_one_new_schema_at_once_migrate_it_once(pg_url):
         t.join(60)
     try:
         assert not errors and len(stores) == 4
-        assert [r[0] for r in stores[0]._query("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4]
+        versions = stores[0]._query("SELECT version FROM schema_version ORDER BY version")
+        assert [r[0] for r in versions] == list(range(1, SCHEMA_VERSION + 1))
     finally:
         for s in stores:
             s.close()

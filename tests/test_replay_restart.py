@@ -202,7 +202,7 @@ def _msg(t: int = T0) -> MessageRow:
 def test_store_signing_streams_round_trip_and_per_stream_max(tmp_path):
     db = tmp_path / "gcs.sqlite"
     with GcsStore(db) as s:
-        assert s.schema_version == SCHEMA_VERSION == 3 and s.signing_streams() == {}
+        assert s.schema_version == SCHEMA_VERSION >= 3 and s.signing_streams() == {}
         s.commit_frame([_msg()], T0, [], [1], {}, streams={(0, 1, 191): 500, (1, 2, 191): 600})
         s.commit_frame([_msg(T0 + 1)], T0 + 1, [], [1], {}, streams={(0, 1, 191): 400})  # older: kept at 500
         s.save_signing_streams({(1, 2, 191): 650, (250, 255, 190): 1})
@@ -238,7 +238,7 @@ def test_migration_to_v3_keeps_a_v2_file(tmp_path):
     conn.commit()
     conn.close()
     with GcsStore(db) as s:
-        assert s.schema_version == 3 and s.counts()["frames"] == 1 and s.signing_streams() == {}
+        assert s.schema_version == gstore.SCHEMA_VERSION and s.counts()["frames"] == 1 and s.signing_streams() == {}
 
 
 def test_a_station_on_the_same_store_rejects_what_the_last_one_stored(tmp_path):

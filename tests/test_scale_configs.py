@@ -297,7 +297,7 @@ def _column(defn: str) -> tuple[str, dict]:
 
 
 def parse_schema(scripts: list[str]) -> dict:
-    """CREATE TABLE / ALTER TABLE ADD COLUMN / CREATE INDEX of the scripts, applied in order."""
+    """CREATE TABLE / ALTER TABLE ADD COLUMN / CREATE INDEX / DROP INDEX of the scripts, applied in order."""
     tables: dict[str, dict] = {}
     indices: dict[str, tuple[str, tuple[str, ...]]] = {}
     for script in scripts:
@@ -317,6 +317,8 @@ def parse_schema(scripts: list[str]) -> dict:
                 tables[m.group(1)]["columns"][name] = col
             elif m := re.match(r"CREATE INDEX (\w+) ON (\w+) \((.*)\)$", stmt, flags=re.S):
                 indices[m.group(1)] = (m.group(2), tuple(c.strip() for c in m.group(3).split(",")))
+            elif m := re.match(r"DROP INDEX (\w+)$", stmt):
+                del indices[m.group(1)]  # KeyError: a migration drops an index no earlier one made
             else:
                 assert re.fullmatch(r"|INSERT INTO schema_version .*", stmt, flags=re.S), stmt
     return {"tables": tables, "indices": indices}

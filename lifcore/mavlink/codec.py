@@ -93,6 +93,7 @@ CENTER_RECORDS_FIELD_B = 234
 MAX_CENTERS_PER_PACKET = CENTER_RECORDS_FIELD_B * 8 // CENTER_RECORD_BITS  # 52
 MASK_DATA_FIELD_B = 230
 MAX_PARTS = 255
+HEADER_LEN_V2 = 10  # MAVLink 2 frame header (magic .. msgid): where a frame's payload starts
 
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 UINT16_MAX = 2**16 - 1
@@ -728,23 +729,157 @@ def _check_unused_zero(data: bytes, used_b: int, what: str) -> None:
         raise DecodeError("bad_count", f"{what}: non-zero bytes after the last record")
 
 
-def decode_boxes(msg: Any) -> BoxesPart:
-    """LIF_BOXES_3D / LIF_FUSED_BOXES message -> BoxesPart; raises DecodeError (use :func:`decode_message`)."""
-    n = int(msg.n_boxes)
-    header = _part_header(msg, n, MAX_BOXES_PER_PACKET)
-    data = _bytes_field(msg.records, BOX_RECORDS_FIELD_B, msg.msgname)
-    _check_unused_zero(data, n * BOX_RECORD_B, msg.msgname)
-    codes = unpack_records(data, n, BOX_LAYOUT)
-    if n and np.any(codes[:, 3:6] == 0):
-        raise DecodeError("bad_value", f"{msg.msgname}: a box has a zero size code")
-    boxes = np.empty((n, 7), dtype=np.float64)
-    boxes[:, 0] = _signed_values(codes[:, 0], 14) + header.origin_xy_world_m[0]
-    boxes[:, 1] = _signed_values(codes[:, 1], 14) + header.origin_xy_world_m[1]
+# A box packet's payload as numpy sees it: the wire order of the generated message's struct ("<QiiHBBB230B";
+# tests/test_mavlink_batch.py holds the two equal). Unaligned fields: numpy reads them wherever they lie.
+BOX_PAYLOAD = np.dtype([("t_capture_us", "<u8"), ("origin_x_cm", "<i4"), ("origin_y_cm", "<i4"),
+                        ("frame_seq", "<u2"), ("n_boxes", "u1"), ("part_index", "u1"), ("part_count", "u1"),
+                        ("records", "u1", (BOX_RECORDS_FIELD_B,))])
+assert BOX_PAYLOAD.itemsize == HEADER_B + BOX_RECORDS_FIELD_B
+_BOX_FIELDS = [(sum(b for _, b in BOX_LAYOUT.fields[:j]), b) for j, (_, b) in enumerate(BOX_LAYOUT.fields)]
+# why a box packet is refused, by the code _box_refusals gives (0: decodable); checked in this order
+_BOX_REFUSALS = ("", "bad_count", "bad_part", "bad_count", "bad_value")
+
+
+def _unpack_box_records(records: NDArray[np.uint8]) -> NDArray[np.int64]:
+    """(M, 230) record bytes of M packets -> (M, 23, 8) codes. A record is 10 whole bytes: its low 64 bits and
+    its high 16 are read as two integers per record, and each field is shifted out of them, for all at once."""
+    m = len(records)
+    r = records.reshape(m, MAX_BOXES_PER_PACKET, BOX_RECORD_B)
+    lo = np.ascontiguousarray(r[:, :, :8]).view("<u8")[..., 0]
+    hi = np.ascontiguousarray(r[:, :, 8:]).view("<u2")[..., 0].astype(np.uint64)
+    out = np.empty((m, MAX_BOXES_PER_PACKET, len(_BOX_FIELDS)), dtype=np.int64)
+    for j, (at, bits) in enumerate(_BOX_FIELDS):
+        mask = np.uint64((1 << bits) - 1)
+        if at + bits <= 64:
+            v = lo >> np.uint64(at)
+        elif at >= 64:
+            v = hi >> np.uint64(at - 64)
+        else:  # the field straddles the two
+            v = (lo >> np.uint64(at)) | (hi << np.uint64(64 - at))
+        out[:, :, j] = v & mask
+    return out
+
+
+def _box_refusals(n: NDArray[np.integer], part_index: NDArray[np.integer], part_count: NDArray[np.integer],
+                  records: NDArray[np.uint8], codes: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Per packet, the index in _BOX_REFUSALS of why it is refused (0: decodable), the first that applies: a
+    count over 23, a part index outside the part count, non-zero bytes after the last record, a zero size."""
+    n = n.astype(np.int64)
+    used = np.arange(BOX_RECORDS_FIELD_B) < (n * BOX_RECORD_B)[:, None]
+    held = np.arange(MAX_BOXES_PER_PACKET) < n[:, None]
+    out = np.zeros(len(n), dtype=np.int64)
+    for code, bad in ((4, ((codes[:, :, 3:6] == 0).any(axis=2) & held).any(axis=1)),
+                      (3, ((records != 0) & ~used).any(axis=1)),
+                      (2, (part_count < 1) | (part_index >= part_count)),
+                      (1, n > MAX_BOXES_PER_PACKET)):  # last written wins: the first check in the order above
+        out[bad] = code
+    return out
+
+
+def _box_refusal_detail(code: int, name: str, n: int, part_index: int, part_count: int) -> str:
+    return {1: f"{name}: record count {n} > {MAX_BOXES_PER_PACKET}", 2: f"{name}: part {part_index} of {part_count}",
+            3: f"{name}: non-zero bytes after the last record", 4: f"{name}: a box has a zero size code"}[code]
+
+
+def _box_values(codes: NDArray[np.int64], origin_x_m: F64, origin_y_m: F64) -> tuple[F64, F64]:
+    """(K, 8) codes and each record's packet reference point -> boxes (K, 7) world, scores (K,)."""
+    boxes = np.empty((len(codes), 7), dtype=np.float64)
+    boxes[:, 0] = _signed_values(codes[:, 0], 14) + origin_x_m
+    boxes[:, 1] = _signed_values(codes[:, 1], 14) + origin_y_m
     boxes[:, 2] = _signed_values(codes[:, 2], 10)
     boxes[:, 3:6] = codes[:, 3:6] * SIZE_STEP_M
     boxes[:, 6] = _yaw_values(codes[:, 6])
+    return boxes, codes[:, 7] / SCORE_STEPS
+
+
+def _box_parts(sysids: list[int], fused: list[bool], p: NDArray[Any], names: list[str],
+               counters: RejectCounters | None) -> list[BoxesPart | None]:
+    """The packets of payloads ``p`` (BOX_PAYLOAD records) decoded at once; None where refused (counted)."""
+    codes = _unpack_box_records(p["records"])
+    n = p["n_boxes"]
+    refused = _box_refusals(n, p["part_index"], p["part_count"], p["records"], codes)
+    ok = refused == 0
+    n_ok = np.where(ok, n, 0).astype(np.int64)
+    held = np.arange(MAX_BOXES_PER_PACKET) < n_ok[:, None]
+    ox_m = p["origin_x_cm"] * ORIGIN_STEP_M
+    oy_m = p["origin_y_cm"] * ORIGIN_STEP_M
+    boxes, scores = _box_values(codes[held], np.repeat(ox_m, n_ok), np.repeat(oy_m, n_ok))
+    ends = np.cumsum(n_ok).tolist()
+    out: list[BoxesPart | None] = []
+    rows = zip(refused.tolist(), p["t_capture_us"].tolist(), p["frame_seq"].tolist(), p["part_index"].tolist(),
+               p["part_count"].tolist(), n.tolist(), ox_m.tolist(), oy_m.tolist(), ends, sysids, fused, names,
+               strict=True)
+    start = 0
+    for why, t, seq, pi, pc, k, ox, oy, end, sysid, is_fused, name in rows:
+        if why:
+            if counters is not None:
+                counters.reject(_BOX_REFUSALS[why], _box_refusal_detail(why, name, k, pi, pc))
+            out.append(None)
+            continue
+        header = PartHeader(sysid, t, seq, pi, pc, (ox, oy))
+        out.append(BoxesPart(header, boxes[start:end], scores[start:end], fused=is_fused))
+        if counters is not None:
+            counters.accept("fused_boxes" if is_fused else "boxes_3d")
+        start = end
+    return out
+
+
+def decode_boxes(msg: Any) -> BoxesPart:
+    """LIF_BOXES_3D / LIF_FUSED_BOXES message -> BoxesPart; raises DecodeError (use :func:`decode_message`).
+    The decoder of :func:`decode_box_frames`, for one parsed message."""
+    n = int(msg.n_boxes)
+    _part_header(msg, n, MAX_BOXES_PER_PACKET)  # the count and part checks first, on the message's own ints
+    data = _bytes_field(msg.records, BOX_RECORDS_FIELD_B, msg.msgname)
+    p = np.zeros(1, dtype=BOX_PAYLOAD)
+    for name in ("t_capture_us", "origin_x_cm", "origin_y_cm", "frame_seq", "n_boxes", "part_index", "part_count"):
+        p[name] = getattr(msg, name)
+    p["records"] = np.frombuffer(data, dtype=np.uint8)
     fused = msg.get_msgId() == mavlink_module().MAVLINK_MSG_ID_LIF_FUSED_BOXES
-    return BoxesPart(header, boxes, codes[:, 7] / SCORE_STEPS, fused=fused)
+    counters = RejectCounters()
+    (part,) = _box_parts([_sysid(msg)], [fused], p, [msg.msgname], counters)
+    if part is None:
+        raise DecodeError(next(iter(counters.rejects)), counters.last_detail)
+    return part
+
+
+def box_message_ids() -> frozenset[int]:
+    """The MAVLink ids :func:`decode_box_frames` decodes: LIF_BOXES_3D and LIF_FUSED_BOXES."""
+    mod = mavlink_module()
+    return frozenset((mod.MAVLINK_MSG_ID_LIF_BOXES_3D, mod.MAVLINK_MSG_ID_LIF_FUSED_BOXES))
+
+
+def decode_box_frames(frames: list[bytes], counters: RejectCounters | None = None) -> list[BoxesPart | None]:
+    """Whole MAVLink 2 frames of LIF_BOXES_3D / LIF_FUSED_BOXES, already verified (a signed link's
+    :meth:`~lifcore.mavlink.secure_link.SecureLink.accept_datagrams`, or the raw bytes a store kept) -> per frame
+    its :class:`BoxesPart`, or None with the reason counted in ``counters``; never raises.
+
+    What :func:`decode_message` gives for the same frame parsed by pymavlink, value for value, without a parse
+    per frame: the payloads (zero-padded as MAVLink 2 truncates them) are read as one array of
+    :data:`BOX_PAYLOAD` and every record of every frame is decoded in one numpy pass. The parts' boxes and scores
+    are views of one array per call.
+    """
+    box_ids = box_message_ids()
+    fused_id = mavlink_module().MAVLINK_MSG_ID_LIF_FUSED_BOXES
+    size = BOX_PAYLOAD.itemsize
+    payloads, sysids, fused, names, at = [], [], [], [], []
+    out: list[BoxesPart | None] = [None] * len(frames)
+    for i, f in enumerate(frames):
+        msg_id = (f[7] | f[8] << 8 | f[9] << 16) if len(f) >= HEADER_LEN_V2 + 2 and f[0] == 0xFD else -1
+        if msg_id not in box_ids:
+            if counters is not None:
+                counters.reject("not_a_message", "not a MAVLink 2 box frame")
+            continue
+        end = min(HEADER_LEN_V2 + f[1], len(f))
+        payloads.append(f[HEADER_LEN_V2:end].ljust(size, b"\0")[:size])
+        sysids.append(f[5])
+        fused.append(msg_id == fused_id)
+        names.append("LIF_FUSED_BOXES" if msg_id == fused_id else "LIF_BOXES_3D")
+        at.append(i)
+    if payloads:
+        p = np.frombuffer(b"".join(payloads), dtype=BOX_PAYLOAD)
+        for i, part in zip(at, _box_parts(sysids, fused, p, names, counters), strict=True):
+            out[i] = part
+    return out
 
 
 def decode_centers_2d(msg: Any) -> CentersPart:

@@ -391,6 +391,9 @@ class FrameVerifier:
         if len(key) != KEY_LEN:
             raise ValueError(f"signing key must be {KEY_LEN} bytes, got {len(key)}")
         self.key = bytes(key)
+        # SHA-256 with the key already absorbed: each frame's check copies it (hashlib's .copy()) instead of hashing
+        # key + frame from scratch (the signature is SHA-256(key + frame)[:6], not an HMAC construction)
+        self._keyed = hashlib.sha256(self.key)
         self.dialect = dialect
         self.timestamp_ref = timestamp_ref
         self.accept_unsigned_ids = frozenset(accept_unsigned_ids)
@@ -447,7 +450,9 @@ class FrameVerifier:
         elif timestamp + NEW_STREAM_WINDOW < max(self.timestamp_ref(), self.max_accepted_timestamp):
             return "replay"
         # ... and moved only once the HMAC matched (closes pymavlink gap b)
-        if not hmac.compare_digest(frame_signature(self.key, frame[:-6]), frame[-6:]):
+        h = self._keyed.copy()
+        h.update(memoryview(frame)[:-6])
+        if not hmac.compare_digest(h.digest()[:6], frame[-6:]):
             return "bad_signature"
         self.stream_timestamps[stream] = timestamp
         self._unsaved.add(stream)
@@ -614,14 +619,37 @@ class SecureLink:
         A source with an accepted frame is marked verified in ``budgets`` and becomes the peer a ``udpin``
         transport replies to (:meth:`~lifcore.mavlink.transport.UdpTransport.reply_to`); nothing else moves it.
         """
+        out: list[Any] = []
+        self._accept_one(data, source, budgets, frozenset(), out, [])
+        self._save_streams_if_moved()
+        return [m for m, _ in out]
+
+    def accept_datagrams(self, batch: Iterable[tuple[bytes, Source | None]], budgets: SourceBudgets | None = None,
+                         raw_ids: frozenset[int] = frozenset()
+                         ) -> tuple[list[tuple[Any, Source | None]], list[tuple[bytes, Source | None]]]:
+        """:meth:`accept_datagram` for a batch of (datagram, source) pairs (what one ``recv_batch`` read), checked
+        and counted exactly as one call per datagram would; -> (parsed messages, raw frames), each with its source,
+        in arrival order. A frame whose message id is in ``raw_ids`` comes back as its verified bytes, not parsed
+        (the caller decodes those a batch at a time: :func:`lifcore.mavlink.codec.decode_box_frames`)."""
+        msgs: list[tuple[Any, Source | None]] = []
+        raw: list[tuple[bytes, Source | None]] = []
+        for data, source in batch:
+            self._accept_one(data, source, budgets, raw_ids, msgs, raw)
+        self._save_streams_if_moved()
+        return msgs, raw
+
+    def _accept_one(self, data: bytes, source: Source | None, budgets: SourceBudgets | None, raw_ids: frozenset[int],
+                    msgs: list[tuple[Any, Source | None]], raw: list[tuple[bytes, Source | None]]) -> None:
+        """One datagram of :meth:`accept_datagram` (its docstring): accepted frames appended to ``msgs`` (parsed)
+        or ``raw`` (bytes, for an id in ``raw_ids``)."""
         self.bytes_received += len(data)
         counters = self.verifier.counters
         unsigned_ok = self.verifier.accept_unsigned_ids
         length, reason = first_frame_check(data, 0, unsigned_ok)
         if reason is not None:
             counters[reason] += 1
-            return []
-        out: list[Any] = []
+            return
+        n_accepted = 0
         start, n = 0, len(data)
         while True:  # every pass consumes one frame (length >= 8) or ends: bounded by len(data)
             if budgets is not None and source is not None and not budgets.take(source):
@@ -631,16 +659,20 @@ class SecureLink:
             reason = self.verifier.check(frame)
             if reason is not None:
                 break
-            try:
-                msg = self._decoder.decode(bytearray(frame))
-            except Exception:  # a malformed packet must never crash the node
-                self.decode_errors += 1
-                reason = "malformed"
-                break
-            if frame[0] == MAGIC_V2 and frame[2] & IFLAG_SIGNED:
-                msg._signed = True
-                msg._link_id = frame[-13]
-            out.append(msg)
+            if frame[0] == MAGIC_V2 and (frame[7] | frame[8] << 8 | frame[9] << 16) in raw_ids:
+                raw.append((frame, source))
+            else:
+                try:
+                    msg = self._decoder.decode(bytearray(frame))
+                except Exception:  # a malformed packet must never crash the node
+                    self.decode_errors += 1
+                    reason = "malformed"
+                    break
+                if frame[0] == MAGIC_V2 and frame[2] & IFLAG_SIGNED:
+                    msg._signed = True
+                    msg._link_id = frame[-13]
+                msgs.append((msg, source))
+            n_accepted += 1
             start += length
             if start >= n:
                 break
@@ -649,17 +681,18 @@ class SecureLink:
                 break
         if reason is not None:
             counters[reason] += 1
-        if out:
-            counters["accepted"] += len(out)
+        if n_accepted:
+            counters["accepted"] += n_accepted
             if source is not None:
                 if budgets is not None:
                     budgets.mark_verified(source)
                 reply_to = getattr(self.transport, "reply_to", None)
                 if reply_to is not None:
                     reply_to(source)
+
+    def _save_streams_if_moved(self) -> None:
         if self.timestamp_store is not None and self.verifier.has_unsaved:
             self.save_streams()
-        return out
 
     def save_streams(self, force: bool = False) -> None:
         """Write the receive marks that moved to the state file, when :data:`STREAMS_SAVE_PERIOD_S` has passed
