@@ -520,13 +520,22 @@ class Store:
     :class:`gcs.store_pg.PgStore`): the same tables and schema versions, one transaction per frame, the same reads.
 
     A backend provides ``_write_frame`` / ``_write_streams`` (one transaction each, durable on return, StoreError
-    and nothing written on failure), ``_query`` (SQL with ``?`` placeholders, JSON columns as text) and ``close``.
+    and nothing written on failure), ``_query`` (SQL with ``?`` placeholders, JSON columns as text), and one
+    connection ``_conn`` behind its ``_lock`` (:meth:`close` is shared).
     ``path`` names the store in messages (a file, or a URL without its password).
     """
 
     backend = ""
     path = ""
     schema_version = 0
+
+    def close(self) -> None:
+        """Close the connection (idempotent); committed data is already durable. Both backends keep one
+        connection (``_conn``) behind one lock (``_lock``)."""
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
 
     def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
                      uavs: Sequence[int], tracker_state: dict[str, Any] | None,
@@ -573,9 +582,6 @@ class Store:
         raise NotImplementedError
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
-        raise NotImplementedError
-
-    def close(self) -> None:
         raise NotImplementedError
 
     # -- reading --
@@ -852,13 +858,6 @@ class GcsStore(Store):
                 raise StoreError(f"{self.path}: read failed: {exc}") from exc
 
     # -- lifetime --
-
-    def close(self) -> None:
-        """Close the connection (idempotent); committed data is already durable."""
-        with self._lock:
-            if self._conn is not None:
-                self._conn.close()
-                self._conn = None
 
     def __repr__(self) -> str:
         state = "closed" if self._conn is None else f"schema v{self.schema_version}"

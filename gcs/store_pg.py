@@ -375,13 +375,6 @@ class PgStore(Store):
 
     # -- lifetime --
 
-    def close(self) -> None:
-        """Close the connection (idempotent); committed data is already durable."""
-        with self._lock:
-            if self._conn is not None:
-                self._conn.close()
-                self._conn = None
-
     def __repr__(self) -> str:
         state = "closed" if self._conn is None else f"schema v{self.schema_version}"
         return f"PgStore({self.path!r}, {self.schema!r}, {state}{', PostGIS' if self.postgis else ''})"
