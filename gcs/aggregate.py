@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from typing import Any, Protocol
 
 import numpy as np
@@ -308,14 +309,21 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
         flat = np.concatenate(members)
         cl = np.repeat(np.arange(len(members)), sizes)
         out[:, YAW] = merge_headings(boxes[flat, YAW], np.maximum(scores[flat], 1e-6), cl, len(members))
-    sys_list = sysids.tolist()
-    seen: list[tuple[int, ...]] = []
-    for m in members:
-        if len(m) == 1:
-            seen.append((sys_list[m[0]],))
-        else:
-            seen.append(tuple(sorted({sys_list[i] for i in m.tolist()})))
-    return out, out_s, seen
+    return out, out_s, _seen_by(members, sizes, sysids)
+
+
+def _seen_by(members: Sequence[NDArray[np.int64]], sizes: NDArray[np.int64], sysids: NDArray[np.int64]
+             ) -> list[tuple[int, ...]]:
+    """Per cluster (its ``members``, indices into ``sysids`` (N,) of 1..255), the distinct sysids ascending: one
+    sort of (cluster, sysid) keys over the instant, not a set per cluster."""
+    n = len(members)
+    if not n:
+        return []
+    flat = np.concatenate(members)
+    keys = np.unique(np.repeat(np.arange(n, dtype=np.int64), sizes) * 256 + sysids[flat])  # by cluster, sysid
+    starts = np.searchsorted(keys, np.arange(n + 1, dtype=np.int64) * 256).tolist()
+    ks = (keys % 256).tolist()
+    return [tuple(ks[a:b]) for a, b in pairwise(starts)]
 
 
 # --- tracking -------------------------------------------------------------------------------------------------

@@ -26,9 +26,12 @@ tables) and relabels (:meth:`gcs.aggregate.Tracker.relabel`):
 
 Neither depends on which shard commits an instant first: a shard that has not seen its neighbour's row for an
 instant keeps its own id for that track, which it does not store while the neighbour owns the object, and takes
-the owner's at the next instant or when the object crosses in. A restarted shard resumes its tracks and their
-ids from its store, so a kill -9 changes no id: the newest tracker snapshot, then the instants after it replayed
-(:meth:`ShardRole.replay`: each track takes the id that the instant's stored rows give it, none is drawn).
+the owner's at the next instant or when the object crosses in. Nor on when the neighbour came up: its store is
+opened on first use and, while it is not there, looked for again every :data:`REOPEN_PERIOD_S` -- and at once
+at an instant where an object enters this shard's core from its band, the instant that stores its name. A
+restarted shard resumes its tracks and their ids from its store, so a kill -9 changes no id: the newest tracker
+snapshot, then the instants after it replayed (:meth:`ShardRole.replay`: each track takes the id that the
+instant's stored rows give it, none is drawn).
 """
 
 from __future__ import annotations
@@ -298,11 +301,14 @@ class ShardRole:
         objs = [replace(o, track_id=done[o.track_id]) if o.track_id in done else o for o in objs]
         return self._keep_owned(agg, objs, xy)
 
-    def _store(self, spec: ShardSpec) -> Store | None:
+    def _store(self, spec: ShardSpec, now: bool = False) -> Store | None:
+        """The neighbour's store, opened on first use; None while it cannot be (not started yet), looked for again
+        :data:`REOPEN_PERIOD_S` after a failed look, or at once with ``now`` (an object is about to be stored
+        under the name its rows give: a neighbour that came up since the last look must not be missed)."""
         from gcs.stores import open_store
 
         st = self._stores.get(spec.name)
-        if st is None and time.monotonic() >= self._next_try.get(spec.name, 0.0):
+        if st is None and (now or time.monotonic() >= self._next_try.get(spec.name, 0.0)):
             self._next_try[spec.name] = time.monotonic() + REOPEN_PERIOD_S
             try:
                 st = self._stores[spec.name] = open_store(self._neighbour_db(spec), create=False)
@@ -310,8 +316,8 @@ class ShardRole:
                 return None  # not started yet: its tracks are ours to name until it is
         return st
 
-    def _rows(self, spec: ShardSpec, t0_us: int, t1_us: int) -> list[tuple[Any, ...]]:
-        st = self._store(spec)
+    def _rows(self, spec: ShardSpec, t0_us: int, t1_us: int, now: bool = False) -> list[tuple[Any, ...]]:
+        st = self._store(spec, now)
         if st is None:
             return []
         try:
@@ -329,18 +335,23 @@ class ShardRole:
         own = self.spec.core.contains(xy)
         taken: dict[int, int] = {}  # object index -> id
         for nb in self.neighbours:
-            rows = self._rows(nb, t - int(BIRTH_WINDOW_S * 1e6), t + FUTURE_US)
-            if not rows:
-                continue
-            in_nb = nb.core.contains(xy)
-            owner_rows = [r for r in latest_rows([r for r in rows if r[6] and r[0] >= t - OWNER_WINDOW_S * 1e6])
-                          .values()]
-            cand = np.flatnonzero(in_nb)
-            for i, tid in match_rows(t, xy[cand], owner_rows):
-                taken[int(cand[i])] = tid
+            cand = np.flatnonzero(nb.core.contains(xy))  # in its core: the owner's rows name them
+            # in our core near it (none of cand, so the owner pass below takes none of these)
             entering = np.flatnonzero(own & nb.core.grown(self.layout.handover_m).contains(xy))
             entering = np.array([i for i in entering.tolist() if i not in taken and objs[i].track_id not in
                                  self._owned], dtype=np.int64)
+            if not len(cand) and not len(entering):
+                continue  # nothing here that its rows could name
+            # an entering object is stored under the name given now: look for a neighbour store not open yet
+            # at once, not REOPEN_PERIOD_S after the last look (a neighbour that binds its port before it
+            # creates its store is not there at our first instant, and its cars may cross within that period)
+            rows = self._rows(nb, t - int(BIRTH_WINDOW_S * 1e6), t + FUTURE_US, now=len(entering) > 0)
+            if not rows:
+                continue
+            owner_rows = [r for r in latest_rows([r for r in rows if r[6] and r[0] >= t - OWNER_WINDOW_S * 1e6])
+                          .values()]
+            for i, tid in match_rows(t, xy[cand], owner_rows):
+                taken[int(cand[i])] = tid
             latest = latest_rows(rows)
             for owned_pass in (True, False):  # the owner's rows name an object before the rows of a follower
                 left = np.array([i for i in entering.tolist() if i not in taken], dtype=np.int64)

@@ -36,6 +36,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from gcs.aggregate import DISPLAY_MIN_SCORE, AggregatedFrame, Aggregator, Tracker, UavFrame
 from gcs.shards import ShardRole
 from gcs.store import HandoverRow, MessageRow, ObjectRow, StatusRow, Store, StoreError
@@ -368,10 +370,14 @@ class GroundStation:
         handover: list[HandoverRow] = []
         if self.shard is not None:  # the neighbours' ids for the objects they had, then only the owned objects
             agg, handover = self.shard.resolve(agg, self.aggregator.tracker)
+        # the instant's objects as arrays, once: the object rows and the trails read them
+        ids = [o.track_id for o in agg.objects]
+        boxes = np.array([o.box_world for o in agg.objects], dtype=np.float64).reshape(-1, 7)
+        scores = [o.score for o in agg.objects]
         if self.store is not None:
             self.save_snapshot()  # one still waiting goes first: the snapshots stay in frame order
-            objs = [ObjectRow(o.track_id, *o.box_world.tolist(), float(o.score), tuple(o.seen_by),
-                              *o.velocity_xy_m_s.tolist()) for o in agg.objects]
+            objs = ObjectRow.from_arrays(ids, boxes, scores, [o.seen_by for o in agg.objects],
+                                         [o.velocity_xy_m_s for o in agg.objects])
             # the signing marks go in the same transaction: every message and status in it was accepted before
             # now, so its timestamp is <= its stream's mark. A crash between commits loses only frames accepted
             # since the last one, whose rows were lost with them: a replay of those stores them once, not twice.
@@ -387,16 +393,16 @@ class GroundStation:
         self.last_t_us = slot.t_us
         self.last_frame = agg
         self.history.append(agg)
-        trails = self.trails
-        for o in agg.objects:
-            if o.score < self.display_min_score:
+        trails, min_score = self.trails, self.display_min_score
+        live_ids = set()
+        for tid, (x, y), score in zip(ids, boxes[:, :2].tolist(), scores, strict=True):
+            if score < min_score:
                 continue
-            x, y = o.box_world[:2].tolist()
-            trail = trails.get(o.track_id)
+            live_ids.add(tid)
+            trail = trails.get(tid)
             if trail is None:
-                trail = trails[o.track_id] = deque(maxlen=TRAIL_POINTS)
+                trail = trails[tid] = deque(maxlen=TRAIL_POINTS)
             trail.append((round(x, 2), round(y, 2)))
-        live_ids = {o.track_id for o in agg.objects if o.score >= self.display_min_score}
         for tid in [t for t in self.trails if t not in live_ids]:
             del self.trails[tid]
         self.counters["frames"] += 1

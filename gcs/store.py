@@ -339,6 +339,38 @@ class ObjectRow:
             set_(self, name, _float(getattr(self, name), f"object {name}", lo=0.0))
         set_(self, "seen_by", _sysids(self.seen_by, "object seen_by"))
 
+    @classmethod
+    def from_arrays(cls, track_ids: Sequence[int], boxes_world: Any, scores: Any, seen_by: Sequence[tuple[int, ...]],
+                    velocity_xy_m_s: Any) -> list[ObjectRow]:
+        """The rows of N objects: track ids (N,), boxes (N, 7) ``[x, y, z, l, w, h, yaw]``, scores (N,), seen_by
+        (N tuples of sysids), velocities (N, 2) m/s -- the rows ``ObjectRow(...)`` makes one at a time, with the
+        values checked once over the arrays (~4,000 rows per instant at 200 UAVs). Values that fail a check go
+        through the constructor row by row, which names the bad one (StoreError)."""
+        b = np.asarray(boxes_world, dtype=np.float64).reshape(-1, 7)
+        s = np.asarray(scores, dtype=np.float64).reshape(-1)
+        v = np.asarray(velocity_xy_m_s, dtype=np.float64).reshape(-1, 2)
+        ids = list(track_ids)
+        n = len(b)
+        if not (len(ids) == len(s) == len(v) == len(seen_by) == n):
+            raise StoreError(f"object arrays of different lengths: {len(ids)} ids, {n} boxes, {len(s)} scores, "
+                             f"{len(seen_by)} seen_by, {len(v)} velocities")
+        ok = (bool(np.isfinite(b).all() and np.isfinite(s).all() and np.isfinite(v).all())
+              and bool((b[:, 3:6] >= 0.0).all()) and all(type(i) is int for i in ids)
+              and (not ids or (-_INT64_MAX <= min(ids) and max(ids) <= _INT64_MAX))
+              and all(type(t) is tuple and all(type(i) is int and 0 <= i <= 255 for i in t) for t in set(seen_by)))
+        if not ok:
+            return [cls(i, *bx, sc, tuple(sb), *vel) for i, bx, sc, sb, vel in
+                    zip(ids, b.tolist(), s.tolist(), seen_by, v.tolist(), strict=True)]
+        new = object.__new__
+        out = []
+        for i, (x, y, z, l, w, h, yaw), sc, sb, (vx, vy) in zip(ids, b.tolist(), s.tolist(), seen_by, v.tolist(),
+                                                                strict=True):
+            r = new(cls)
+            # what the frozen dataclass's __init__ stores for these (checked, plain) values, in one step
+            r.__dict__.update(track_id=i, x=x, y=y, z=z, l=l, w=w, h=h, yaw=yaw, score=sc, seen_by=sb, vx=vx, vy=vy)
+            out.append(r)
+        return out
+
 
 @dataclass(frozen=True)
 class StatusRow:

@@ -389,3 +389,25 @@ def test_tracker_state_of_before_the_new_parameters_still_loads():
     back = Tracker.from_state(state)
     assert back.first_score == tr.first_score and back.moving_m_s == tr.moving_m_s
     assert [o.track_id for o in back.update(T0_US + FRAME_US, [det(0.5, 0.0)])] == [1]
+
+
+def test_seen_by_is_the_distinct_sysids_of_each_merged_cluster_on_a_random_crowded_instant():
+    """merge_views' seen_by (one sort over the instant) against the per-cluster sets it replaced: 60 UAVs
+    whose views of 400 objects overlap, several boxes of a UAV in one cluster."""
+    from lifcore.merge import weighted_merge
+
+    rng = np.random.default_rng(7)
+    objects = rng.uniform(0, 150, (400, 2))
+    frames = []
+    for sysid in range(1, 61):
+        pick = rng.choice(400, 40, replace=False)
+        boxes = np.zeros((40, 7))
+        boxes[:, :2] = objects[pick] + rng.normal(0, 0.4, (40, 2))
+        boxes[:, 2:6] = (0.8, 4.5, 1.9, 1.6)
+        frames.append(UavFrame(sysid, 1, (75.0, 75.0), boxes, rng.uniform(0.1, 0.95, 40)))
+    merged = merge_views(frames)
+    boxes = np.concatenate([f.boxes_world for f in frames])
+    sysids = np.concatenate([np.full(len(f.scores), f.sysid) for f in frames]).tolist()
+    _, _, members = weighted_merge(boxes, np.concatenate([f.scores for f in frames]), 2.0)
+    assert any(len(m) > len({sysids[i] for i in m.tolist()}) for m in members)  # a UAV twice in a cluster
+    assert [s for _, _, s in merged] == [tuple(sorted({sysids[i] for i in m.tolist()})) for m in members]

@@ -205,9 +205,6 @@ def _stored(url: str) -> list[tuple]:
         return [(f.id, f.t_us, [(o.track_id, o.x) for o in s.objects_of(f.id)]) for f in s.frames()]
 
 
-@pytest.mark.xfail(strict=False, reason="known race (issue 15's closing note): after `kill -9` and a restart of "
-                   "shard b, one crossing car sometimes gets a second swarm-wide id; seen in about half of the runs "
-                   "that follow tests/test_gcs_score.py, never alone")
 def test_two_shards_hand_cars_over_at_the_border_and_survive_a_kill_9(tmp_path, pg_server):
     tag = f"t{uuid.uuid4().hex[:10]}"
     layout_path, layout = _layout_copy(tmp_path, tag)
@@ -356,6 +353,52 @@ def test_a_shard_restarted_long_after_its_snapshot_replays_its_instants_with_the
         ids = _car_ids([s.store for s in stations.values()], _two_more_cars, 13)
         assert all(len(v) == 1 for v in ids.values()), ids  # one identity per car: border, snapshot and restart
         assert len(set().union(*ids.values())) == len(CARS) + 2
+    finally:
+        swarm.close()
+        for st in stations.values():
+            st.store.close()
+            st.shard.close()
+
+
+@pytest.mark.parametrize("first", ["a", "b"])
+def test_a_neighbour_whose_store_appears_after_a_failed_look_still_names_the_car_that_crosses(tmp_path, pg_server,
+                                                                                              monkeypatch, first):
+    """What two `lif gcs run` shards do when b binds its port before its store exists (it creates its schema after,
+    then replays): shard a aggregates the first instant while b's schema is not there yet, so its first look at
+    b's store fails. b comes up and commits every instant from then on, and the cars cross at instants 4..5 --
+    sooner than a's next timed look (REOPEN_PERIOD_S, made longer here so that the crossing falls inside it
+    whatever this machine's speed). a must still see b's rows when they matter: the car b owns keeps b's id when
+    it crosses into a's core (before, a took it for a new car, stored it under its own id, and b adopted that)."""
+    import gcs.shards
+
+    monkeypatch.setattr(gcs.shards, "REOPEN_PERIOD_S", 3600.0)
+    tag = f"o{uuid.uuid4().hex[:10]}"
+    _, layout = _layout_copy(tmp_path, tag)
+    base = pg_server.url().split("&schema=")[0]
+    url = {s.name: shard_url(base, s.pg_schema, layout.global_schema) for s in layout.shards}
+    swarm = Swarm(KEY, [])
+
+    def station(name: str) -> GroundStation:
+        return GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), open_store(url[name]),
+                             clock_us=lambda: T0 + 10**9,
+                             shard=ShardRole(layout, name, lambda spec: url[spec.name]))
+
+    def feed(st: GroundStation, k: int) -> None:
+        st.receive_batch([(d, ("127.0.0.1", 5000)) for d in swarm.datagrams(k)])
+        st.close_due(force=True)
+
+    stations = {"a": station("a")}
+    try:
+        feed(stations["a"], 0)  # b's schema does not exist yet: a's look at b's store fails
+        assert stations["a"].shard._stores == {}
+        stations["b"] = station("b")
+        feed(stations["b"], 0)
+        for k in range(1, 13):
+            for n in (first, "b" if first == "a" else "a"):
+                feed(stations[n], k)
+        ids = _car_ids([s.store for s in stations.values()], car_xy, 13)
+        assert all(len(v) == 1 for v in ids.values()), ids  # one identity per car across the border
+        assert len(set().union(*ids.values())) == len(CARS)
     finally:
         swarm.close()
         for st in stations.values():
