@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from edge.inbox import PeerData
 from edge.model_files import ENCODER_INPUTS, FUSION_INPUTS, ModelFileError, read_metadata
-from edge.preprocess import frame_geometry, preprocess_images, slot_geometry
+from edge.preprocess import frame_slot_geometry, preprocess_images
 from edge.results import FrameResults, Thresholds, decode_boxes_world, single_agent_results
 from lifcore.bev_grid import BevGrid
 from lifcore.box_coding import REG_CHANNELS
@@ -189,8 +189,8 @@ class LifDetector:
         preprocess_images(images_bgr, self.width_px, self.height_px, out=self._images[0])
         lat["images"] = _ms(t0)
         t0 = time.perf_counter()
-        g, valid, resized = frame_geometry(cameras, self.grid, origin_xy_world_m, self.width_px, self.height_px)
-        slot_grid, count = slot_geometry(g, valid, self.height_px)
+        slot_grid, count, resized = frame_slot_geometry(cameras, self.grid, origin_xy_world_m, self.width_px,
+                                                        self.height_px)
         lat["geometry"] = _ms(t0)
         t0 = time.perf_counter()
         f, heat, reg, h2, r2 = self.encoder({"images": self._images, "sample_grid": slot_grid[None],

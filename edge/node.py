@@ -169,9 +169,14 @@ class EdgeNode:
 
     def receive(self, data: bytes) -> int:
         """Check, decode and keep what one datagram carries; returns how many LIF items were kept."""
+        return self.receive_many([data])
+
+    def receive_many(self, datagrams: Sequence[bytes]) -> int:
+        """:meth:`receive` of each datagram in turn, their box records decoded in one pass; returns the items kept."""
+        msgs = [m for data in datagrams for m in self.link.accept_frames(data)]
         kept = 0
         now = self.clock_us()
-        for _, item in codec.decode_accepted(self.link.accept_frames(data), self.decode_rejects, self.counters):
+        for _, item in codec.decode_accepted(msgs, self.decode_rejects, self.counters):
             kept += self.inbox.add(item, now)
         return kept
 
@@ -187,12 +192,13 @@ class EdgeNode:
                 kept += self.receive(data)
             if time.monotonic() >= t_end:
                 break
+        queued = []
         for _ in range(DRAIN_MAX):
             data = self.link.transport.recv(0.0)
             if not data:
                 break
-            kept += self.receive(data)
-        return kept
+            queued.append(data)
+        return kept + self.receive_many(queued)
 
     def pump_until(self, t_us: int) -> int:
         """Receive until the clock reaches ``t_us`` (returns at once if it has)."""

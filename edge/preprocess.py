@@ -14,13 +14,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifcore.bev_grid import BevGrid
-from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE, bev_sampling_grid, slot_sampling
+from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE, bev_sampling_grid, bev_slot_grid, slot_sampling
 from lifcore.camera import Camera
 
 F32 = NDArray[np.float32]
 
 
-AREA_BLOCK_ROWS = 16  # output rows per pass of the fast area resize: its float32 temporaries stay in cache
+AREA_BLOCK_ROWS = 32  # output rows per pass of the fast area resize: its float32 temporaries stay in L2
 
 
 def preprocess_images(images_bgr: Sequence[NDArray[np.uint8]], width_px: int, height_px: int,
@@ -160,7 +160,29 @@ def frame_geometry(
 def slot_geometry(grid_norm: F32, valid: F32, image_height_px: int) -> tuple[F32, F32]:
     """Per-camera grids of :func:`frame_geometry` -> the encoder's ``sample_grid`` (S·D·H, W, 2) and
     ``sample_count`` (D, H, W) for input images ``image_height_px`` tall (see lifcore.bev_sampling.slot_sampling)."""
+    return slot_sampling(grid_norm, valid, _feature_height(image_height_px))
+
+
+def frame_slot_geometry(
+    cameras: Sequence[Camera],
+    grid: BevGrid,
+    origin_xy_world_m: NDArray[np.float64],
+    width_px: int,
+    height_px: int,
+    heights_m: Sequence[float] = DEFAULT_HEIGHTS_M,
+) -> tuple[F32, F32, list[Camera]]:
+    """:func:`slot_geometry` of :func:`frame_geometry` in one step, the same arrays to the bit, without the
+    per-camera grids (the node's per-frame geometry; training keeps those, so it calls the two).
+
+    Returns (``sample_grid`` (S·D·H, W, 2), ``sample_count`` (D, H, W), the resized cameras).
+    """
+    resized = [c.resized(width_px, height_px) for c in cameras]
+    slot_grid, count = bev_slot_grid(resized, grid, origin_xy_world_m, _feature_height(height_px), heights_m)
+    return slot_grid, count, resized
+
+
+def _feature_height(image_height_px: int) -> int:
     if image_height_px % VIEW_FEATURE_STRIDE:
         raise ValueError(f"image height {image_height_px} px is not a multiple of {VIEW_FEATURE_STRIDE}")
-    return slot_sampling(grid_norm, valid, image_height_px // VIEW_FEATURE_STRIDE)
+    return image_height_px // VIEW_FEATURE_STRIDE
 

@@ -138,11 +138,13 @@ class SimClock:
 
 def deliver(nodes: Sequence[EdgeNode], transports: Sequence[MemoryTransport]) -> None:
     for node, t in zip(nodes, transports, strict=True):
+        queued = []
         while True:  # bounded: nothing is sent while delivering, and recv pops
             data = t.recv(0.0)
             if not data:
                 break
-            node.receive(data)
+            queued.append(data)
+        node.receive_many(queued)
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ from edge.detector import LifDetector, LifOnnxDetector, Perception, RecordedDete
 from edge.exchange import ExchangeConfig
 from edge.model_files import ENCODER_FILE, fusion_file, int8_file
 from edge.node import frame_cameras
-from edge.preprocess import frame_geometry, slot_geometry
+from edge.preprocess import frame_slot_geometry
 from edge.results import FrameResults
 from edge.swarm import Lockstep, SwarmFrame
 
@@ -200,8 +200,7 @@ def slot_rows(inputs: dict[str, np.ndarray], meta: dict[str, Any]) -> int:
     frame = _frame_from_inputs(inputs)
     w, h = int(meta["image_width_px"]), int(meta["image_height_px"])
     pose = inputs["world_from_body"]
-    g, valid, _ = frame_geometry(frame_cameras(frame, pose), grid_from_metadata(meta), pose[:2, 3], w, h)
-    grid, _ = slot_geometry(g, valid, h)
+    grid, _, _ = frame_slot_geometry(frame_cameras(frame, pose), grid_from_metadata(meta), pose[:2, 3], w, h)
     return int(grid.shape[0])
 
 

@@ -57,6 +57,83 @@ def normalised_projections(cameras: Sequence[Camera], origin_xy_world_m: NDArray
     return out
 
 
+def visible_points(
+    cameras: Sequence[Camera],
+    grid: BevGrid,
+    origin_xy_world_m: NDArray[np.float64],
+    heights_m: Sequence[float] = DEFAULT_HEIGHTS_M,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], F32]:
+    """Every (camera, BEV point) pair where the point is in front of the camera and inside its image.
+
+    Points are numbered ``(height·H + row)·W + column`` (the D heights stacked along the rows, as in
+    :func:`bev_sampling_grid`). Returns ``cam`` (K,), ``point`` (K,) — camera-major, then point order — and
+    ``g`` (K, 2) float32, each pair's grid_sample coordinates.
+
+    The BEV points are fixed per grid (:func:`bev_axes_m`); the pose, K and the mounts enter as one 3x4
+    matrix per camera (:func:`normalised_projections`). The tests (in front, g in [-1, 1)) are linear in x
+    along a BEV row, so each (camera, row) sees an interval of columns: that interval, widened, is found per
+    row, and only its points are projected and tested exactly (float64, before the division) — the pairs
+    and values are those of testing every point, about a third of the work for a 5-camera ring.
+    """
+    H, W = grid.shape
+    DH, N = len(heights_m) * H, len(cameras)
+    M = normalised_projections(cameras, origin_xy_world_m)  # (N, 3, 4) acting on (x, y, z, 1)
+    x, y = bev_axes_m(grid)
+    # M @ (x, y, z, 1) is separable: x along the columns, y along the rows, z per height; each of
+    # (gx·z, gy·z, z) as one flat array over (camera, column) and one over (camera, row)
+    along_x = np.ascontiguousarray((M[:, :, 0, None] * x).transpose(1, 0, 2)).reshape(3, N * W)
+    along_rows = (M[:, :, 1, None, None] * y + (M[:, :, 2, None] * np.asarray(heights_m, np.float64)
+                                                  + M[:, :, 3, None])[..., None]).reshape(N, 3, DH)
+    lo, hi = _visible_columns(M[:, :, 0], along_rows, x)
+    along_rows = np.ascontiguousarray(along_rows.transpose(1, 0, 2)).reshape(3, N * DH)
+    n_cand = np.maximum(hi - lo, 0).ravel()  # (N·DH,) candidate columns of each (camera, row), from lo on
+    # every candidate's offsets, as one repeat per array: k - (first k of its row) + lo = its column
+    first = np.cumsum(n_cand) - n_cand
+    k = np.arange(int(n_cand.sum()))
+    cams, rows = np.divmod(np.arange(N * DH), DH)
+    col0 = lo.ravel() - first
+    at_x = k + np.repeat(cams * W + col0, n_cand)  # (camera, column) of each candidate
+    # (gx·z, gy·z, z): the same sums as the full (camera, row, column) product, so the same bits
+    p0, p1, z = (np.take(along_x[c], at_x, mode="clip") + np.repeat(along_rows[c], n_cand) for c in range(3))
+    # in front of the camera and g in [-1, 1): compared before the division, in float64
+    ok = (z > 0) & (p0 >= -z) & (p0 < z) & (p1 >= -z) & (p1 < z)
+    g = np.empty((len(k), 2), dtype=np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(p0, z, out=g[:, 0], casting="same_kind")
+        np.divide(p1, z, out=g[:, 1], casting="same_kind")
+    point = k + np.repeat(rows * W + col0, n_cand)
+    return np.repeat(cams, n_cand)[ok], point[ok], g[ok]
+
+
+def _visible_columns(m_x: F64, along_rows: F64, x: F64) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """[lo, hi) columns of each (camera, row) (N, DH) holding every point :func:`visible_points` accepts.
+
+    ``m_x`` (N, 3) is each camera's x column of its projection, ``along_rows`` (N, 3, DH) the rest of each row's
+    (gx·z, gy·z, z), ``x`` the columns' x (ascending). Each test is ``a·x + b >= 0`` (or > 0) along a row; it is
+    solved with a slack far above the rounding of the exact test, and the interval widened by a column, so
+    the interval can only hold more points than pass, never fewer.
+    """
+    # the five tests at once, (5, N, DH): z, z + gx·z, z - gx·z, z + gy·z, z - gy·z along a row = a·x + b
+    sign = np.array([0.0, 1.0, -1.0, 1.0, -1.0])[:, None]
+    which = [0, 0, 0, 1, 1]  # the coordinate each test adds (times sign; none for the first)
+    a = (m_x[None, :, 2] + sign * m_x[:, which].T)[..., None]
+    b = along_rows[None, :, 2] + sign[..., None] * along_rows[:, which].transpose(1, 0, 2)
+    x_abs = float(np.max(np.abs(x), initial=0.0))
+    # far above the rounding of the exact test's sums (each term's magnitude, not the sum's: they may cancel)
+    slack = 1e-9 * ((np.abs(m_x[None, :, 2]) + np.abs(sign * m_x[:, which].T))[..., None] * x_abs
+                    + np.abs(along_rows[None, :, 2]) + np.abs(b - along_rows[None, :, 2])) + 1e-300
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t = (-b - slack) / a  # where a·x + b = -slack
+    rising, falling = a > 0, a < 0
+    rising, falling = np.broadcast_to(rising, t.shape), np.broadcast_to(falling, t.shape)
+    lo = np.max(np.where(rising, np.searchsorted(x, np.where(rising, t, -np.inf).ravel()).reshape(t.shape) - 1, 0),
+                axis=0)
+    hi = np.min(np.where(falling, np.searchsorted(x, np.where(falling, t, np.inf).ravel(), "right").reshape(t.shape)
+                         + 1, len(x)), axis=0)
+    hi = np.where(np.any(~(rising | falling) & ~(b >= -slack), axis=0), 0, hi)  # a = 0 (or NaN): all in or out
+    return np.clip(lo, 0, len(x)), np.clip(hi, 0, len(x))
+
+
 def bev_sampling_grid(
     cameras: Sequence[Camera],
     grid: BevGrid,
@@ -69,44 +146,20 @@ def bev_sampling_grid(
     Returns ``grid_norm`` (N_cam, D·H, W, 2) float32 — the D heights stacked along the
     rows, as grid_sample wants a 4-D grid — and ``valid`` (N_cam, D, H, W) float32,
     1 where the point is in front of the camera and inside its image (u in [−0.5, W − 0.5),
-    v in [−0.5, H − 0.5), i.e. g in [−1, 1)). Cameras must all have the size the network sees
-    (use :meth:`Camera.resized`).
-
-    The BEV points are fixed per grid (:func:`bev_axes_m`); the pose, K and the mounts enter as one
-    3x4 matrix per camera (:func:`normalised_projections`), applied to every camera's points at once,
-    a block of BEV rows at a time, then one division.
+    v in [−0.5, H − 0.5), i.e. g in [−1, 1)); invalid points at (−2, −2), far outside, so
+    grid_sample's zero padding returns 0 there. Cameras must all have the size the network sees
+    (use :meth:`Camera.resized`). The pairs are :func:`visible_points`' (what training stores; the
+    edge goes straight to the slots, :func:`bev_slot_grid`).
     """
     H, W = grid.shape
-    D = len(heights_m)
-    N = len(cameras)
-    M = normalised_projections(cameras, origin_xy_world_m)  # (N, 3, 4) acting on (x, y, z, 1)
-    x, y = bev_axes_m(grid)
-    # M @ (x, y, z, 1) is separable: x along the columns, y along the rows, z per height (no BLAS call with
-    # inner size 4, which is slower than this)
-    along_x = M[:, :, 0, None, None] * x  # (N, 3, 1, W)
-    along_rows = (M[:, :, 1, None, None] * y + (M[:, :, 2, None] * np.asarray(heights_m, np.float64)
-                                                  + M[:, :, 3, None])[..., None]).reshape(N, 3, D * H, 1)
-    g = np.empty((N, D * H, W, 2), dtype=np.float32)
-    valid = np.empty((N, D * H, W), dtype=np.float32)
-    block = np.empty((N, 2, GRID_BLOCK_ROWS, W), dtype=np.float32)
-    for a in range(0, D * H, GRID_BLOCK_ROWS):  # blocks of rows, every camera at once: temporaries stay in cache
-        b = min(a + GRID_BLOCK_ROWS, D * H)
-        proj = along_x + along_rows[:, :, a:b]  # (N, 3, rows, W): (gx·z, gy·z, z)
-        z = proj[:, 2]
-        # in front of the camera and g in [-1, 1): compared before the division, in float64
-        ok = (z > 0) & (proj[:, 0] >= -z) & (proj[:, 0] < z) & (proj[:, 1] >= -z) & (proj[:, 1] < z)
-        gb = block[:, :, : b - a]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            np.divide(proj[:, :2], z[:, None], out=gb, casting="same_kind")
-        # invalid points go far outside so grid_sample's zero padding returns 0 there
-        np.copyto(gb, np.float32(-2.0), where=~ok[:, None])
-        g[:, a:b, :, 0] = gb[:, 0]
-        g[:, a:b, :, 1] = gb[:, 1]
-        valid[:, a:b] = ok
-    return g, valid.reshape(N, D, H, W)
-
-
-GRID_BLOCK_ROWS = 32  # BEV rows per pass of bev_sampling_grid (5 cameras x 32 x 128 points: ~0.5 MiB float64)
+    D, N = len(heights_m), len(cameras)
+    cam, point, gk = visible_points(cameras, grid, origin_xy_world_m, heights_m)
+    at = cam * (D * H * W) + point
+    g = np.full((N, D * H * W, 2), -2.0, dtype=np.float32)
+    g.reshape(-1).view(np.float64)[at] = gk.reshape(-1).view(np.float64)  # both coordinates in one scatter
+    valid = np.zeros((N, D * H * W), dtype=np.float32)
+    valid.reshape(-1)[at] = 1.0
+    return g.reshape(N, D * H, W, 2), valid.reshape(N, D, H, W)
 
 
 VIEW_FEATURE_STRIDE = 4  # the image features the view transform samples are at 1/4 of the input size
@@ -137,51 +190,58 @@ def slot_sampling(grid_norm: F32, valid: F32, feat_height: int) -> tuple[F32, F3
     if grid_norm.shape != (N, D * H, W, 2):
         raise ValueError(f"grid of shape {grid_norm.shape} does not match valid {valid.shape}")
     P = D * H * W
-    ok = (valid > 0.5).reshape(N, P)
-    if N <= 8:  # a point's seeing cameras as the bits of one byte, its slots' cameras read from a table
-        bit = (1 << np.arange(N)).astype(np.uint8)[:, None]
-        seen_by = (ok.view(np.uint8) * bit).sum(axis=0, dtype=np.uint8)  # bit k: camera k sees the point
-        cam_of_slot, n_seen = _slot_tables(N)
-        count = np.take(n_seen, seen_by)
-        S = max(1, int(count.max()))
-        slot_cams = np.take(cam_of_slot[:S], seen_by, axis=1)  # (S, P): the j-th camera that sees the point
-    else:  # the j-th seeing camera = the number of cameras with at most j seeing cameras up to them
-        seen_upto = np.cumsum(ok, axis=0)
-        count = seen_upto[-1]
-        S = max(1, int(count.max()))
-        slot_cams = np.minimum((seen_upto[None] <= np.arange(S)[:, None, None]).sum(axis=1), N - 1)
-    rows = atlas_height(N, feat_height)
+    at = np.flatnonzero(valid.reshape(N * P) > 0.5)  # camera-major, then point order
+    cam, point = np.divmod(at, P)
     # one float64 per (camera, point): both float32 coordinates, so a gather moves them together
-    g = np.ascontiguousarray(grid_norm, dtype=np.float32).reshape(N * P, 2).view(np.float64).reshape(N * P)
-    points = np.arange(P)
-    out = np.empty((S, P, 2), dtype=np.float32)
-    for j in range(S):  # S <= N slots, each vectorised over all points and cameras
-        cam = slot_cams[j]  # any camera where fewer than j + 1 see the point (overwritten below)
-        gj = np.take(g, cam * P + points).view(np.float32).reshape(P, 2)
-        # the camera's rows of the atlas, in float32 (the arithmetic the network's grid has always had)
-        gy = (cam * (feat_height + 1)).astype(np.float32) + (gj[:, 1] + np.float32(1.0)) * np.float32(0.5) \
-            * np.float32(feat_height)
-        gj[:, 1] = gy / np.float32(rows) * np.float32(2) - np.float32(1)
-        gj[count <= j] = -2.0  # unused slot: outside the atlas
-        out[j] = gj
-    return out.reshape(S * D * H, W, 2), count.reshape(D, H, W).astype(np.float32)
+    g = np.ascontiguousarray(grid_norm, dtype=np.float32).reshape(N * P * 2).view(np.float64)[at]
+    slot_grid, count = _fill_slots(cam, point, g.view(np.float32).reshape(-1, 2), N, P, feat_height)
+    return slot_grid.reshape(-1, W, 2), count.reshape(D, H, W)
 
 
-@functools.lru_cache(maxsize=8)
-def _slot_tables(n_cameras: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """For every bit pattern of seeing cameras (bit k = camera k): the camera in each slot (n_cameras, 2**n)
-    -- the slot-th set bit, 0 past the last -- and the number of set bits (2**n,)."""
-    patterns = np.arange(2**n_cameras)
-    bits = (patterns[None, :] >> np.arange(n_cameras)[:, None]) & 1  # (n, 2**n)
-    cs = np.cumsum(bits, axis=0)
-    cam = np.zeros((n_cameras, 2**n_cameras), dtype=np.int64)
-    for j in range(n_cameras):
-        has = cs[-1] > j
-        cam[j, has] = np.argmax(cs[:, has] > j, axis=0)
-    cam.flags.writeable = False
-    n_seen = cs[-1].astype(np.int64)
-    n_seen.flags.writeable = False
-    return cam, n_seen
+def bev_slot_grid(
+    cameras: Sequence[Camera],
+    grid: BevGrid,
+    origin_xy_world_m: NDArray[np.float64],
+    feat_height: int,
+    heights_m: Sequence[float] = DEFAULT_HEIGHTS_M,
+) -> tuple[F32, F32]:
+    """:func:`slot_sampling` of :func:`bev_sampling_grid`, without the dense per-camera grids between them:
+    the same ``slot_grid`` (S·D·H, W, 2) and ``count`` (D, H, W), to the bit (the edge's per-frame geometry)."""
+    H, W = grid.shape
+    P = len(heights_m) * H * W
+    cam, point, g = visible_points(cameras, grid, origin_xy_world_m, heights_m)
+    slot_grid, count = _fill_slots(cam, point, g, len(cameras), P, feat_height)
+    return slot_grid.reshape(-1, W, 2), count.reshape(len(heights_m), H, W)
+
+
+def _fill_slots(cam: NDArray[np.int64], point: NDArray[np.int64], g: F32, n_cameras: int, n_points: int,
+                feat_height: int) -> tuple[F32, F32]:
+    """(camera, point) pairs (camera-major, each camera's points distinct) with their grid coordinates ``g``
+    (K, 2) -> the atlas grid (S, n_points, 2) and the cameras seeing each point (n_points,) float32.
+
+    A pair's slot is the number of lower-numbered cameras that see its point (the j-th seeing camera in
+    slot j), counted camera by camera (one pass over each camera's own points).
+    """
+    seen = np.zeros(n_points, dtype=np.int64)
+    slot = np.empty(len(cam), dtype=np.int64)
+    bounds = np.searchsorted(cam, np.arange(n_cameras + 1))
+    for k in range(n_cameras):
+        a, b = bounds[k], bounds[k + 1]
+        pts = point[a:b]
+        slot[a:b] = seen[pts]
+        seen[pts] += 1
+    S = max(1, int(seen.max(initial=0)))
+    rows = atlas_height(n_cameras, feat_height)
+    # the camera's rows of the atlas, in float32 (the arithmetic the network's grid has always had)
+    gy = (cam * (feat_height + 1)).astype(np.float32) + (g[:, 1] + np.float32(1.0)) * np.float32(0.5) \
+        * np.float32(feat_height)
+    both = np.empty((len(cam), 2), dtype=np.float32)
+    both[:, 0] = g[:, 0]
+    both[:, 1] = gy / np.float32(rows) * np.float32(2) - np.float32(1)
+    out = np.full((S, n_points, 2), -2.0, dtype=np.float32)  # unused slots: outside the atlas
+    # one float64 per (slot, point): both float32 coordinates, so one scatter moves them together
+    out.reshape(-1).view(np.float64)[slot * n_points + point] = both.reshape(-1).view(np.float64)
+    return out, seen.astype(np.float32)
 
 
 def stack_slot_grids(slot_grids: Sequence[F32]) -> F32:

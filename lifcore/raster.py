@@ -130,9 +130,11 @@ def _coverage(b: F64, rows: NDArray[np.int64], cols: NDArray[np.int64], grid: Be
     x = grid.x_min_m + (cols[:, None] + sub[None, :]) * grid.cell_m - b[:, X, None]  # (M, n) across the cell
     y = grid.y_min_m + (rows[:, None] + sub[None, :]) * grid.cell_m - b[:, Y, None]  # (M, n) up the cell
     cy, sy = np.cos(b[:, YAW])[:, None], np.sin(b[:, YAW])[:, None]
-    along = (x * cy)[:, None, :] + (y * sy)[:, :, None]  # (M, n rows, n cols)
-    across = (-x * sy)[:, None, :] + (y * cy)[:, :, None]
-    inside = (np.abs(along) <= b[:, L, None, None] / 2) & (np.abs(across) <= b[:, W, None, None] / 2)
+    # the sub-samples' (along, across) box axes, (M, n rows, n cols), each test done in place in one buffer
+    t = np.add((x * cy)[:, None, :], (y * sy)[:, :, None])  # along
+    inside = np.abs(t, out=t) <= b[:, L, None, None] / 2
+    np.add((-x * sy)[:, None, :], (y * cy)[:, :, None], out=t)  # across
+    inside &= np.abs(t, out=t) <= b[:, W, None, None] / 2
     # count the inside sub-samples: a row of 8 booleans is one uint64 of 0/1 bytes, summed by one multiply
     per_row = (inside.view(np.uint8).reshape(len(b), n, n // 8, 8).view(np.uint64)[..., 0] * _BYTE_SUM) >> np.uint64(56)
     return per_row.reshape(len(b), -1).sum(axis=1) / float(n * n)

@@ -16,10 +16,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge.preprocess import area_resize_rows, frame_geometry, preprocess_images, slot_geometry
+from edge.preprocess import area_resize_rows, frame_geometry, frame_slot_geometry, preprocess_images, slot_geometry
 from lifcore import raster
 from lifcore.bev_grid import BevGrid
-from lifcore.bev_sampling import bev_sampling_grid, slot_sampling
+from lifcore.bev_sampling import bev_sampling_grid, bev_slot_grid, slot_sampling, visible_points
 from lifcore.box_coding import local_maxima
 from lifcore.boxes import YAW, L, W, X, Y, bev_corners
 from lifcore.camera import Camera, in_image, intrinsics_from_hfov
@@ -217,6 +217,62 @@ def test_edge_geometry_is_the_training_geometry(bench_frames):
     assert s.shape == rs.shape
     np.testing.assert_allclose(s, rs, rtol=0, atol=1e-5)
     np.testing.assert_array_equal(c, rc)
+
+
+def _ring_rig(yaw, pitch, roll, alt, xy, hfov, tilt, n_cams, size):
+    """A ring of cameras tilted down by ``tilt`` (one straight down as the sixth) on a UAV at this pose."""
+    w, h = size
+    world_from_body = make_transform(rot_z(yaw) @ rot_y(pitch) @ rot_x(roll), [xy[0], xy[1], alt])
+    cams = []
+    for k in range(n_cams):
+        mount = rot_z(2 * math.pi * k / max(1, n_cams)) @ rot_y(tilt if k < 5 else math.pi / 2) @ FLU_FROM_OPTICAL
+        K = intrinsics_from_hfov(w, h, hfov)
+        cams.append(Camera(K, world_from_body @ make_transform(mount, [0.1 * k, -0.05 * k, -0.2]), w, h))
+    return cams
+
+
+@SETTINGS
+@given(yaw=st.floats(-math.pi, math.pi), pitch=st.floats(-0.6, 0.6), roll=st.floats(-0.6, 0.6),
+       alt=st.floats(0.5, 150.0), xy=st.tuples(st.floats(-500, 500), st.floats(-500, 500)),
+       hfov=st.floats(30.0, 150.0), tilt=st.floats(-0.4, math.pi / 2), n_cams=st.integers(1, 9),
+       size=st.sampled_from([(400, 224), (64, 48), (33, 17), (5, 3)]),
+       heights=st.sampled_from([(0.0, 1.5), (0.0,), (-1.0, 1.5, 40.0)]))
+def test_the_nodes_direct_slot_grid_is_the_training_path_to_the_bit(yaw, pitch, roll, alt, xy, hfov, tilt, n_cams,
+                                                                     size, heights):
+    """The node's one-step geometry (only each row's visible columns projected) == the dense per-camera grids
+    then the slots (what training stores and collates), bit for bit, on random rigs and poses: cameras
+    looking above the horizon, points behind them, more cameras than a byte of bits."""
+    cams = _ring_rig(yaw, pitch, roll, alt, xy, hfov, tilt, n_cams, size)
+    grid = BevGrid(-51.2, 51.2, -25.6, 38.4, 1.6)
+    origin = np.array(xy) + 3.0
+    fh = max(1, size[1] // 4)
+    g, valid = _assert_geometry_matches(cams, grid, origin, heights)  # the dense grids vs per-camera projection
+    s, c = bev_slot_grid(cams, grid, origin, fh, heights)
+    rs, rc = slot_sampling(g, valid, fh)
+    np.testing.assert_array_equal(s, rs)
+    np.testing.assert_array_equal(c, rc)
+    # the pairs both are built from: each visible (camera, point) once, camera-major, with the dense grid's values
+    cam, point, gk = visible_points(cams, grid, origin, heights)
+    P = valid[0].size
+    assert np.all(np.diff(cam * P + point) > 0)
+    np.testing.assert_array_equal(valid.reshape(len(cams), P)[cam, point], 1.0)
+    np.testing.assert_array_equal(g.reshape(len(cams), P, 2)[cam, point], gk)
+    assert int(valid.sum()) == len(cam)
+
+
+def test_the_nodes_geometry_of_the_bench_frame_is_the_training_geometry(bench_frames):
+    from edge.node import frame_cameras
+
+    for f in bench_frames:
+        cams = frame_cameras(f, f.gt_world_from_body)
+        s, c, resized = frame_slot_geometry(cams, BevGrid(), f.gt_world_from_body[:2, 3], 400, 224)
+        g, valid, _ = frame_geometry(cams, BevGrid(), f.gt_world_from_body[:2, 3], 400, 224)
+        rs, rc = slot_geometry(g, valid, 224)
+        assert [(cm.width_px, cm.height_px) for cm in resized] == [(400, 224)] * len(cams)
+        np.testing.assert_array_equal(s, rs)
+        np.testing.assert_array_equal(c, rc)
+    with pytest.raises(ValueError, match="not a multiple of 4"):
+        frame_slot_geometry(cams, BevGrid(), f.gt_world_from_body[:2, 3], 400, 225)
 
 
 # --- images --------------------------------------------------------------------------------------------------------

@@ -122,3 +122,34 @@ def test_a_batch_is_accepted_and_counted_as_one_datagram_at_a_time() -> None:
     assert [f for f, _ in raw] == [bytes(m.get_msgbuf()) for m in expect if m.get_msgId() in BOX_IDS]
     assert [bytes(m.get_msgbuf()) for m, _ in msgs] == [bytes(m.get_msgbuf()) for m in expect
                                                          if m.get_msgId() not in BOX_IDS]
+
+
+def _same_item(a, b) -> bool:
+    if isinstance(a, codec.BoxesPart) or isinstance(b, codec.BoxesPart):
+        return _same(a, b)
+    return type(a) is type(b) and a.header == b.header and all(
+        np.array_equal(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__ if f != "header")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.tuples(st.sampled_from(BOX_IDS), payloads, st.integers(0, 255)),
+                          st.tuples(st.just(MOD.MAVLINK_MSG_ID_LIF_CENTERS_2D),
+                                    st.binary(min_size=0, max_size=200), st.integers(0, 255)),
+                          st.tuples(st.just(MOD.MAVLINK_MSG_ID_HEARTBEAT), st.binary(min_size=9, max_size=9),
+                                    st.integers(0, 255))),
+                min_size=1, max_size=12))
+def test_the_nodes_batched_receive_decodes_as_each_message_alone(items) -> None:
+    """What a node's receive keeps of a batch of messages (:func:`codec.decode_accepted`, box records in one pass)
+    is what :func:`codec.decode_message` keeps of each alone, in order, with the same reject and accept counts:
+    refused boxes (bad counts, parts, trailing bytes, zero sizes) among centres and non-LIF messages."""
+    msgs = [_parsed(build_frame(msg_id, payload, sysid=sysid)) for msg_id, payload, sysid in items]
+    batch_rejects, single_rejects = codec.RejectCounters(), codec.RejectCounters()
+    batch_other: dict[str, int] = {"non_lif": 0}
+    got = codec.decode_accepted(msgs, batch_rejects, batch_other)
+    want = [(m, d) for m in msgs if codec.is_lif_message(m) and (d := codec.decode_message(m, single_rejects))]
+    assert [m for m, _ in got] == [m for m, _ in want]
+    assert all(_same_item(a, b) for (_, a), (_, b) in zip(got, want, strict=True))
+    assert batch_rejects.rejects == single_rejects.rejects and batch_rejects.accepted == single_rejects.accepted
+    assert batch_other["non_lif"] == sum(not codec.is_lif_message(m) for m in msgs)
+    if batch_rejects.total_rejects == 1:  # one refusal: worded as decode_message words it
+        assert batch_rejects.last_detail == single_rejects.last_detail

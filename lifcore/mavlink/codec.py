@@ -64,6 +64,7 @@ for a bad message and count the reason in :class:`RejectCounters`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -793,7 +794,7 @@ def _box_values(codes: NDArray[np.int64], origin_x_m: F64, origin_y_m: F64) -> t
 
 
 def _box_parts(sysids: list[int], fused: list[bool], p: NDArray[Any], names: list[str],
-               counters: RejectCounters | None) -> list[BoxesPart | None]:
+               counters: RejectCounters | _AsDecodeErrors | None) -> list[BoxesPart | None]:
     """The packets of payloads ``p`` (BOX_PAYLOAD records) decoded at once; None where refused (counted)."""
     codes = _unpack_box_records(p["records"])
     n = p["n_boxes"]
@@ -827,19 +828,27 @@ def _box_parts(sysids: list[int], fused: list[bool], p: NDArray[Any], names: lis
 def decode_boxes(msg: Any) -> BoxesPart:
     """LIF_BOXES_3D / LIF_FUSED_BOXES message -> BoxesPart; raises DecodeError (use :func:`decode_message`).
     The decoder of :func:`decode_box_frames`, for one parsed message."""
-    n = int(msg.n_boxes)
-    _part_header(msg, n, MAX_BOXES_PER_PACKET)  # the count and part checks first, on the message's own ints
-    data = _bytes_field(msg.records, BOX_RECORDS_FIELD_B, msg.msgname)
     p = np.zeros(1, dtype=BOX_PAYLOAD)
-    for name in ("t_capture_us", "origin_x_cm", "origin_y_cm", "frame_seq", "n_boxes", "part_index", "part_count"):
-        p[name] = getattr(msg, name)
-    p["records"] = np.frombuffer(data, dtype=np.uint8)
-    fused = msg.get_msgId() == mavlink_module().MAVLINK_MSG_ID_LIF_FUSED_BOXES
+    _box_payload(msg, p[0])
     counters = RejectCounters()
-    (part,) = _box_parts([_sysid(msg)], [fused], p, [msg.msgname], counters)
+    (part,) = _box_parts([_sysid(msg)], [_is_fused(msg)], p, [msg.msgname], counters)
     if part is None:
         raise DecodeError(next(iter(counters.rejects)), counters.last_detail)
     return part
+
+
+def _is_fused(msg: Any) -> bool:
+    return msg.get_msgId() == mavlink_module().MAVLINK_MSG_ID_LIF_FUSED_BOXES
+
+
+def _box_payload(msg: Any, row: Any) -> None:
+    """A box message's fields into ``row`` (one BOX_PAYLOAD record); raises DecodeError for a bad count, part or
+    records field, checked first on the message's own ints (as :func:`decode_boxes` reports them)."""
+    _part_header(msg, int(msg.n_boxes), MAX_BOXES_PER_PACKET)
+    data = _bytes_field(msg.records, BOX_RECORDS_FIELD_B, msg.msgname)
+    for name in ("t_capture_us", "origin_x_cm", "origin_y_cm", "frame_seq", "n_boxes", "part_index", "part_count"):
+        row[name] = getattr(msg, name)
+    row["records"] = np.frombuffer(data, dtype=np.uint8)
 
 
 def box_message_ids() -> frozenset[int]:
@@ -936,6 +945,7 @@ def decode_node_status(msg: Any) -> NodeStatus:
     return NodeStatus(frame_rate_hz=msg.frame_rate_chz / 100.0, sender_sysid=_sysid(msg), **values)
 
 
+@functools.cache
 def _decoders() -> dict[int, Any]:
     mod = mavlink_module()
     return {mod.MAVLINK_MSG_ID_LIF_BOXES_3D: decode_boxes, mod.MAVLINK_MSG_ID_LIF_FUSED_BOXES: decode_boxes,
@@ -976,19 +986,60 @@ def decode_message(msg: Any, counters: RejectCounters | None = None) -> Decoded 
 
 
 def decode_accepted(msgs: Any, rejects: RejectCounters, counters: Any) -> list[tuple[Any, Decoded]]:
-    """The LIF items of messages a signed link accepted, as (message, decoded) pairs.
+    """The LIF items of messages a signed link accepted, as (message, decoded) pairs, in the messages' order.
 
-    Non-LIF messages count as ``counters["non_lif"]``; malformed LIF ones are counted in ``rejects``.
+    Non-LIF messages count as ``counters["non_lif"]``; malformed LIF ones are counted in ``rejects``. Never
+    raises. The same items, reasons and details as :func:`decode_message` message by message, with the box
+    messages' records decoded in one numpy pass (:func:`_box_parts`: their records' refusals and acceptances
+    are counted after the other messages').
     """
-    out = []
+    msgs = list(msgs)
+    out: list[tuple[Any, Decoded] | None] = []
+    box_ids = box_message_ids()
+    p = np.zeros(len(msgs), dtype=BOX_PAYLOAD)  # the box messages' payloads, in order
+    boxes: list[tuple[int, Any]] = []  # (place in out, message) of each row of p
     for msg in msgs:
         if not is_lif_message(msg):
             counters["non_lif"] += 1
             continue
+        if msg.get_msgId() in box_ids:
+            try:
+                _box_payload(msg, p[len(boxes)])
+            except DecodeError as exc:  # a bad count, part or records field: as decode_message counts it
+                rejects.reject(exc.reason, str(exc))
+                continue
+            except Exception:  # anything else: left to decode_message, which counts it as one packet
+                pass
+            else:
+                boxes.append((len(out), msg))
+                out.append(None)
+                continue
         item = decode_message(msg, rejects)
         if item is not None:
             out.append((msg, item))
-    return out
+    if boxes:
+        box_msgs = [m for _, m in boxes]
+        try:
+            parts = _box_parts([_sysid(m) for m in box_msgs], [_is_fused(m) for m in box_msgs], p[:len(boxes)],
+                               [m.msgname for m in box_msgs], _AsDecodeErrors(rejects))
+        except Exception:  # a decoder bug must cost each packet what decode_message says, not the batch
+            parts = [d if isinstance(d := decode_message(m, rejects), BoxesPart) else None for m in box_msgs]
+        for (at, msg), part in zip(boxes, parts, strict=True):
+            out[at] = (msg, part) if part is not None else None
+    return [item for item in out if item is not None]
+
+
+class _AsDecodeErrors:
+    """``rejects`` as :func:`_box_parts` reports to it, each detail as :func:`decode_message` words it."""
+
+    def __init__(self, rejects: RejectCounters) -> None:
+        self.rejects = rejects
+
+    def reject(self, reason: str, detail: str = "") -> None:
+        self.rejects.reject(reason, str(DecodeError(reason, detail)))
+
+    def accept(self, kind: str) -> None:
+        self.rejects.accept(kind)
 
 
 class LifPacketDecoder:
