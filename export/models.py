@@ -276,15 +276,45 @@ class PeerBoxPath(nn.Module):
         return reg + g * (peer_box_code(bobev) - reg)
 
 
+PEER_HEAT_SIGMA_CELLS = 5.0 / 6.0  # the targets' Gaussian at the smallest radius (2 cells: lifcore.box_coding)
+
+
+class PeerHeatPath(nn.Module):
+    """A gated shortcut from a received box's score to the fused heat, in logit space ("offset" layout).
+
+    logit' = logit + g ⊙ present ⊙ (peer − logit), peer = logit of the owner's value times a Gaussian of the
+    cell's distance to the owner's centre (the targets' shape), g = sigmoid(1x1 conv of (H, BoBEV, peer heat)).
+    Why: the fused heat otherwise re-scores a peer's car from convolved features; a peer's own confidence
+    ranks its boxes by how well it saw them, which the AP at 0.5 m rewards. Starts at g = sigmoid(-2).
+    """
+
+    def __init__(self, c_feat: int, n_bobev: int) -> None:
+        super().__init__()
+        self.gate = nn.Conv2d(c_feat + n_bobev + 1, 1, 1)
+        nn.init.zeros_(self.gate.weight)
+        nn.init.constant_(self.gate.bias, -2.0)
+
+    def forward(self, h: torch.Tensor, bobev: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
+        lay = BOBEV_LAYOUTS["offset"]
+        present = (bobev[:, lay.index("count")][:, None] * COUNT_SCALE).clamp(max=1.0)
+        d2 = 4.0 * (bobev[:, lay.index("dx")][:, None] ** 2 + bobev[:, lay.index("dy")][:, None] ** 2)
+        p = (bobev[:, lay.index("score")][:, None] * torch.exp(-d2 / (2.0 * PEER_HEAT_SIGMA_CELLS**2)))
+        p = p.clamp(1e-3, 1.0 - 1e-3)
+        peer = torch.log(p) - torch.log1p(-p)
+        g = torch.sigmoid(self.gate(torch.cat([h, bobev, p], dim=1))) * present
+        return logit + g * (peer - logit)
+
+
 class LifFusion(nn.Module):
     """Stage 2: F + VPE map + BoBEV -> fused CenterHead (shapes above).
 
     F' = F + vpe_map ⊙ Q; H = F' + block(concat(F', BoBEV)); heads on H, and with the "offset"
-    layout the regression passes :class:`PeerBoxPath` (the paper's 5-channel layout has no centre
-    offset to keep, and stays the paper's method). The head starts as a copy of stage 1's
-    (:meth:`init_from_encoder`), and the block at zero, so training only has to learn what the peers
-    add. ``use_vpe`` / ``use_bobev`` give the ablation rows (VPE only, LIF base = BoBEV only, LIF
-    full = both); a disabled input is ignored so one export serves every variant.
+    layout the regression passes :class:`PeerBoxPath` and the heat's logit :class:`PeerHeatPath`
+    (the paper's 5-channel layout has no centre offset to keep, and stays the paper's method).
+    The head starts as a copy of stage 1's (:meth:`init_from_encoder`), and the block at zero, so
+    training only has to learn what the peers add. ``use_vpe`` / ``use_bobev`` give the ablation rows
+    (VPE only, LIF base = BoBEV only, LIF full = both); a disabled input is ignored so one export
+    serves every variant.
     """
 
     def __init__(self, cfg: ModelConfig | None = None, use_vpe: bool = True, use_bobev: bool = True,
@@ -299,6 +329,8 @@ class LifFusion(nn.Module):
         self.head = CenterHead(cfg.bev_channels, cfg.head_channels)
         self.peer_path = PeerBoxPath(cfg.bev_channels, self.bobev_channels) \
             if use_bobev and bobev_layout == "offset" else None
+        self.heat_path = PeerHeatPath(cfg.bev_channels, self.bobev_channels) \
+            if use_bobev and bobev_layout == "offset" else None
 
     def init_from_encoder(self, encoder: LifEncoder) -> None:
         """Start the fused head from the single-agent head of a trained encoder."""
@@ -310,7 +342,11 @@ class LifFusion(nn.Module):
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
         h = f + self.block(torch.cat([f, b], dim=1))
-        heat, reg = self.head(h)
+        hs = self.head.shared(h)
+        logit, reg = self.head.heat(hs), self.head.reg(hs)
+        if self.heat_path is not None:
+            logit = self.heat_path(h, b, logit)
+        heat = torch.sigmoid(logit)
         if self.peer_path is not None:
             reg = self.peer_path(h, b, reg)
         return heat, reg

@@ -521,21 +521,29 @@ def compare(name: str, reference: Any, tested: Any, cases: Sequence[Feeds], grid
 # into GridSample and Div, which have no quantized form (8 bits of a grid in [-1, 1] would
 # move a sample by about a stride-4 pixel). The output convolutions (heatmap logits and
 # regression) stay float as well: a quantized logit makes the heatmap a staircase whose flat
-# steps all decode as peaks.
-_PASS_THROUGH = ("Sigmoid", "Reshape", "Identity", "Flatten")
+# steps all decode as peaks -- and so do the fusion's peer paths between them and the outputs
+# (export.models.PeerBoxPath / PeerHeatPath: elementwise blends of the head's logits with values
+# computed from the BoBEV, and their 1x1 gates), whose log/exp and products would each add a
+# quantisation step to the very logits kept float.
+_ELEMENTWISE = ("Sigmoid", "Reshape", "Identity", "Flatten", "Add", "Sub", "Mul", "Div", "Log", "Exp", "Clip",
+                "Neg", "Pow", "Sqrt", "Slice", "Gather", "Unsqueeze", "Squeeze", "Softplus")
 
 
-def output_convs(model: onnx.ModelProto) -> list[str]:
-    """Names of the Conv nodes that make a graph output, through Sigmoid / Reshape at most."""
+def output_tail(model: onnx.ModelProto) -> list[str]:
+    """Names of the nodes between the graph's outputs and the last convolutions before them: walking up from
+    every output through elementwise ops (:data:`_ELEMENTWISE`) and stopping at, and including, each Conv;
+    a Concat, a graph input or any other op ends a branch (so the walk never reaches the trunk)."""
     producer = {o: n for n in model.graph.node for o in n.output}
-    names = []
-    for out in model.graph.output:
-        n = producer.get(out.name)
-        while n is not None and n.op_type in _PASS_THROUGH:
-            n = producer.get(n.input[0])
-        if n is not None and n.op_type == "Conv":
-            names.append(n.name)
-    return names
+    seen: dict[str, None] = {}
+    todo = [producer[o.name] for o in model.graph.output if o.name in producer]
+    while todo:  # bounded: every node is visited once
+        n = todo.pop()
+        if n.name in seen or (n.op_type != "Conv" and n.op_type not in _ELEMENTWISE):
+            continue
+        seen[n.name] = None
+        if n.op_type != "Conv":
+            todo.extend(producer[i] for i in n.input if i in producer)
+    return list(seen)
 
 
 def quantize_int8(fp32_path: Path, int8_path: Path, calibration: Sequence[Feeds], meta: dict[str, Any]) -> Path:
@@ -564,7 +572,7 @@ def quantize_int8(fp32_path: Path, int8_path: Path, calibration: Sequence[Feeds]
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
-        keep_float = output_convs(onnx.load(str(pre)))
+        keep_float = output_tail(onnx.load(str(pre)))
         quantize_static(str(pre), str(int8_path), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=keep_float)

@@ -47,7 +47,8 @@ dx, dy      (box centre − cell centre)   every covered cell points at its box'
             / cell / 2                   so the centre cell is read to the codec's 2 cm
 w, h, l     w / 5, h / 5, l / 10         as the paper
 sin, cos    sin θ, cos θ                 no jump at ±π (θ/π jumps from 1 to −1)
-s           score × coverage             the owner's value, as the paper
+score       the owner's score            its confidence in its box (dx, dy already say where
+                                         the box lies: the coverage would blur the score)
 sum         Σ score × coverage           evidence adds up when several peers report
                                          one car, instead of the larger one overwriting
 count       boxes covering the cell / 4  how many reports (peers) agree here
@@ -170,8 +171,8 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layo
 
     All boxes are rasterised at once; where several reach a cell, the largest ``s`` owns it, and
     of equal ones the first box (the order the boxes were given in). The ``"offset"`` layout's
-    ``sum`` and ``count`` add over every box that reaches the cell, and its box channels average
-    the owner's car over its reports (module docstring).
+    ``sum`` and ``count`` add over every box that reaches the cell, its box channels average
+    the owner's car over its reports, and its ``score`` is the owner's own score (module docstring).
     """
     n_ch = bobev_channels(layout)
     b = as_boxes(boxes_bev)
@@ -223,7 +224,7 @@ def rasterize_boxes(boxes_bev: ArrayLike, scores: ArrayLike, grid: BevGrid, layo
     flat[4, own_cell] = (mean[4] / 10.0).astype(np.float32)
     flat[5, own_cell] = np.sin(heading).astype(np.float32)
     flat[6, own_cell] = np.cos(heading).astype(np.float32)
-    flat[7, own_cell] = own_value
+    flat[7, own_cell] = sc[own_i].astype(np.float32)  # the owner's own score: its confidence, whatever it covers
     return out
 
 

@@ -255,12 +255,14 @@ def test_bobev_offset_layout_points_every_cell_at_its_box_and_adds_evidence():
         assert r[0, row, col] * 2 * GRID.cell_m + cx == pytest.approx(box[0, 0], abs=1e-5)
         assert r[1, row, col] * 2 * GRID.cell_m + cy == pytest.approx(box[0, 1], abs=1e-5)
         assert (r[5, row, col], r[6, row, col]) == pytest.approx((np.sin(0.4), np.cos(0.4)), abs=1e-6)
-    np.testing.assert_allclose(r[7], r[8])  # one box: the sum is its own value
+    assert np.all(r[7][r[9] > 0] == np.float32(0.8))  # every covered cell: the score the peer sent
+    paper = raster.rasterize_boxes(box, [0.8], GRID, layout="paper")
+    np.testing.assert_allclose(r[8], paper[4])  # one box: the sum is its own value (score x coverage)
     twice = raster.rasterize_boxes(np.concatenate([box, box + [0.1, 0, 0, 0, 0, 0, 0]]), [0.8, 0.6], GRID,
                                    layout="offset")
     c = tuple(cells[0])
     assert twice[9][c] == pytest.approx(2 / raster.COUNT_SCALE)  # two reports of one car add up
-    assert twice[8][c] > twice[7][c]
+    assert twice[8][c] > r[8][c] and twice[7][c] == np.float32(0.8)  # evidence adds; the larger value owns
     with pytest.raises(ValueError, match="unknown BoBEV layout"):
         raster.rasterize_boxes(box, [0.8], GRID, layout="nope")
 
@@ -277,7 +279,9 @@ def test_bobev_offset_layout_averages_the_reports_of_one_car_and_only_of_it():
     row, col = rc[0]
     cx, cy = GRID.cell_to_xy(np.array([row + 0.5, col + 0.5]))
     assert r[9, row, col] == pytest.approx(2 / raster.COUNT_SCALE)  # both reports reach the centre cell
-    wa, wb = r[7, row, col], r[8, row, col] - r[7, row, col]  # their values here: the owner's, the other's
+    wa = raster.rasterize_boxes(a[None], [0.9], GRID, layout="paper")[4, row, col]  # their values here
+    wb = raster.rasterize_boxes(b[None], [0.3], GRID, layout="paper")[4, row, col]
+    assert r[8, row, col] == pytest.approx(wa + wb, abs=1e-6) and r[7, row, col] == pytest.approx(0.9)  # a owns it
     mean_x = (wa * a[0] + wb * b[0]) / (wa + wb)
     assert r[0, row, col] * 2 * GRID.cell_m + cx == pytest.approx(mean_x, abs=1e-5)
     assert r[1, row, col] * 2 * GRID.cell_m + cy == pytest.approx(0.5, abs=1e-5)

@@ -102,6 +102,41 @@ def test_untrained_peer_box_path_blends_evenly_where_a_box_was_received():
     assert torch.equal(reg[0][:, ~covered], reg_none[0][:, ~covered])
 
 
+def test_peer_heat_path_moves_the_heat_towards_the_peers_score_only_where_a_box_was_received():
+    """Untrained, the heat path moves the fused logit sigmoid(-2) of the way to the peer's (its score times
+    the targets' Gaussian of the distance to the box's centre) at the cells the box covers, nowhere else;
+    with the gate open, the fused heat at the box's centre cell is the score the peer sent."""
+    from export.models import LifFusion, ModelConfig, PeerHeatPath
+
+    torch.manual_seed(0)
+    grid = BevGrid(-51.2, 51.2, -51.2, 51.2, 1.6)
+    fusion = LifFusion(ModelConfig(**SMALL), use_vpe=False, use_bobev=True, bobev_layout="offset").eval()
+    box = np.array([3.3, -7.1, 0.9, 4.5, 1.9, 1.5, 0.7])
+    rc, _ = grid.xy_to_cell(box[None, :2])
+    r, c = int(rc[0, 0]), int(rc[0, 1])
+    bobev = _one_box_bobev(box, grid)
+    f = torch.rand(1, 16, 64, 64)
+    logit = lambda p: torch.log(p) - torch.log1p(-p)  # noqa: E731
+    with torch.no_grad():
+        heat_none, _ = fusion(f, torch.zeros(1, 1, 64, 64), torch.zeros_like(bobev))
+        heat, _ = fusion(f, torch.zeros(1, 1, 64, 64), bobev)
+        covered = bobev[0, -1] > 0
+        assert torch.equal(heat[0, 0][~covered], heat_none[0, 0][~covered])
+        moved = logit(heat[0, 0][covered]) - logit(heat_none[0, 0][covered])
+        assert torch.all(moved.abs() > 1e-4)
+        g = float(torch.sigmoid(torch.tensor(-2.0)))
+        path = PeerHeatPath(16, 10)
+        path.gate.bias.fill_(30.0)  # open
+        opened = torch.sigmoid(path(torch.rand(1, 16, 64, 64), bobev, torch.zeros(1, 1, 64, 64)))
+    sent = float(bobev[0, 7, r, c])  # the score the peer sent with its box
+    d2 = 4.0 * float(bobev[0, 0, r, c] ** 2 + bobev[0, 1, r, c] ** 2)
+    assert d2 < 0.5 and abs(sent - 0.8) < 1e-6
+    assert abs(float(opened[0, 0, r, c]) - sent * np.exp(-d2 / (2 * (5 / 6) ** 2))) < 1e-4
+    at = (heat_none[0, 0, r, c], heat[0, 0, r, c])
+    want = logit(at[0]) + g * (logit(opened[0, 0, r, c]) - logit(at[0]))
+    assert abs(float(logit(at[1]) - want)) < 1e-3
+
+
 def test_untrained_intermediate_fusion_is_the_single_agent_head():
     from export.baselines import IntermediateFusion
     from export.models import LifEncoder, ModelConfig
