@@ -31,6 +31,7 @@ leave tracks with kilometre-wide gates.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
@@ -140,16 +141,63 @@ class UavFrame:
         All parts must share sender sysid, ``t_capture_us`` and ``frame_seq``; missing parts are allowed (a
         lost packet only loses its boxes). The origin is the first part's. Raises ValueError otherwise.
         """
-        if not parts:
-            raise ValueError("UavFrame.from_parts needs at least one part")
+        return cls.batch_from_parts([parts])[0]
+
+    @classmethod
+    def batch_from_parts(cls, groups: Sequence[Sequence[_BoxesPartLike]]) -> list[UavFrame]:
+        """:meth:`from_parts` of each group (one UAV frame's parts), the values checked once over all of them:
+        the frames' boxes and scores are read-only views of one array for the instant (the station joins ~400
+        parts into ~200 frames per instant at 200 UAVs). Bad values go through the checking constructor frame by
+        frame, which raises the ValueError :meth:`from_parts` raises."""
+        heads = []
+        for parts in groups:
+            if not parts:
+                raise ValueError("UavFrame.from_parts needs at least one part")
+            h0 = parts[0].header
+            key0 = (h0.sender_sysid, h0.t_capture_us, h0.frame_seq)
+            for p in parts[1:]:
+                h = p.header
+                if (h.sender_sysid, h.t_capture_us, h.frame_seq) != key0:
+                    raise ValueError(f"parts of different frames: (sysid, t_capture_us, frame_seq) = {key0} and "
+                                     f"{(h.sender_sysid, h.t_capture_us, h.frame_seq)}")
+            heads.append(h0)
+        if not groups:
+            return []
+        box_arrays = [np.asarray(p.boxes_world, dtype=np.float64) for parts in groups for p in parts]
+        score_arrays = [np.asarray(p.scores, dtype=np.float64).reshape(-1) for parts in groups for p in parts]
+        try:
+            origins = np.array([h.origin_xy_world_m for h in heads], dtype=np.float64)
+        except (TypeError, ValueError):  # not pairs of numbers: the checking constructor names it
+            origins = np.zeros((0, 2))
+        ok = (all(b.ndim == 2 and b.shape[1] == BOX_DIM and len(b) == len(s)
+                  for b, s in zip(box_arrays, score_arrays, strict=True))
+              and all(type(h.sender_sysid) is int and 1 <= h.sender_sysid <= 255 and type(h.t_capture_us) is int
+                      and h.t_capture_us >= 0 for h in heads) and origins.shape == (len(heads), 2))
+        if ok:
+            boxes, scores = np.concatenate(box_arrays), np.concatenate(score_arrays)
+            ok = bool(np.isfinite(boxes).all() and np.isfinite(scores).all() and (boxes[:, 3:6] > 0).all()
+                      and np.isfinite(origins).all())
+        if not ok:
+            return [cls._checked_from_parts(parts) for parts in groups]
+        boxes.setflags(write=False)
+        scores.setflags(write=False)
+        ends = np.cumsum([sum(len(p.scores) for p in parts) for parts in groups]).tolist()
+        out = []
+        new = object.__new__
+        start = 0
+        for h, (ox, oy), end in zip(heads, origins.tolist(), ends, strict=True):
+            f = new(cls)
+            # what the frozen dataclass's own __init__ stores for these checked values, in one step
+            f.__dict__.update(sysid=h.sender_sysid, t_capture_us=h.t_capture_us, origin_xy_world_m=(ox, oy),
+                              boxes_world=boxes[start:end], scores=scores[start:end])
+            out.append(f)
+            start = end
+        return out
+
+    @classmethod
+    def _checked_from_parts(cls, parts: Sequence[_BoxesPartLike]) -> UavFrame:
+        """One frame through the checking constructor (ValueError naming what is wrong)."""
         h0 = parts[0].header
-        for p in parts[1:]:
-            h = p.header
-            if (h.sender_sysid, h.t_capture_us, h.frame_seq) != (h0.sender_sysid, h0.t_capture_us, h0.frame_seq):
-                raise ValueError(
-                    f"parts of different frames: (sysid, t_capture_us, frame_seq) = "
-                    f"{(h0.sender_sysid, h0.t_capture_us, h0.frame_seq)} and "
-                    f"{(h.sender_sysid, h.t_capture_us, h.frame_seq)}")
         boxes = np.concatenate([as_boxes(p.boxes_world) for p in parts])
         scores = np.concatenate([np.asarray(p.scores, dtype=np.float64).reshape(-1) for p in parts])
         return cls(h0.sender_sysid, h0.t_capture_us, tuple(h0.origin_xy_world_m), boxes, scores)
@@ -183,26 +231,17 @@ class AggObject:
         object.__setattr__(self, "seen_by", tuple(_check_sysid(s, "AggObject.seen_by") for s in self.seen_by))
 
     @classmethod
-    def _from_table(cls, tb: _TrackTable) -> list[AggObject]:
-        """One object per (validated) tracker row, without re-checking each one: boxes and velocities are copied
-        once into read-only arrays whose rows the objects hold. A non-finite velocity (the only value the tracker
-        computes) goes through the checking constructor, which raises as before."""
-        if not len(tb):
-            return []
-        rows = zip(tb.ids.tolist(), tb.score.tolist(), tb.seen, tb.age.tolist(), tb.hits.tolist(), strict=True)
-        if not np.all(np.isfinite(tb.vel)):
-            return [cls(i, b, s, sb, v, a, h) for (i, s, sb, a, h), b, v in zip(rows, tb.box, tb.vel, strict=True)]
-        boxes = np.array(tb.box, dtype=np.float64)
-        vels = np.array(tb.vel, dtype=np.float64)
-        boxes.setflags(write=False)
-        vels.setflags(write=False)
+    def _of_rows(cls, ids: NDArray[np.int64], boxes: F64, scores: F64, seen: Sequence[tuple[int, ...]], vel: F64,
+                 age: NDArray[np.int64], hits: NDArray[np.int64]) -> list[AggObject]:
+        """One object per row of checked columns (an :class:`AggregatedFrame`'s), without re-checking each one: the
+        objects hold rows of the read-only ``boxes`` (N, 7) and ``vel`` (N, 2)."""
         out = []
         new = object.__new__
-        for (i, s, sb, a, h), b, v in zip(rows, boxes, vels, strict=True):
+        for i, b, s, sb, v, a, h in zip(ids.tolist(), boxes, scores.tolist(), seen, vel, age.tolist(), hits.tolist(),
+                                        strict=True):
             o = new(cls)
             # what the frozen dataclass's own __init__ stores, in one step (it sets the same instance dict)
-            o.__dict__.update(track_id=i, box_world=b, score=s, seen_by=tuple(sb), velocity_xy_m_s=v, age_frames=a,
-                              hits=h)
+            o.__dict__.update(track_id=i, box_world=b, score=s, seen_by=sb, velocity_xy_m_s=v, age_frames=a, hits=h)
             out.append(o)
         return out
 
@@ -223,15 +262,95 @@ class AggObject:
             raise ValueError(f"bad AggObject dict: {e!r}") from None
 
 
-@dataclass(frozen=True, eq=False)
 class AggregatedFrame:
     """The ground station's world picture at ``t_us``: tracked objects, the UAVs that contributed
-    (sysids ascending) and how many boxes they sent (before the ``min_score`` cut)."""
+    (sysids ascending) and how many boxes they sent (before the ``min_score`` cut).
 
-    t_us: int
-    objects: tuple[AggObject, ...]
-    uavs: tuple[int, ...]
-    n_input_boxes: int
+    The objects are held as read-only columns, one row per object in the tracker's report order (by track id):
+    ``track_ids`` (N,), ``boxes_world`` (N, 7), ``scores`` (N,), ``seen_by`` (N tuples of sysids),
+    ``velocities_xy_m_s`` (N, 2), ``ages`` (N,), ``hits`` (N,) -- what the station stores and draws, without an
+    object per row (~4,000 per instant at 200 UAVs). :attr:`objects` makes the :class:`AggObject` of each row
+    the first time it is asked for. Built from ``objects`` (the constructor) or from checked columns
+    (:meth:`_of_columns`, the aggregator's).
+    """
+
+    __slots__ = ("_objects", "ages", "boxes_world", "hits", "n_input_boxes", "scores", "seen_by", "t_us",
+                 "track_ids", "uavs", "velocities_xy_m_s")
+
+    def __init__(self, t_us: int, objects: Sequence[AggObject], uavs: tuple[int, ...], n_input_boxes: int) -> None:
+        objs = tuple(objects)
+        for o in objs:
+            if not isinstance(o, AggObject):
+                raise ValueError(f"AggregatedFrame objects must be AggObject, got {type(o).__name__}")
+        i64 = np.int64
+        self._set(t_us, np.array([o.track_id for o in objs], dtype=i64),
+                  np.array([o.box_world for o in objs], dtype=np.float64).reshape(-1, BOX_DIM),
+                  np.array([o.score for o in objs], dtype=np.float64), [o.seen_by for o in objs],
+                  np.array([o.velocity_xy_m_s for o in objs], dtype=np.float64).reshape(-1, 2),
+                  np.array([o.age_frames for o in objs], dtype=i64), np.array([o.hits for o in objs], dtype=i64),
+                  uavs, n_input_boxes, objs)
+
+    def _set(self, t_us: int, ids: NDArray[np.int64], boxes: F64, scores: F64, seen: list[tuple[int, ...]],
+             vel: F64, age: NDArray[np.int64], hits: NDArray[np.int64], uavs: tuple[int, ...], n_input_boxes: int,
+             objects: tuple[AggObject, ...] | None) -> None:
+        for a in (ids, boxes, scores, vel, age, hits):
+            a.setflags(write=False)
+        put = object.__setattr__
+        for name, value in (("t_us", t_us), ("track_ids", ids), ("boxes_world", boxes), ("scores", scores),
+                            ("seen_by", tuple(seen)), ("velocities_xy_m_s", vel), ("ages", age), ("hits", hits),
+                            ("uavs", uavs), ("n_input_boxes", n_input_boxes), ("_objects", objects)):
+            put(self, name, value)
+
+    @classmethod
+    def _of_columns(cls, t_us: int, ids: NDArray[np.int64], boxes: F64, scores: F64, seen: list[tuple[int, ...]],
+                    vel: F64, age: NDArray[np.int64], hits: NDArray[np.int64], uavs: tuple[int, ...],
+                    n_input_boxes: int) -> AggregatedFrame:
+        """A frame of columns whose values are already checked (the tracker's report); the arrays become the
+        frame's (read-only): the caller hands them over. A non-finite velocity -- the one value the tracker
+        computes -- raises the checking constructor's ValueError."""
+        if not np.isfinite(vel).all():
+            k = int(np.argmax(~np.isfinite(vel).all(axis=1)))
+            AggObject(int(ids[k]), boxes[k], float(scores[k]), seen[k], vel[k], int(age[k]), int(hits[k]))
+        f = object.__new__(cls)
+        f._set(t_us, ids, boxes, scores, seen, vel, age, hits, uavs, n_input_boxes, None)
+        return f
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"AggregatedFrame is immutable (setting {name!r})")
+
+    def __reduce__(self) -> tuple[Any, ...]:  # pickle / copy: rebuilt from its columns
+        return (AggregatedFrame._of_columns, (self.t_us, self.track_ids, self.boxes_world, self.scores,
+                                              list(self.seen_by), self.velocities_xy_m_s, self.ages, self.hits,
+                                              self.uavs, self.n_input_boxes))
+
+    @property
+    def objects(self) -> tuple[AggObject, ...]:
+        """The objects, one :class:`AggObject` per row (made once, on first use)."""
+        if self._objects is None:
+            object.__setattr__(self, "_objects", tuple(AggObject._of_rows(
+                self.track_ids, self.boxes_world, self.scores, self.seen_by, self.velocities_xy_m_s, self.ages,
+                self.hits)))
+        return self._objects
+
+    def __len__(self) -> int:
+        """The number of objects."""
+        return len(self.track_ids)
+
+    def take(self, rows: NDArray[np.int64]) -> AggregatedFrame:
+        """The frame with only the objects of ``rows`` (indices, in the order given)."""
+        idx = np.asarray(rows, dtype=np.int64).reshape(-1)
+        seen = self.seen_by
+        return self._of_columns(self.t_us, self.track_ids[idx], self.boxes_world[idx], self.scores[idx],
+                                [seen[i] for i in idx.tolist()], self.velocities_xy_m_s[idx], self.ages[idx],
+                                self.hits[idx], self.uavs, self.n_input_boxes)
+
+    def with_track_ids(self, track_ids: NDArray[np.int64]) -> AggregatedFrame:
+        """The frame with its objects named ``track_ids`` (N,), row for row (a shard adopting a neighbour's ids)."""
+        ids = np.array(track_ids, dtype=np.int64).reshape(-1)
+        if ids.shape != self.track_ids.shape:
+            raise ValueError(f"with_track_ids needs {len(self.track_ids)} ids, got {len(ids)}")
+        return self._of_columns(self.t_us, ids, self.boxes_world, self.scores, list(self.seen_by),
+                                self.velocities_xy_m_s, self.ages, self.hits, self.uavs, self.n_input_boxes)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict."""
@@ -246,6 +365,10 @@ class AggregatedFrame:
                        tuple(int(u) for u in d["uavs"]), int(d["n_input_boxes"]))
         except (KeyError, TypeError) as e:
             raise ValueError(f"bad AggregatedFrame dict: {e!r}") from None
+
+    def __repr__(self) -> str:
+        return (f"AggregatedFrame(t_us={self.t_us}, {len(self)} objects, uavs={self.uavs}, "
+                f"n_input_boxes={self.n_input_boxes})")
 
 
 # --- merging --------------------------------------------------------------------------------------------------
@@ -298,13 +421,13 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
         return empty
     boxes = np.concatenate([f.boxes_world for f in frames])
     scores = np.concatenate([f.scores for f in frames])
-    sysids = np.concatenate([np.full(len(f.scores), f.sysid, dtype=np.int64) for f in frames])
+    sysids = np.repeat(np.array([f.sysid for f in frames], dtype=np.int64), [len(f.scores) for f in frames])
     keep = scores >= min_score
     boxes, scores, sysids = boxes[keep], scores[keep], sysids[keep]
     if len(boxes) == 0:
         return empty
     out, out_s, members = weighted_merge(boxes, scores, radius_m)
-    sizes = np.fromiter((len(m) for m in members), dtype=np.int64, count=len(members))
+    sizes = np.array(list(map(len, members)), dtype=np.int64)
     if np.any(sizes > 1):
         flat = np.concatenate(members)
         cl = np.repeat(np.arange(len(members)), sizes)
@@ -390,6 +513,14 @@ class _Track:
         return t
 
 
+_TABLE_FIELDS = ("ids", "box", "score", "seen", "vel", "t_us", "age", "hits", "misses")  # _TrackTable's, in order
+
+
+def _tuples(items: Sequence[tuple[int, ...]]) -> NDArray[np.object_]:
+    """(N,) object array of the tuples ``items`` (np.array would make a 2-D array of equal-length tuples)."""
+    return np.fromiter(items, dtype=object, count=len(items))
+
+
 @dataclass
 class _TrackTable:
     """Every live track of a :class:`Tracker`, one row each (a structure of arrays, so that an update at 100 UAVs
@@ -399,7 +530,7 @@ class _TrackTable:
     ids: NDArray[np.int64]
     box: F64  # (T, 7) last detection
     score: F64
-    seen: list[tuple[int, ...]]
+    seen: NDArray[np.object_]  # (T,) tuples of sysids (an object array: rows are taken in C, not in a loop)
     vel: F64  # (T, 2)
     t_us: NDArray[np.int64]  # time of the last detection
     age: NDArray[np.int64]
@@ -411,7 +542,7 @@ class _TrackTable:
         i64 = np.int64
         return cls(np.array([t.track_id for t in tracks], dtype=i64),
                    np.array([t.box_world for t in tracks], dtype=np.float64).reshape(-1, BOX_DIM),
-                   np.array([t.score for t in tracks], dtype=np.float64), [tuple(t.seen_by) for t in tracks],
+                   np.array([t.score for t in tracks], dtype=np.float64), _tuples([tuple(t.seen_by) for t in tracks]),
                    np.array([t.velocity_xy_m_s for t in tracks], dtype=np.float64).reshape(-1, 2),
                    np.array([t.t_us for t in tracks], dtype=i64), np.array([t.age_frames for t in tracks], dtype=i64),
                    np.array([t.hits for t in tracks], dtype=i64), np.array([t.misses for t in tracks], dtype=i64))
@@ -420,17 +551,12 @@ class _TrackTable:
         return len(self.ids)
 
     def take(self, idx: NDArray[np.int64]) -> _TrackTable:
-        seen = self.seen
-        return _TrackTable(self.ids[idx], self.box[idx], self.score[idx], [seen[i] for i in idx.tolist()],
+        return _TrackTable(self.ids[idx], self.box[idx], self.score[idx], self.seen[idx],
                            self.vel[idx], self.t_us[idx], self.age[idx], self.hits[idx], self.misses[idx])
 
     def then(self, other: _TrackTable) -> _TrackTable:
         """These rows followed by ``other``'s."""
-        return _TrackTable(*(np.concatenate([a, b]) if isinstance(a, np.ndarray) else a + b
-                             for a, b in ((self.ids, other.ids), (self.box, other.box), (self.score, other.score),
-                                          (self.seen, other.seen), (self.vel, other.vel), (self.t_us, other.t_us),
-                                          (self.age, other.age), (self.hits, other.hits),
-                                          (self.misses, other.misses))))
+        return _TrackTable(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in _TABLE_FIELDS))
 
     def to_dicts(self) -> list[dict[str, Any]]:
         """What ``[_Track.to_dict() ...]`` gives for these rows (the same keys, order and Python values)."""
@@ -522,7 +648,9 @@ class Tracker:
         ``t_us`` older than the last update raises ValueError and changes nothing (the station drops the
         frame); an equal ``t_us`` is accepted (dt = 0). Bad detections raise ValueError, also unchanged.
         """
-        return self._update_arrays(t_us, *_detection_arrays(merged))
+        rep = self._update_arrays(t_us, *_detection_arrays(merged))
+        return list(AggregatedFrame._of_columns(t_us, rep.ids, rep.box, rep.score, rep.seen.tolist(), rep.vel, rep.age,
+                                                rep.hits, (), 0).objects)
 
     def _check_t(self, t_us: Any) -> int:
         t_us = _check_time_us(t_us, "t_us")
@@ -531,14 +659,15 @@ class Tracker:
                              f"than the last update ({self._last_t_us}); drop this frame")
         return t_us
 
-    def _update_arrays(self, t_us: int, boxes: F64, scores: F64, seen: list[tuple[int, ...]]) -> list[AggObject]:
+    def _update_arrays(self, t_us: int, boxes: F64, scores: F64, seen: list[tuple[int, ...]]) -> _TrackTable:
         """:meth:`update` with the detections as arrays (what :func:`_merge_arrays` gives): boxes (D, 7), scores
-        (D,), seen_by per detection. The one check of their values, then the update proper."""
+        (D,), seen_by per detection. The one check of their values, then the update proper; the reported rows
+        (fresh arrays: the caller may keep them)."""
         t_us = self._check_t(t_us)
         _check_detection_values(boxes, scores)
         return self._advance(t_us, boxes, scores, seen)
 
-    def _advance(self, t_us: int, det_boxes: F64, det_scores: F64, seen_by: list[tuple[int, ...]]) -> list[AggObject]:
+    def _advance(self, t_us: int, det_boxes: F64, det_scores: F64, seen_by: list[tuple[int, ...]]) -> _TrackTable:
         """The update proper, with checked ``t_us`` and detections. Vectorised over all tracks with the per-track
         formulas, so the values are those of a per-track loop: predict, gate, pairs closest first (ties: track id,
         then detection index) taken greedily, the exponential velocity filter, new tracks for the detections
@@ -551,7 +680,6 @@ class Tracker:
         det_xy = det_boxes[:, :2]
         dt_s = (t_us - lv.t_us) * 1e-6
         matched = np.full(n, -1, dtype=np.int64)  # live row -> its detection
-        used: set[int] = set()
         if n and n_det:
             speed = np.where(lv.hits > 1, self.speed_allowance_m_s, self.new_track_speed_m_s)
             gate = self.gate_m + speed * dt_s
@@ -562,7 +690,13 @@ class Tracker:
             # weak box the car's detection; within a round, closest pairs first
             weak = (det_scores[di] < self.first_score) | (lv.score[ti] < self.first_score)
             order = np.lexsort((di, lv.ids[ti], dist, weak))
+            # a pair whose track and detection are in no other pair is taken whatever the order: only the pairs
+            # that share a side go through the greedy loop (most pairs at 5 m between cars share none)
+            alone = (np.bincount(ti, minlength=n)[ti] == 1) & (np.bincount(di, minlength=n_det)[di] == 1)
+            matched[ti[alone]] = di[alone]
+            order = order[~alone[order]]
             assigned: dict[int, int] = {}
+            used: set[int] = set()
             for t, d in zip(ti[order].tolist(), di[order].tolist(), strict=True):
                 if t in assigned or d in used:
                     continue
@@ -589,14 +723,16 @@ class Tracker:
             box[go[back], YAW] = _wrap(box[go[back], YAW] + np.pi)
         score = lv.score.copy()
         score[mi] = det_scores[dm]
-        seen = list(lv.seen)
-        for i, d in zip(mi.tolist(), dm.tolist(), strict=True):
-            seen[i] = seen_by[d]
+        det_seen = _tuples(seen_by)
+        seen = lv.seen.copy()
+        seen[mi] = det_seen[dm]
         t_new = lv.t_us.copy()
         t_new[mi] = t_us
         misses = np.where(m, 0, lv.misses + 1)
         upd = _TrackTable(lv.ids, box, score, seen, vel, t_new, lv.age + 1, lv.hits + m, misses)
-        fresh = np.array([d for d in range(n_det) if d not in used], dtype=np.int64)
+        free = np.ones(n_det, dtype=bool)
+        free[dm] = False
+        fresh = np.flatnonzero(free)
         k = len(fresh)
         ones = np.ones(k, dtype=np.int64)
         if self.id_source is not None and k:
@@ -609,13 +745,13 @@ class Tracker:
             new_ids = self._next_id + np.arange(k, dtype=np.int64)
             self._next_id += k
         born = _TrackTable(new_ids, det_boxes[fresh], det_scores[fresh],
-                           [seen_by[d] for d in fresh.tolist()], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
+                           det_seen[fresh], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
                            ones, ones.copy(), np.zeros(k, dtype=np.int64))
         self._tracks = upd.take(np.flatnonzero(m | (misses <= self.max_misses))).then(born)
         self._last_t_us = t_us
         rep = upd.take(mi).then(born)
         rep = rep.take(np.argsort(rep.ids, kind="stable"))
-        return AggObject._from_table(rep.take(np.flatnonzero(rep.hits >= self.min_hits)))
+        return rep.take(np.flatnonzero(rep.hits >= self.min_hits))
 
     def state(self) -> dict[str, Any]:
         """The whole tracker as a plain JSON-able dict (parameters, id counter, last time, live tracks)."""
@@ -676,16 +812,22 @@ class Aggregator:
         # (x_min, x_max, y_min, y_max), half-open, world metres: merged objects centred outside are not tracked
         # (a shard's core and its handover band: gcs.shards); None = everywhere
         self.area = area
+        self.stage_ms: dict[str, float] = {}  # CPU ms of the last aggregate's steps (lif bench gcs --instant-costs)
 
     def aggregate(self, t_us: int, frames: Sequence[UavFrame]) -> AggregatedFrame:
         """Merge and track the frames of instant ``t_us`` (Unix µs). Out-of-order ``t_us`` -> ValueError,
-        and the tracker is unchanged."""
+        and the tracker is unchanged. :attr:`stage_ms` says what the merge and the track took (CPU ms)."""
+        c0 = time.thread_time()
         boxes, scores, seen = _merge_arrays(frames, self.radius_m, self.min_score)
         if self.area is not None and len(boxes):
             x0, x1, y0, y1 = self.area
             x, y = boxes[:, 0], boxes[:, 1]
             keep = np.flatnonzero((x >= x0) & (x < x1) & (y >= y0) & (y < y1))
             boxes, scores, seen = boxes[keep], scores[keep], [seen[i] for i in keep.tolist()]
-        objects = self.tracker._update_arrays(t_us, boxes, scores, seen)  # = tracker.update(t_us, merge_views(...))
-        return AggregatedFrame(int(t_us), tuple(objects), tuple(sorted({f.sysid for f in frames})),
-                               int(sum(len(f.scores) for f in frames)))
+        c1 = time.thread_time()
+        rep = self.tracker._update_arrays(t_us, boxes, scores, seen)  # = tracker.update(t_us, merge_views(...))
+        agg = AggregatedFrame._of_columns(int(t_us), rep.ids, rep.box, rep.score, rep.seen.tolist(), rep.vel, rep.age,
+                                          rep.hits, tuple(sorted({f.sysid for f in frames})),
+                                          int(sum(len(f.scores) for f in frames)))
+        self.stage_ms = {"merge": 1e3 * (c1 - c0), "track": 1e3 * (time.thread_time() - c1)}
+        return agg

@@ -41,13 +41,13 @@ import time
 import tomllib
 import urllib.parse
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gcs.aggregate import AggObject, AggregatedFrame, Tracker
+from gcs.aggregate import AggregatedFrame, Tracker
 from gcs.store import HandoverRow, Store, StoreError
 from lifcore.errors import LifError
 
@@ -285,21 +285,22 @@ class ShardRole:
         objects and handover rows hold, matched by centre (the replay computes the same boxes), then the owned
         objects are kept as :meth:`resolve` kept them. The neighbours' rows are not read again: they may hold
         more now than then, and the stored ids already say what they gave."""
-        objs = list(agg.objects)
-        xy = np.array([o.box_world[:2] for o in objs], dtype=np.float64).reshape(-1, 2)
+        ids = agg.track_ids.tolist()
+        xy = agg.boxes_world[:, :2]
         stored = {o.track_id: (o.x, o.y) for o in store.objects_of(frame_id)}
         stored.update((r[1], (r[2], r[3])) for r in store.handover_rows(agg.t_us, agg.t_us, self.track_area.bbox))
         mapping: dict[int, int] = {}
-        if len(objs) and stored:
+        if len(ids) and stored:
             sxy = np.array(list(stored.values()), dtype=np.float64)
             d = np.hypot(xy[:, None, 0] - sxy[None, :, 0], xy[:, None, 1] - sxy[None, :, 1])  # (N, S)
             for j, tid in enumerate(stored):
                 i = int(np.argmin(d[:, j]))
-                if d[i, j] <= REPLAY_MATCH_M and objs[i].track_id != tid:
-                    mapping[objs[i].track_id] = tid
+                if d[i, j] <= REPLAY_MATCH_M and ids[i] != tid:
+                    mapping[ids[i]] = tid
         done = tracker.relabel(mapping) if mapping else {}
-        objs = [replace(o, track_id=done[o.track_id]) if o.track_id in done else o for o in objs]
-        return self._keep_owned(agg, objs, xy)
+        if done:
+            agg = agg.with_track_ids(np.array([done.get(i, i) for i in ids], dtype=np.int64))
+        return self._keep_owned(agg)
 
     def _store(self, spec: ShardSpec, now: bool = False) -> Store | None:
         """The neighbour's store, opened on first use; None while it cannot be (not started yet), looked for again
@@ -330,16 +331,16 @@ class ShardRole:
         """Name this instant's tracks as the neighbours do (module docstring), then keep the owned objects; the
         handover rows to commit with the instant."""
         t = agg.t_us
-        objs = list(agg.objects)
-        xy = np.array([o.box_world[:2] for o in objs], dtype=np.float64).reshape(-1, 2)
+        ids = agg.track_ids.tolist()
+        xy = agg.boxes_world[:, :2]
         own = self.spec.core.contains(xy)
         taken: dict[int, int] = {}  # object index -> id
         for nb in self.neighbours:
             cand = np.flatnonzero(nb.core.contains(xy))  # in its core: the owner's rows name them
             # in our core near it (none of cand, so the owner pass below takes none of these)
             entering = np.flatnonzero(own & nb.core.grown(self.layout.handover_m).contains(xy))
-            entering = np.array([i for i in entering.tolist() if i not in taken and objs[i].track_id not in
-                                 self._owned], dtype=np.int64)
+            entering = np.array([i for i in entering.tolist() if i not in taken and ids[i] not in self._owned],
+                                dtype=np.int64)
             if not len(cand) and not len(entering):
                 continue  # nothing here that its rows could name
             # an entering object is stored under the name given now: look for a neighbour store not open yet
@@ -358,28 +359,31 @@ class ShardRole:
                 cands = [r for r in latest.values() if r[6] == owned_pass]
                 for i, tid in match_rows(t, xy[left], cands):
                     taken[int(left[i])] = tid
-        mapping = {objs[i].track_id: tid for i, tid in taken.items() if objs[i].track_id != tid}
+        mapping = {ids[i]: tid for i, tid in taken.items() if ids[i] != tid}
         if mapping:
             done = tracker.relabel(mapping)
             self.counters["handover_adopted"] += len(done)
             self.counters["handover_conflicts"] += len(mapping) - len(done)
-            objs = [replace(o, track_id=done[o.track_id]) if o.track_id in done else o for o in objs]
+            if done:
+                agg = agg.with_track_ids(np.array([done.get(i, i) for i in ids], dtype=np.int64))
         bands = [nb.core.grown(self.layout.handover_m).contains(xy) for nb in self.neighbours]
-        in_band = np.logical_or.reduce(bands) if bands else np.zeros(len(objs), dtype=bool)
-        rows = [HandoverRow(o.track_id, float(o.box_world[0]), float(o.box_world[1]), float(o.velocity_xy_m_s[0]),
-                            float(o.velocity_xy_m_s[1]), bool(own[i]))
-                for i, o in enumerate(objs) if in_band[i]]
-        return self._keep_owned(agg, objs, xy), rows
+        band = np.flatnonzero(np.logical_or.reduce(bands)) if bands else np.zeros(0, dtype=np.int64)
+        # the few objects near a border, one row each, from the columns
+        rows = [HandoverRow(tid, x, y, vx, vy, o)
+                for tid, (x, y), (vx, vy), o in zip(agg.track_ids[band].tolist(), agg.boxes_world[band, :2].tolist(),
+                                                    agg.velocities_xy_m_s[band].tolist(), own[band].tolist(),
+                                                    strict=True)]
+        return self._keep_owned(agg), rows
 
-    def _keep_owned(self, agg: AggregatedFrame, objs: list[AggObject], xy: np.ndarray) -> AggregatedFrame:
-        """The instant with only the objects (named as they are stored) whose centres ``xy`` lie in the core, by
-        track id, remembered as owned at this instant."""
-        own = self.spec.core.contains(xy)
-        kept: tuple[AggObject, ...] = tuple(sorted((o for i, o in enumerate(objs) if own[i]),
-                                                   key=lambda o: o.track_id))
+    def _keep_owned(self, agg: AggregatedFrame) -> AggregatedFrame:
+        """The instant with only the objects (named as they are stored) whose centres lie in the core, by track id,
+        remembered as owned at this instant."""
+        keep = np.flatnonzero(self.spec.core.contains(agg.boxes_world[:, :2]))
+        kept = agg.take(keep[np.argsort(agg.track_ids[keep], kind="stable")])
         horizon = agg.t_us - int(BIRTH_WINDOW_S * 1e6)
-        self._owned = {k: v for k, v in self._owned.items() if v >= horizon} | {o.track_id: agg.t_us for o in kept}
-        return AggregatedFrame(agg.t_us, kept, agg.uavs, agg.n_input_boxes)
+        self._owned = {k: v for k, v in self._owned.items() if v >= horizon} | dict.fromkeys(kept.track_ids.tolist(),
+                                                                                            agg.t_us)
+        return kept
 
     def remote_objects(self, min_score: float) -> list[dict[str, Any]]:
         """The neighbours' owned objects of their newest instants, for the live page (refreshed at most every

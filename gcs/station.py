@@ -40,7 +40,7 @@ import numpy as np
 
 from gcs.aggregate import DISPLAY_MIN_SCORE, AggregatedFrame, Aggregator, Tracker, UavFrame
 from gcs.shards import ShardRole
-from gcs.store import HandoverRow, MessageRow, ObjectRow, StatusRow, Store, StoreError
+from gcs.store import HandoverRow, MessageRow, ObjectColumns, StatusRow, Store, StoreError
 from lifcore.clock import now_us
 from lifcore.errors import LifError
 from lifcore.geodesy import DEFAULT_ORIGIN, GeoOrigin
@@ -176,6 +176,7 @@ class GroundStation:
         self.last_frame: AggregatedFrame | None = None
         self.history: deque[AggregatedFrame] = deque(maxlen=32)  # the latest instants (the store has them all)
         self.trails: dict[int, deque] = {}
+        self.stage_ms: dict[str, float] = {}  # CPU ms of the last commit's steps (lif bench gcs --instant-costs)
         self.decode_rejects = codec.RejectCounters()
         # per-source budgets for the checking work (a flooding source cannot starve the UAVs: lifcore.mavlink.admission)
         self.budgets = SourceBudgets()
@@ -222,9 +223,9 @@ class GroundStation:
             if self.shard is not None:
                 agg = self.shard.replay(agg, tracker, store, frame.id)
             stored = [o.track_id for o in store.objects_of(frame.id)]
-            if [o.track_id for o in agg.objects] != stored:
+            if agg.track_ids.tolist() != stored:
                 raise ResumeError(f"{store.path}: replaying frame {frame.id} (t_us={frame.t_us}) after the snapshot "
-                                  f"of frame {after_id} gives track ids {[o.track_id for o in agg.objects][:8]}..., "
+                                  f"of frame {after_id} gives track ids {agg.track_ids[:8].tolist()}..., "
                                   f"the store holds {stored[:8]}...: not resuming with different track ids (was "
                                   "it written with other aggregator settings?)")
             self.last_t_us = frame.t_us
@@ -356,32 +357,37 @@ class GroundStation:
         return out
 
     def _commit(self, slot: _Slot) -> AggregatedFrame:
-        frames = []
+        c0 = time.thread_time()
+        groups, keys = [], []
         for f in slot.frames:  # by (sysid, t_capture_us, frame_seq); a missing part only loses its boxes
-            frame = UavFrame.from_parts([part for _, part, _ in f.parts_of()])
+            groups.append([part for _, part, _ in f.parts_of()])
+            keys.append((f.key.sender_sysid, f.complete))
+        frames = []
+        for frame, (sysid, complete) in zip(UavFrame.batch_from_parts(groups), keys, strict=True):
             if self.shard is not None and not self.shard.hears(frame.origin_xy_world_m):
                 self.counters["outside_area_frames"] += 1  # a UAV too far away to report on this shard's core
                 continue
             frames.append(frame)
-            self.uavs[f.key.sender_sysid].frames += 1
-            if not f.complete:
+            self.uavs[sysid].frames += 1
+            if not complete:
                 self.counters["incomplete_frames"] += 1
+        c1 = time.thread_time()
         agg = self.aggregator.aggregate(slot.t_us, frames)
+        c2 = time.thread_time()
         handover: list[HandoverRow] = []
         if self.shard is not None:  # the neighbours' ids for the objects they had, then only the owned objects
             agg, handover = self.shard.resolve(agg, self.aggregator.tracker)
-        # the instant's objects as arrays, once: the object rows and the trails read them
-        ids = [o.track_id for o in agg.objects]
-        boxes = np.array([o.box_world for o in agg.objects], dtype=np.float64).reshape(-1, 7)
-        scores = [o.score for o in agg.objects]
+        c3 = c4 = time.thread_time()
         if self.store is not None:
             self.save_snapshot()  # one still waiting goes first: the snapshots stay in frame order
-            objs = ObjectRow.from_arrays(ids, boxes, scores, [o.seen_by for o in agg.objects],
-                                         [o.velocity_xy_m_s for o in agg.objects])
+            c3 = time.thread_time()
+            objs = ObjectColumns.of_arrays(agg.track_ids, agg.boxes_world, agg.scores, agg.seen_by,
+                                           agg.velocities_xy_m_s)
             # the signing marks go in the same transaction: every message and status in it was accepted before
             # now, so its timestamp is <= its stream's mark. A crash between commits loses only frames accepted
             # since the last one, whose rows were lost with them: a replay of those stores them once, not twice.
             marks = self.link.verifier.unsaved_streams()
+            c4 = time.thread_time()
             fid = self.store.commit_frame(slot.rows(), slot.t_us, objs, agg.uavs, None, self.statuses, marks,
                                           handover)
             self.link.verifier.mark_saved(marks)
@@ -390,23 +396,33 @@ class GroundStation:
             if self._since_snapshot >= self.snapshot_every:  # the state now; written when nothing waits
                 self._pending_snapshot = (fid, self.aggregator.tracker.state())
                 self._since_snapshot = 0
+        c5 = time.thread_time()
         self.last_t_us = slot.t_us
         self.last_frame = agg
         self.history.append(agg)
-        trails, min_score = self.trails, self.display_min_score
-        live_ids = set()
-        for tid, (x, y), score in zip(ids, boxes[:, :2].tolist(), scores, strict=True):
-            if score < min_score:
-                continue
-            live_ids.add(tid)
-            trail = trails.get(tid)
-            if trail is None:
-                trail = trails[tid] = deque(maxlen=TRAIL_POINTS)
-            trail.append((round(x, 2), round(y, 2)))
-        for tid in [t for t in self.trails if t not in live_ids]:
-            del self.trails[tid]
+        self._add_trails(agg)
         self.counters["frames"] += 1
+        c6 = time.thread_time()
+        self.stage_ms = {"join": 1e3 * (c1 - c0), **self.aggregator.stage_ms, "shard": 1e3 * (c3 - c2),
+                         "rows": 1e3 * (c4 - c3), "store": 1e3 * (c5 - c4), "trails": 1e3 * (c6 - c5)}
         return agg
+
+    def _add_trails(self, agg: AggregatedFrame) -> None:
+        """Append the instant's displayed objects (score >= display_min_score) to their trails (centres rounded to
+        1 cm, as ``round(x, 2)``); trails of tracks not displayed now end."""
+        keep = np.flatnonzero(agg.scores >= self.display_min_score)
+        xy = round_cm(agg.boxes_world[keep, :2])
+        trails = self.trails
+        live_ids = agg.track_ids[keep].tolist()
+        live = set(live_ids)
+        new = live - trails.keys()
+        for tid in filter(new.__contains__, live_ids) if new else ():  # in the objects' order, as the page lists them
+            trails[tid] = deque(maxlen=TRAIL_POINTS)
+        # one append per object, iterated in C (~4,000 per instant at 200 UAVs)
+        deque(map(deque.append, map(trails.__getitem__, live_ids), map(tuple, xy.tolist())), maxlen=0)
+        if len(trails) > len(live):  # tracks not displayed now
+            for tid in trails.keys() - live:
+                del trails[tid]
 
     # --- live ---------------------------------------------------------------------------------
 
@@ -414,10 +430,14 @@ class GroundStation:
         """The live page's state (schema: gcs.web)."""
         t = self.clock_us()
         agg = self.last_frame
-        objects = [] if agg is None else [
-            {"id": o.track_id, "x": float(o.box_world[0]), "y": float(o.box_world[1]), "l": float(o.box_world[3]),
-             "w": float(o.box_world[4]), "yaw": float(o.box_world[6]), "score": float(o.score),
-             "seen_by": list(o.seen_by)} for o in agg.objects if o.score >= self.display_min_score]
+        objects = []
+        if agg is not None:  # from the columns: no object per row
+            keep = np.flatnonzero(agg.scores >= self.display_min_score)
+            seen = agg.seen_by
+            objects = [{"id": i, "x": x, "y": y, "l": length, "w": w, "yaw": yaw, "score": s, "seen_by": list(seen[k])}
+                       for k, i, (x, y, _, length, w, _, yaw), s in
+                       zip(keep.tolist(), agg.track_ids[keep].tolist(), agg.boxes_world[keep].tolist(),
+                           agg.scores[keep].tolist(), strict=True)]
         if self.shard is not None:  # the swarm-wide picture: each neighbour's own objects (each object once)
             objects += self.shard.remote_objects(self.display_min_score)
         gt = []
@@ -517,4 +537,18 @@ def replay_frames(rows: list[MessageRow]) -> list[UavFrame]:
         if part is not None:
             h = part.header
             groups.setdefault((h.sender_sysid, h.t_capture_us, h.frame_seq), []).append(part)
-    return [UavFrame.from_parts(sorted(groups[k], key=lambda p: p.header.part_index)) for k in sorted(groups)]
+    return UavFrame.batch_from_parts([sorted(groups[k], key=lambda p: p.header.part_index) for k in sorted(groups)])
+
+
+def round_cm(xy_m: np.ndarray) -> np.ndarray:
+    """``round(v, 2)`` of every value (metres to the centimetre, half to even on the exact binary value, as Python
+    rounds), vectorised: ``rint(100 v) / 100`` is that wherever ``100 v`` is not within rounding error of a half
+    centimetre; those few values are rounded by Python."""
+    v = np.asarray(xy_m, dtype=np.float64)
+    scaled = v * 100.0
+    out = np.rint(scaled) / 100.0
+    # fl(100 v) is within 2^-52 |100 v| of 100 v: a margin of 1e-9 |100 v| (>= 1e-9) leaves no doubtful value out
+    near_half = np.abs(np.abs(scaled - np.floor(scaled)) - 0.5) <= 1e-9 * np.maximum(1.0, np.abs(scaled))
+    for idx in zip(*np.nonzero(near_half), strict=True):
+        out[idx] = round(float(v[idx]), 2)
+    return out

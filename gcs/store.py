@@ -52,6 +52,7 @@ import threading
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from itertools import repeat
 from numbers import Integral, Real
 from pathlib import Path
 from typing import Any, Self
@@ -64,11 +65,13 @@ from lifcore.errors import LifError
 
 __all__ = [
     "MIGRATIONS",
+    "OBJECT_FIELDS",
     "SCHEMA_VERSION",
     "FrameRecord",
     "GcsStore",
     "HandoverRow",
     "MessageRow",
+    "ObjectColumns",
     "ObjectRow",
     "SchemaVersionError",
     "StatusRow",
@@ -342,32 +345,75 @@ class ObjectRow:
     @classmethod
     def from_arrays(cls, track_ids: Sequence[int], boxes_world: Any, scores: Any, seen_by: Sequence[tuple[int, ...]],
                     velocity_xy_m_s: Any) -> list[ObjectRow]:
-        """The rows of N objects: track ids (N,), boxes (N, 7) ``[x, y, z, l, w, h, yaw]``, scores (N,), seen_by
-        (N tuples of sysids), velocities (N, 2) m/s -- the rows ``ObjectRow(...)`` makes one at a time, with the
-        values checked once over the arrays (~4,000 rows per instant at 200 UAVs). Values that fail a check go
-        through the constructor row by row, which names the bad one (StoreError)."""
+        """The rows of N objects given as arrays (:meth:`ObjectColumns.of_arrays`), one :class:`ObjectRow` each."""
+        return ObjectColumns.of_arrays(track_ids, boxes_world, scores, seen_by, velocity_xy_m_s).rows()
+
+
+OBJECT_FIELDS = ("track_id", "x", "y", "z", "l", "w", "h", "yaw", "score", "seen_by", "vx", "vy")
+
+
+class ObjectColumns:
+    """The aggregated objects of one frame as checked columns: ``columns`` holds one list per field of
+    :class:`ObjectRow` (:data:`OBJECT_FIELDS`, the objects table's column order), row k of every list being
+    object k. What :meth:`Store.commit_frame` writes -- ~4,000 objects per instant at 200 UAVs, written straight
+    from the columns (SQLite ``executemany`` over their zip, PostgreSQL ``COPY``) without an object per row."""
+
+    __slots__ = ("columns",)
+
+    def __init__(self, columns: tuple[list[Any], ...]) -> None:
+        # the checked lists of :meth:`of_arrays` / :meth:`of_rows` (use those)
+        self.columns = columns
+
+    @classmethod
+    def of_arrays(cls, track_ids: Sequence[int], boxes_world: Any, scores: Any, seen_by: Sequence[tuple[int, ...]],
+                  velocity_xy_m_s: Any) -> ObjectColumns:
+        """N objects from track ids (N,), boxes (N, 7) ``[x, y, z, l, w, h, yaw]``, scores (N,), seen_by (N tuples
+        of sysids), velocities (N, 2) m/s: the values the rows ``ObjectRow(...)`` makes one at a time would hold,
+        checked once over the arrays. Values that fail a check go through the constructor row by row, which names
+        the bad one (StoreError)."""
         b = np.asarray(boxes_world, dtype=np.float64).reshape(-1, 7)
         s = np.asarray(scores, dtype=np.float64).reshape(-1)
         v = np.asarray(velocity_xy_m_s, dtype=np.float64).reshape(-1, 2)
-        ids = list(track_ids)
+        int_array = isinstance(track_ids, np.ndarray) and track_ids.dtype.kind in "iu"  # plain ints via tolist
+        ids = track_ids.tolist() if isinstance(track_ids, np.ndarray) else list(track_ids)
+        seen = list(seen_by)
         n = len(b)
-        if not (len(ids) == len(s) == len(v) == len(seen_by) == n):
+        if not (len(ids) == len(s) == len(v) == len(seen) == n):
             raise StoreError(f"object arrays of different lengths: {len(ids)} ids, {n} boxes, {len(s)} scores, "
-                             f"{len(seen_by)} seen_by, {len(v)} velocities")
+                             f"{len(seen)} seen_by, {len(v)} velocities")
         ok = (bool(np.isfinite(b).all() and np.isfinite(s).all() and np.isfinite(v).all())
-              and bool((b[:, 3:6] >= 0.0).all()) and all(type(i) is int for i in ids)
+              and bool((b[:, 3:6] >= 0.0).all()) and (int_array or all(type(i) is int for i in ids))
               and (not ids or (-_INT64_MAX <= min(ids) and max(ids) <= _INT64_MAX))
-              and all(type(t) is tuple and all(type(i) is int and 0 <= i <= 255 for i in t) for t in set(seen_by)))
+              and all(type(t) is tuple and all(type(i) is int and 0 <= i <= 255 for i in t) for t in set(seen)))
         if not ok:
-            return [cls(i, *bx, sc, tuple(sb), *vel) for i, bx, sc, sb, vel in
-                    zip(ids, b.tolist(), s.tolist(), seen_by, v.tolist(), strict=True)]
+            return cls.of_rows([ObjectRow(i, *bx, sc, tuple(sb), *vel) for i, bx, sc, sb, vel in
+                                zip(ids, b.tolist(), s.tolist(), seen, v.tolist(), strict=True)])
+        x, y, z, l, w, h, yaw = b.T.tolist()
+        vx, vy = v.T.tolist()
+        return cls((ids, x, y, z, l, w, h, yaw, s.tolist(), seen, vx, vy))
+
+    @classmethod
+    def of_rows(cls, rows: Sequence[ObjectRow]) -> ObjectColumns:
+        """The columns of ``rows`` (each an :class:`ObjectRow`, else StoreError)."""
+        for r in rows:
+            if not isinstance(r, ObjectRow):
+                raise StoreError(f"objects must hold ObjectRow, got {type(r).__name__}")
+        if not rows:
+            return cls(tuple([] for _ in OBJECT_FIELDS))
+        return cls(tuple(list(c) for c in zip(*((r.track_id, r.x, r.y, r.z, r.l, r.w, r.h, r.yaw, r.score, r.seen_by,
+                                                   r.vx, r.vy) for r in rows), strict=True)))
+
+    def __len__(self) -> int:
+        return len(self.columns[0])
+
+    def rows(self) -> list[ObjectRow]:
+        """One :class:`ObjectRow` per object (the values are checked: no check again)."""
         new = object.__new__
         out = []
-        for i, (x, y, z, l, w, h, yaw), sc, sb, (vx, vy) in zip(ids, b.tolist(), s.tolist(), seen_by, v.tolist(),
-                                                                strict=True):
-            r = new(cls)
+        for values in zip(*self.columns, strict=True):
+            r = new(ObjectRow)
             # what the frozen dataclass's __init__ stores for these (checked, plain) values, in one step
-            r.__dict__.update(track_id=i, x=x, y=y, z=z, l=l, w=w, h=h, yaw=yaw, score=sc, seen_by=sb, vx=vx, vy=vy)
+            r.__dict__.update(zip(OBJECT_FIELDS, values, strict=True))
             out.append(r)
         return out
 
@@ -459,6 +505,10 @@ def _stream_rows(streams: Mapping[tuple[int, int, int], int] | None) -> list[tup
         raise StoreError(f"signing streams must be a mapping, got {type(streams).__name__}")
     rows = []
     for key, ts in streams.items():
+        if (type(key) is tuple and len(key) == 3 and type(ts) is int and 0 <= ts <= _MAX_SIGNING_TIMESTAMP
+                and all(type(v) is int and 0 <= v <= 255 for v in key)):
+            rows.append((*key, ts))  # plain valid values (every mark the station has), which the checks keep
+            continue
         if not (isinstance(key, tuple) and len(key) == 3):
             raise StoreError(f"signing stream key must be (link_id, sysid, compid), got {key!r}")
         link_id, sysid, compid = (_int(v, f"signing stream {name}", 0, 255)
@@ -497,14 +547,15 @@ class PreparedFrame:
     t_us: int
     uavs_json: str
     state_json: str
-    objects: list[tuple[Any, ...]]
+    objects: tuple[list[Any], ...]  # columns in OBJECT_FIELDS order, seen_by as JSON text
     messages: list[tuple[Any, ...]]
     statuses: list[tuple[Any, ...]]
     streams: list[tuple[int, int, int, int]]
     handover: list[tuple[Any, ...]] = field(default_factory=list)  # (track_id, t_us, x, y, vx, vy, owned)
 
 
-def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow], uavs: Sequence[int],
+def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow] | ObjectColumns,
+                  uavs: Sequence[int],
                   tracker_state: Mapping[str, Any] | None, statuses: Sequence[StatusRow] = (),
                   streams: Mapping[tuple[int, int, int], int] | None = None,
                   handover: Sequence[HandoverRow] = ()) -> PreparedFrame:
@@ -513,20 +564,19 @@ def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[O
     t = _int(t_us, "frame t_us")
     uav_list = list(_sysids(uavs, "frame uavs"))
     state_json = NO_SNAPSHOT if tracker_state is None else _state_json(tracker_state)
-    for kind, rows, cls in (("messages", messages, MessageRow), ("objects", objects, ObjectRow),
-                            ("statuses", statuses, StatusRow)):
+    for kind, rows, cls in (("messages", messages, MessageRow), ("statuses", statuses, StatusRow)):
         for r in rows:
             if not isinstance(r, cls):
                 raise StoreError(f"{kind} must hold {cls.__name__}, got {type(r).__name__}")
-    tracks = [o.track_id for o in objects]
+    cols = objects.columns if isinstance(objects, ObjectColumns) else ObjectColumns.of_rows(objects).columns
+    tracks = cols[0]
     if len(set(tracks)) != len(tracks):
         dup = sorted({k for k in tracks if tracks.count(k) > 1})
         raise StoreError(f"frame at t_us={t} has duplicate track ids {dup[:10]}")
     status_rows = [(s.t_rx_us, s.sysid, _to_json(s.fields, f"status fields of sysid {s.sysid}")) for s in statuses]
-    seen_json: dict[tuple[int, ...], str] = {}  # json.dumps of each distinct seen_by, once per frame
-    obj_rows = [(o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
-                 seen_json.get(o.seen_by) or seen_json.setdefault(o.seen_by, json.dumps(list(o.seen_by))),
-                 o.vx, o.vy) for o in objects]
+    # each distinct seen_by once per frame, as json.dumps writes a list of ints
+    seen_json = {sb: "[" + ", ".join(map(str, sb)) + "]" for sb in set(cols[9])}
+    obj_cols = (*cols[:9], list(map(seen_json.__getitem__, cols[9])), *cols[10:])
     msg_rows = [(m.t_rx_us, m.sender_sysid, m.msg_type, m.t_capture_us, m.frame_seq, m.part_index, m.part_count,
                  m.n_records, m.wire_bytes, m.raw) for m in messages]
     hand_rows = []
@@ -535,7 +585,7 @@ def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[O
             raise StoreError(f"handover must hold HandoverRow, got {type(h).__name__}")
         tid, *rest = h.row()
         hand_rows.append((tid, t, *rest))
-    return PreparedFrame(t, json.dumps(uav_list), state_json, obj_rows, msg_rows, status_rows, stream_rows,
+    return PreparedFrame(t, json.dumps(uav_list), state_json, obj_cols, msg_rows, status_rows, stream_rows,
                          hand_rows)
 
 
@@ -569,14 +619,15 @@ class Store:
                 self._conn.close()
                 self._conn = None
 
-    def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow],
+    def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow] | ObjectColumns,
                      uavs: Sequence[int], tracker_state: dict[str, Any] | None,
                      statuses: Sequence[StatusRow] = (),
                      streams: Mapping[tuple[int, int, int], int] | None = None,
                      handover: Sequence[HandoverRow] = ()) -> int:
         """Store one aggregated frame with its messages and statuses in ONE transaction; returns the frame id.
 
-        ``tracker_state``: the tracker after this frame (a snapshot), or None for a frame between snapshots (a
+        ``objects``: :class:`ObjectRow` values, or the same as :class:`ObjectColumns` (the station's: no object per
+        row). ``tracker_state``: the tracker after this frame (a snapshot), or None for a frame between snapshots (a
         resume replays it from its messages; :meth:`save_snapshot` may add its snapshot later).
 
         ``streams``: signing marks {(link_id, sysid, compid): timestamp_10us} written in the same transaction (each
@@ -833,12 +884,14 @@ class GcsStore(Store):
         with self._lock:
             conn = self._connection()
             with _write_transaction(conn, f"frame at t_us={f.t_us} not stored"):
+                n_objects = len(f.objects[0])
                 cur = conn.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (?, ?, ?, ?)",
-                                   (f.t_us, len(f.objects), f.uavs_json, f.state_json))
+                                   (f.t_us, n_objects, f.uavs_json, f.state_json))
                 frame_id = int(cur.lastrowid or 0)
                 conn.executemany(
                     "INSERT INTO objects (frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", [(frame_id, *r) for r in f.objects])
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    zip(repeat(frame_id, n_objects), *f.objects, strict=True))  # straight from the columns
                 conn.executemany(
                     "INSERT INTO messages (frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, "
                     "part_index, part_count, n_records, wire_bytes, raw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",

@@ -38,6 +38,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from gcs.footprint import BBox
 from gcs.store import (
     _OBJECT_COLUMNS,
@@ -83,6 +85,39 @@ _MESSAGE_COPY = ("frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame
                  "n_records, wire_bytes, raw")
 _STATUS_COPY = "frame_id, t_rx_us, sysid, status"
 _HANDOVER_COPY = "frame_id, track_id, t_us, x, y, vx, vy, owned"
+_COPY_SIGNATURE = b"PGCOPY\n\xff\r\n\x00" + bytes(8)  # binary COPY: signature, flags, header extension length
+_COPY_TRAILER = b"\xff\xff"
+_OBJECT_FLOATS = ("x", "y", "z", "l", "w", "h", "yaw", "score")
+
+
+def objects_copy_binary(frame_id: int, columns: tuple[list[Any], ...]) -> bytes:
+    """The objects of one frame -- ``columns`` of :class:`gcs.store.PreparedFrame` (OBJECT_FIELDS order, seen_by as
+    JSON text) -- as one PostgreSQL binary COPY stream for the columns ``_OBJECT_COPY``: every row one record of
+    a numpy structured array (big-endian int8 / float8, exactly the values given), no Python per row. seen_by
+    (JSONB: version byte 1, then the text) is padded with spaces to the frame's longest, so that every record has
+    the same size; JSON ignores the spaces and JSONB stores the parsed value, so what is read back is unchanged."""
+    seen = columns[9]
+    texts = {t: t.encode() for t in set(seen)}
+    width = max(map(len, texts.values()), default=1)
+    fields: list[tuple[str, str]] = [("n", ">i2"), ("n_frame", ">i4"), ("frame_id", ">i8"), ("n_track", ">i4"),
+                                     ("track_id", ">i8")]
+    for name in (*_OBJECT_FLOATS, "seen_by", "vx", "vy"):
+        fields += [(f"n_{name}", ">i4")] + ([("v_seen", "u1"), ("seen_by", f"S{width}")] if name == "seen_by"
+                                           else [(name, ">f8")])
+    rec = np.zeros(len(seen), dtype=np.dtype(fields))
+    rec["n"] = 13  # fields per row
+    for name in ("frame", "track", *_OBJECT_FLOATS, "vx", "vy"):
+        rec[f"n_{name}"] = 8
+    rec["frame_id"] = frame_id
+    rec["track_id"] = columns[0]
+    for name, col in zip(_OBJECT_FLOATS, columns[1:9], strict=True):
+        rec[name] = col
+    rec["vx"], rec["vy"] = columns[10], columns[11]
+    rec["n_seen_by"] = 1 + width
+    rec["v_seen"] = 1
+    padded = {t: b.ljust(width) for t, b in texts.items()}
+    rec["seen_by"] = list(map(padded.__getitem__, seen))
+    return _COPY_SIGNATURE + rec.tobytes() + _COPY_TRAILER
 
 # a mark only grows (GREATEST: PostgreSQL's two-argument MAX of the SQLite store's upsert)
 _UPSERT_STREAM = ("INSERT INTO signing_streams (link_id, sysid, compid, timestamp_10us) VALUES (%s, %s, %s, %s) "
@@ -287,13 +322,16 @@ class PgStore(Store):
             try:
                 with conn.transaction(), conn.cursor() as cur:
                     cur.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (%s, %s, %s, %s) "
-                                "RETURNING id", (f.t_us, len(f.objects), f.uavs_json, f.state_json))
+                                "RETURNING id", (f.t_us, len(f.objects[0]), f.uavs_json, f.state_json))
                     row = cur.fetchone()
                     frame_id = int(row[0]) if row else 0
                     # COPY: one message per table for all of its rows (an INSERT per row costs the server a
-                    # statement each, ~5x the time of the whole COPY on the dev machine)
-                    for table, columns, rows in (("objects", _OBJECT_COPY, f.objects),
-                                                 ("messages", _MESSAGE_COPY, f.messages),
+                    # statement each, ~5x the time of the whole COPY on the dev machine); the objects (thousands per
+                    # instant) as one binary COPY stream made from their columns in numpy
+                    if len(f.objects[0]):
+                        with cur.copy(f"COPY objects ({_OBJECT_COPY}) FROM STDIN (FORMAT BINARY)") as copy:
+                            copy.write(objects_copy_binary(frame_id, f.objects))
+                    for table, columns, rows in (("messages", _MESSAGE_COPY, f.messages),
                                                  ("uav_status", _STATUS_COPY, f.statuses),
                                                  ("handover", _HANDOVER_COPY, f.handover)):
                         if rows:

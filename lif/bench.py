@@ -8,6 +8,8 @@
 
     lif bench gcs --flood 4000,47000,max [--flood-kind mix] [--flood-ports 4] [--uavs 4] [--duration 3]
 
+    lif bench gcs --instant-costs [--uavs 10,50,200,500] [--store sqlite,postgresql] [--instants 20] [--json FILE]
+
 ``edge``: one UAV's full LIF frame (perceive, request, answer selection, fusion) per runtime backend:
 latency per stage, Hz, peak memory and achieved GFLOP/s (see :mod:`lif.bench_edge`).
 ``gcs``: the ground station on one core against N simulated UAVs sending signed fused results over loopback:
@@ -15,6 +17,8 @@ ingest rate, arrival-to-commit p50/p99, CPU, kernel drops, where it falls behind
 ``gcs --flood``: a live ``lif gcs run`` flooded with unsigned, junk or forged datagrams at each rate while a few
 UAVs send signed frames: genuine frames stored of those sent, and the rate at which loss starts
 (see :mod:`lif.bench_gcs_flood`).
+``gcs --instant-costs``: one station in process fed whole instants of N UAVs: CPU ms per instant per stage
+(receive, join, merge, track, rows, store, trails), per store (see :func:`lif.bench_gcs.run_instant_costs`).
 """
 
 from __future__ import annotations
@@ -89,6 +93,11 @@ def register(parser: argparse.ArgumentParser) -> None:
                         "signed with a wrong key; packed: ~1400-byte datagrams of small frames back to back; big: "
                         "random 65000-byte datagrams)")
     g.add_argument("--flood-ports", type=int, default=4, help="source ports the flood comes from (default 4)")
+    g.add_argument("--instant-costs", action="store_true",
+                   help="instead: one station in process, fed whole instants of --uavs UAVs; a table of CPU ms per "
+                        "instant per stage (receive, join, merge, track, rows, store, trails) per store")
+    g.add_argument("--instants", type=int, default=20,
+                   help="with --instant-costs: instants per row (default 20; the first 3 are not counted)")
     g.add_argument("--json", default=None, help="also write the results to this JSON file")
     g.set_defaults(func=gcs_main)
 
@@ -171,6 +180,17 @@ def gcs_main(args: argparse.Namespace) -> int:
     stores = [x.strip() for x in args.store.split(",") if x.strip()]
     if args.db is not None and not args.db.startswith(("postgresql://", "postgres://")):
         raise CliError(f"--db: a postgresql:// URL (the SQLite rows use a temporary file), got {args.db!r}")
+    if args.instant_costs:
+        from lif.bench_gcs import format_instant_costs, run_instant_costs
+
+        try:
+            doc = run_instant_costs(uavs, stores, args.instants, args.boxes, args.db)
+        except (ValueError, RuntimeError) as exc:
+            raise CliError(str(exc)) from None
+        print(format_instant_costs(doc))
+        if args.json:
+            _write_json(Path(args.json), doc)
+        return 0
     try:
         doc = run_bench(uavs, args.rate_hz, 10.0 if args.duration is None else args.duration, args.warmup,
                         args.boxes, args.spread_ms,

@@ -3,6 +3,7 @@
     lif bench gcs [--uavs 10,50,100,200,500] [--store sqlite,postgresql] [--db postgresql://...]
                   [--rate-hz 10] [--duration 10] [--warmup 2] [--boxes 30]
                   [--spread-ms 10] [--frame-wait-ms 600] [--json FILE] [--profile DIR]
+    lif bench gcs --instant-costs [--uavs 10,50,200,500] [--store sqlite,postgresql] [--instants 20] [--json FILE]
 
 Each UAV count runs once per store: ``sqlite`` (a file in a temporary folder) and ``postgresql`` (a schema of its
 own on the server ``--db`` names, or on a throw-away cluster the bench starts and removes -- :mod:`gcs.pg_cluster`,
@@ -57,14 +58,15 @@ measured on a shared machine), the median time to merge, track and store one ins
 ``store_p50_ms``, the SQLite part) and the load's send lag (p99 ms behind its schedule). ``--profile DIR`` runs the
 station under cProfile and writes ``station_N.prof`` and ``station_N.txt`` (top functions) into DIR.
 
-What one instant costs at 200 UAVs (4,010 objects, 400 fused parts; CPU ms in one in-process run on the 2-core dev
-machine while a training job ran, so ratios rather than figures): receiving ~12 ms (~31 us per message: the batch
-verify of :meth:`~lifcore.mavlink.secure_link.SecureLink.accept_datagrams`, the numpy decode of
-:func:`~lifcore.mavlink.codec.decode_box_frames`, the station's bookkeeping; ~137 us per message one datagram at a
-time); the commit ~100 ms: merge + track ~35, joining parts into UAV frames ~10, object rows / trails ~25 and the
-SQLite store ~26, flat as the file grows since schema v5 dropped the scattered per-track / per-UAV indices. The
-tracker snapshot (~30 ms of JSON) is written every :data:`~gcs.station.SNAPSHOT_EVERY` instants when no instant
-waits. A message waits for its instant's last UAV and then for that commit.
+``--instant-costs`` (:func:`run_instant_costs`) instead runs one station in this process, feeds it whole instants
+of N UAVs (the same signed datagrams, one batch per instant, committed at once) and prints the median CPU ms per
+instant of each stage: receive (verify, decode, slots), join (parts into UAV frames), merge, track, rows (the
+object columns), store (``commit_frame``), trails (the live state). The per-instant path is columnar: an
+:class:`~gcs.aggregate.AggregatedFrame` holds the instant's objects as arrays, the store writes them straight from
+those (SQLite ``executemany`` over the columns' zip, PostgreSQL one binary COPY made in numpy), and an
+:class:`~gcs.aggregate.AggObject` per object is made only where a caller iterates objects. The tracker snapshot
+(~30 ms of JSON) is written every :data:`~gcs.station.SNAPSHOT_EVERY` instants when no instant waits. A message
+waits for its instant's last UAV and then for that commit.
 """
 
 from __future__ import annotations
@@ -502,14 +504,23 @@ def summarise(n_uavs: int, rate_hz: float, duration_s: float, st: dict[str, Any]
     }
 
 
+def fresh_schema_url(db: str, prefix: str) -> str:
+    """The PostgreSQL URL ``db`` with its ``schema`` replaced by a fresh one (``prefix`` and a random suffix)."""
+    import urllib.parse
+    import uuid
+
+    parts = urllib.parse.urlsplit(db)
+    query = [(k, v) for k, v in urllib.parse.parse_qsl(parts.query) if k != "schema"]
+    query.append(("schema", f"{prefix}_{uuid.uuid4().hex[:8]}"))
+    return urllib.parse.urlunsplit(parts._replace(query=urllib.parse.urlencode(query)))
+
+
 def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = DEFAULT_DURATION_S,
             warmup_s: float = DEFAULT_WARMUP_S, boxes: int = DEFAULT_BOXES, spread_ms: float = DEFAULT_SPREAD_MS,
             frame_wait_ms: int = FRAME_WAIT_MS, profile_dir: str | None = None, db: str | None = None
             ) -> dict[str, Any]:
     """One UAV count on one store: station + load processes (see the module docstring); the row's dict. ``db``:
     a PostgreSQL URL (its ``schema`` replaced by a fresh one), or None for an SQLite file in a temporary folder."""
-    import uuid
-
     from gcs.store import is_postgres_url
     from lifcore.mavlink.secure_link import generate_key_file
 
@@ -526,12 +537,7 @@ def run_one(n_uavs: int, rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = D
         store = "postgresql" if db is not None and is_postgres_url(db) else "sqlite"
         if store == "postgresql":
             assert db is not None
-            import urllib.parse
-
-            parts = urllib.parse.urlsplit(db)
-            query = [(k, v) for k, v in urllib.parse.parse_qsl(parts.query) if k != "schema"]
-            query.append(("schema", f"bench_{n_uavs}_{uuid.uuid4().hex[:8]}"))
-            db_arg = urllib.parse.urlunsplit(parts._replace(query=urllib.parse.urlencode(query)))
+            db_arg = fresh_schema_url(db, f"bench_{n_uavs}")
         else:
             db_arg = str(d / "gcs.sqlite")
         st_args = ["--station", *common, "--db", db_arg, "--out", str(d / "station.json"),
@@ -682,6 +688,151 @@ def format_table(doc: dict[str, Any]) -> str:
         v = d["verdict"]
         lines.append(f"{store}: falls behind at {_f(v['falls_behind_at_uavs'], 'd')} UAVs; {v['target']}: "
                      f"{'-' if v['target_met'] is None else 'yes' if v['target_met'] else 'no'}")
+    return "\n".join(lines)
+
+
+# --- per-instant stage costs, in process ----------------------------------------------------------------------
+
+INSTANT_STAGES = ("receive", "join", "merge", "track", "shard", "rows", "store", "trails")
+DEFAULT_INSTANTS = 20
+INSTANT_WARMUP = 3  # instants not counted: the tracker fills, the store's pages warm up
+_BENCH_KEY = bytes(range(32))
+_T0_US = 1_800_000_000_000_000
+
+
+def instant_datagrams(n_uavs: int, instants: int, boxes: int = DEFAULT_BOXES) -> list[list[tuple[bytes, Any]]]:
+    """Per instant k (capture time ``_T0_US + k * 100 ms``), the signed datagrams of N UAVs as the load sends them
+    (:func:`swarm_views`; above 254 UAVs the sysids are shared as :func:`load_worker` shares them), each with a
+    source address of its own."""
+    from lifcore.mavlink import codec
+    from lifcore.mavlink.secure_link import SecureLink
+    from lifcore.mavlink.transport import CaptureTransport
+
+    uavs = []
+    for u, (origin, views) in enumerate(swarm_views(n_uavs, boxes)):
+        shared = u // MAX_SYSID
+        sink = CaptureTransport()
+        uavs.append((sink, SecureLink(sink, _BENCH_KEY, (u + 1) % 256, 1 + u % MAX_SYSID, 191 + shared), shared,
+                     origin, views))
+    out = []
+    for k in range(instants):
+        batch = []
+        for u, (sink, link, shared, origin, views) in enumerate(uavs):
+            b, sc = views[k % len(views)]
+            sink.sent.clear()
+            for m in codec.encode_fused_boxes(b, sc, origin, _T0_US + k * 100_000, (k + 16384 * shared) % 65536):
+                link.send(m)
+            batch += [(d, ("127.0.0.1", 10_000 + u)) for d in sink.sent]
+        out.append(batch)
+    return out
+
+
+def instant_costs(n_uavs: int, db: str, instants: int = DEFAULT_INSTANTS, boxes: int = DEFAULT_BOXES,
+                  progress: Any = None) -> dict[str, Any]:
+    """One in-process station (the store ``db`` names, as ``lif gcs run`` opens it) fed ``instants`` instants of N
+    UAVs, each received as one batch and committed at once: per stage the median CPU ms per instant over the
+    instants after the first :data:`INSTANT_WARMUP` (``receive``: verify + decode + slot bookkeeping; ``join``:
+    parts into UAV frames; ``merge``; ``track``; ``shard``: a waiting snapshot, shard handover (none here);
+    ``rows``: the object columns; ``store``: ``commit_frame`` (SQLite / psycopg in this process; the PostgreSQL
+    server's own work is another process); ``trails``: last frame, history, trails), their sum, and the median
+    wall ms of the whole commit (it waits for the disk's fsync / the server)."""
+    from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
+    from gcs.stores import open_store
+    from lifcore.mavlink.secure_link import SecureLink
+    from lifcore.mavlink.transport import CaptureTransport
+
+    feed = instant_datagrams(n_uavs, instants, boxes)
+    store = open_store(db)
+    try:
+        st = GroundStation(SecureLink(CaptureTransport(), _BENCH_KEY, 250, GCS_SYSID, GCS_COMPID), store,
+                           clock_us=lambda: _T0_US + 10**9)
+        per: list[dict[str, float]] = []
+        objects = 0
+        for batch in feed:
+            c = time.thread_time()
+            st.receive_batch(batch)
+            receive_ms = 1e3 * (time.thread_time() - c)
+            w = time.perf_counter()
+            done = st.close_due(force=True)
+            wall_ms = 1e3 * (time.perf_counter() - w)
+            if len(done) != 1:
+                raise RuntimeError(f"instant-costs: {len(done)} instants committed from one batch, expected 1 "
+                                   f"(station: {st.last_error or dict(st.counters)})")
+            objects = len(done[0])
+            per.append({"receive": receive_ms, **st.stage_ms, "wall": wall_ms})
+            if progress is not None:
+                progress()
+    finally:
+        store.close()
+    kept = per[INSTANT_WARMUP:] or per
+    med = {k: float(np.median([r.get(k, 0.0) for r in kept])) for k in (*INSTANT_STAGES, "wall")}
+    return {"uavs": n_uavs, "boxes_per_instant": n_uavs * boxes, "objects_per_instant": objects,
+            "instants": len(kept), "cpu_ms": {k: med[k] for k in INSTANT_STAGES},
+            "cpu_ms_total": float(np.median([sum(r.get(k, 0.0) for k in INSTANT_STAGES) for r in kept])),
+            "commit_wall_ms": med["wall"]}
+
+
+def run_instant_costs(uavs: Sequence[int], stores: Sequence[str] = STORES, instants: int = DEFAULT_INSTANTS,
+                      boxes: int = DEFAULT_BOXES, db: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """:func:`instant_costs` per store and UAV count: ``{"stores": {store: {N: row}}, "skipped", "machine",
+    "settings"}`` (SQLite: a file in a temporary folder; PostgreSQL: a schema per row on ``db`` or on a
+    throw-away cluster)."""
+    from contextlib import ExitStack
+
+    from tqdm import tqdm
+
+    unknown = sorted(set(stores) - set(STORES))
+    if not stores or unknown or not uavs or instants <= INSTANT_WARMUP or boxes < 1:
+        raise ValueError(f"need stores among {', '.join(STORES)}, UAV counts, instants > {INSTANT_WARMUP} and "
+                         f"boxes >= 1 (got {list(stores)}, {list(uavs)}, {instants}, {boxes})")
+    doc: dict[str, Any] = {"machine": machine_info(), "stores": {}, "skipped": {},
+                           "settings": {"uavs": list(uavs), "instants": instants, "warmup_instants": INSTANT_WARMUP,
+                                        "boxes_per_frame": boxes, "stores": list(stores)}}
+    with ExitStack() as stack, tempfile.TemporaryDirectory(prefix="lif-instant-") as tmp:
+        bar = stack.enter_context(tqdm(total=len(stores) * len(uavs) * instants, desc="instant costs",
+                                       unit="instant", disable=not progress))
+        for store in stores:
+            if store == "postgresql" and db is None:
+                from gcs.pg_cluster import pg_cluster, skip_reason
+
+                why = skip_reason()
+                if why:
+                    doc["skipped"][store] = why
+                    bar.update(len(uavs) * instants)
+                    continue
+                db_here = stack.enter_context(pg_cluster()).url()
+            rows = {}
+            for n in uavs:
+                if store == "sqlite":
+                    target = str(Path(tmp) / f"gcs_{n}.sqlite")
+                else:
+                    target = fresh_schema_url(db if db is not None else db_here, f"instant_{n}")
+                rows[str(n)] = instant_costs(n, target, instants, boxes, progress=lambda: bar.update(1))
+            doc["stores"][store] = rows
+    return doc
+
+
+def format_instant_costs(doc: dict[str, Any]) -> str:
+    """The per-instant stage costs as a fixed-width table."""
+    head = (f"{'store':>11}{'UAVs':>6}{'boxes':>7}{'objs':>6}" + "".join(f"{k:>8}" for k in INSTANT_STAGES)
+            + f"{'total':>8}{'wall':>8}")
+    lines = [head, "-" * len(head)]
+    for store, rows in doc["stores"].items():
+        for n, r in rows.items():
+            lines.append(f"{store:>11}{n:>6}{r['boxes_per_instant']:>7}{r['objects_per_instant']:>6}"
+                         + "".join(f"{r['cpu_ms'][k]:>8.1f}" for k in INSTANT_STAGES)
+                         + f"{r['cpu_ms_total']:>8.1f}{r['commit_wall_ms']:>8.1f}")
+    s, m = doc["settings"], doc["machine"]
+    lines += ["",
+              f"CPU ms per instant of this process (median of {s['instants'] - s['warmup_instants']} instants after "
+              f"{s['warmup_instants']}), one station in process, {s['boxes_per_frame']} boxes per UAV frame: receive "
+              "= verify + decode + slots, join = parts into UAV frames, shard = waiting snapshot / handover, rows = "
+              "object columns, store = commit_frame in this process (not the PostgreSQL server's work), trails = "
+              "live state; total = their sum; wall = wall ms of the whole commit (fsync / server included)"]
+    for store, why in doc.get("skipped", {}).items():
+        lines.append(f"  {store}: not measured ({why})")
+    lines.append(f"machine: {m['cpu']}, {m['usable_cores']}/{m['cores']} cores, Python {m['python']}, numpy "
+                 f"{m['numpy']}, SQLite {m['sqlite']}, load average {_f(m['load_avg_1m'], '.2f')} at the start")
     return "\n".join(lines)
 
 

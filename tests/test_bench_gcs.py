@@ -39,3 +39,24 @@ def test_bench_gcs_above_254_uavs_shares_sysids_and_stores_every_uav(tmp_path: P
     row = json.loads(out.read_text(encoding="utf-8"))["stores"]["sqlite"]["counts"]["256"]
     assert row["link_rejects"] == {} and row["offered_msgs_per_s"] == 256 * (2 * 2 + 1)
     assert row["station_counters"].get("duplicate_parts", 0) == 0  # the sysid-sharers' frames are their own
+
+
+def test_bench_gcs_instant_costs_prints_a_stage_table_per_store(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "instant.json"
+    rc = main(["bench", "gcs", "--instant-costs", "--uavs", "3,7", "--store", "sqlite", "--instants", "5",
+               "--json", str(out)])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "receive" in table and "trails" in table and "sqlite" in table
+    doc = json.loads(out.read_text(encoding="utf-8"))
+    rows = doc["stores"]["sqlite"]
+    assert set(rows) == {"3", "7"} and doc["settings"]["instants"] == 5
+    for n, r in rows.items():
+        assert r["boxes_per_instant"] == int(n) * 30 and r["objects_per_instant"] == 20 * (int(n) - 1) + 30
+        assert set(r["cpu_ms"]) == {"receive", "join", "merge", "track", "shard", "rows", "store", "trails"}
+        assert r["instants"] == 2 and r["cpu_ms_total"] > 0
+
+
+def test_bench_gcs_instant_costs_needs_more_instants_than_its_warmup(capsys) -> None:
+    assert main(["bench", "gcs", "--instant-costs", "--uavs", "3", "--store", "sqlite", "--instants", "2"]) == 2
+    assert "instants" in capsys.readouterr().err
