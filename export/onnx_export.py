@@ -531,17 +531,22 @@ _ELEMENTWISE = ("Sigmoid", "Reshape", "Identity", "Flatten", "Add", "Sub", "Mul"
 
 def output_tail(model: onnx.ModelProto) -> list[str]:
     """Names of the nodes between the graph's outputs and the last convolutions before them: walking up from
-    every output through elementwise ops (:data:`_ELEMENTWISE`) and stopping at, and including, each Conv;
-    a Concat, a graph input or any other op ends a branch (so the walk never reaches the trunk)."""
+    every output through elementwise ops (:data:`_ELEMENTWISE`) and the Concats among them, stopping at, and
+    including, each Conv and the Concat that feeds it; a graph input or any other op ends a branch (so the
+    walk never reaches the trunk). Why the Concats: a peer box code or a gate's input quantised at a Concat
+    would put a QDQ pair on values the tail takes the log of (a pair rounds 1e-3 to 0, and onnxruntime then
+    drops the Clip that kept them positive)."""
     producer = {o: n for n in model.graph.node for o in n.output}
     seen: dict[str, None] = {}
     todo = [producer[o.name] for o in model.graph.output if o.name in producer]
     while todo:  # bounded: every node is visited once
         n = todo.pop()
-        if n.name in seen or (n.op_type != "Conv" and n.op_type not in _ELEMENTWISE):
+        if n.name in seen or (n.op_type not in ("Conv", "Concat") and n.op_type not in _ELEMENTWISE):
             continue
         seen[n.name] = None
-        if n.op_type != "Conv":
+        if n.op_type == "Conv":  # a gate's input Concat stays float too, the walk stops there
+            seen.update((producer[i].name, None) for i in n.input if i in producer and producer[i].op_type == "Concat")
+        else:  # an elementwise op or a Concat reached through one (a peer box code): on up its inputs
             todo.extend(producer[i] for i in n.input if i in producer)
     return list(seen)
 

@@ -295,3 +295,26 @@ def assert_same_model(path_a: Path, path_b: Path) -> None:
         else:
             diff = np.abs(x.astype(np.int64) - y.astype(np.int64))
             assert diff.max(initial=0) <= INT_ATOL, f"{path_a.name}:{name} differs by {diff.max()}"
+
+
+@pytest.mark.parametrize("variant", ["full", "bobev"])
+def test_shipped_int8_fusion_is_finite_with_nothing_received_and_with_one_box(variant):
+    """The INT8 fusion's output tail (the peer paths take logs of BoBEV values) stays float: a QDQ pair there
+    once rounded the clamped values to 0 and made every cell NaN, boxes received or not."""
+    import onnxruntime as ort
+
+    from export.config import load_config
+    from export.data import grid_of
+    from lifcore.raster import rasterize_boxes
+
+    models = ROOT / "edge" / "models" / "default"
+    grid = grid_of(load_config(ROOT / "export" / "weights" / "default" / "config.toml").data)
+    fp32, int8 = (ort.InferenceSession(str(models / f"fusion_{variant}{s}.onnx"), providers=["CPUExecutionProvider"])
+                  for s in ("", "_int8"))
+    feat = np.random.default_rng(0).random((1, 64, *grid.shape), dtype=np.float32) * 0.3
+    one = rasterize_boxes(np.array([[5.0, -3.0, 0.8, 4.5, 1.9, 1.5, 0.6]]), [0.7], grid, "offset")[None]
+    for bobev in (np.zeros_like(one), one):
+        feeds = {"bev_feat": feat, "vpe_map": np.zeros((1, 1, *grid.shape), np.float32), "bobev": bobev}
+        for want, got in zip(fp32.run(None, feeds), int8.run(None, feeds), strict=True):
+            assert np.all(np.isfinite(got)), f"fusion_{variant}_int8: {int(np.sum(~np.isfinite(got)))} cells not finite"
+            assert np.abs(got - want).max() < 2.0
