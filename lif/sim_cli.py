@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -159,15 +161,18 @@ def cmd_radio(args: argparse.Namespace) -> int:
         emu = RadioEmulator(names, base_port=args.base_port, params=params, seed=args.seed)
     except (ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
+    if threading.current_thread() is threading.main_thread():
+        # both stop it, set before the slots are printed (whoever reads them may signal at once): a process a
+        # shell starts in the background inherits SIGINT ignored, and the demo's SIGINT then did nothing
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: emu.stop())
     for name, port in zip(names, emu.ports, strict=True):
-        print(f"{name}: send to and receive from udp 127.0.0.1:{port} (udpout:127.0.0.1:{port})")
+        print(f"{name}: send to and receive from udp 127.0.0.1:{port} (udpout:127.0.0.1:{port})", flush=True)
     try:
         emu.run(args.duration)
-    except KeyboardInterrupt:
-        pass
     finally:
         emu.close()
-        print(emu.table())
+        print(emu.table(), flush=True)
     return 0
 
 

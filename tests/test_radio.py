@@ -183,3 +183,32 @@ def test_cli_radio_runs_and_prints_the_link_table(capsys):
     assert "intruder->gcs" in out and "uav2->intruder" in out and "uav3" not in out
     assert main(["sim", "radio", "--uavs", "2", "--loss", "2", "--duration", "0.1", "--base-port", "0"]) == 2
     assert "loss" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_cli_radio_stops_on_a_signal_even_started_with_sigint_ignored(sig):
+    """A shell's background job inherits SIGINT ignored; the demo stops its radio with SIGINT and once had to
+    kill it after its timeout instead (exit -9, the link table lost). Both signals stop it, the table printed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-m", "lif", "sim", "radio", "--uavs", "2", "--gcs", "--base-port", "0",
+                             "--duration", "60"], stdout=subprocess.PIPE, text=True, cwd=root,
+                            env={**os.environ, "PYTHONPATH": str(root)},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        lines = [proc.stdout.readline() for _ in range(3)]  # the three slots: it is running
+        assert all("udpout:127.0.0.1:" in line for line in lines), lines
+        t0 = time.monotonic()
+        proc.send_signal(getattr(signal, sig))
+        out, _ = proc.communicate(timeout=10)
+        assert proc.returncode == 0 and time.monotonic() - t0 < 5.0
+        assert "uav1->gcs" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
