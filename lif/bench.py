@@ -166,7 +166,7 @@ def _write_json(path: Path, doc: dict) -> None:
 
 def gcs_main(args: argparse.Namespace) -> int:
     """``lif bench gcs``: run :func:`lif.bench_gcs.run_bench`, print its table, write its JSON."""
-    from lif.bench_gcs import format_table, run_bench
+    from lif.bench_gcs import format_instant_costs, format_table, run_bench, run_instant_costs
     from lif.errors import CliError
 
     if args.flood is not None:
@@ -180,24 +180,15 @@ def gcs_main(args: argparse.Namespace) -> int:
     stores = [x.strip() for x in args.store.split(",") if x.strip()]
     if args.db is not None and not args.db.startswith(("postgresql://", "postgres://")):
         raise CliError(f"--db: a postgresql:// URL (the SQLite rows use a temporary file), got {args.db!r}")
-    if args.instant_costs:
-        from lif.bench_gcs import format_instant_costs, run_instant_costs
-
-        try:
-            doc = run_instant_costs(uavs, stores, args.instants, args.boxes, args.db)
-        except (ValueError, RuntimeError) as exc:
-            raise CliError(str(exc)) from None
-        print(format_instant_costs(doc))
-        if args.json:
-            _write_json(Path(args.json), doc)
-        return 0
     try:
-        doc = run_bench(uavs, args.rate_hz, 10.0 if args.duration is None else args.duration, args.warmup,
-                        args.boxes, args.spread_ms,
-                        args.frame_wait_ms, args.profile, stores=stores, db=args.db)
+        if args.instant_costs:
+            doc = run_instant_costs(uavs, stores, args.instants, args.boxes, args.db)
+        else:
+            doc = run_bench(uavs, args.rate_hz, 10.0 if args.duration is None else args.duration, args.warmup,
+                            args.boxes, args.spread_ms, args.frame_wait_ms, args.profile, stores=stores, db=args.db)
     except (ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from None
-    print(format_table(doc))
+    print(format_instant_costs(doc) if args.instant_costs else format_table(doc))
     if args.json:
         _write_json(Path(args.json), doc)
     return 0
