@@ -100,7 +100,9 @@ def test_ctrl_c_stops_every_process(demo, tmp_path):
     port = free_udp_base_port(1, start=43000)
     proc = subprocess.Popen([sys.executable, "-m", "lif", "demo", "--out", str(out), "--dataset", str(data),
                              "--frames", "4", "--http-port", str(port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            # as from a terminal: a suite run as a background job would pass SIGINT on ignored
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t_end = time.monotonic() + 60
     while len(_pids(out)) < 7 and time.monotonic() < t_end:  # radio, gcs, 5 nodes started
         time.sleep(0.2)
