@@ -250,6 +250,11 @@ def peer_box_code(bobev: torch.Tensor) -> torch.Tensor:
     return torch.cat([code[n] for n in REG_CHANNELS], dim=1)
 
 
+def box_present(bobev: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W): 1 where a received box covers the cell ("offset" BoBEV's count > 0), else 0."""
+    return (bobev[:, BOBEV_LAYOUTS["offset"].index("count")][:, None] * COUNT_SCALE).clamp(max=1.0)
+
+
 class PeerBoxPath(nn.Module):
     """A gated shortcut from a received box's own parameters to the fused regression ("offset" layout).
 
@@ -271,7 +276,7 @@ class PeerBoxPath(nn.Module):
         self.register_buffer("takes", takes)
 
     def forward(self, h: torch.Tensor, bobev: torch.Tensor, reg: torch.Tensor) -> torch.Tensor:
-        present = (bobev[:, BOBEV_LAYOUTS["offset"].index("count")][:, None] * COUNT_SCALE).clamp(max=1.0)
+        present = box_present(bobev)
         g = torch.sigmoid(self.gate(torch.cat([h, bobev], dim=1))) * present * self.takes
         return reg + g * (peer_box_code(bobev) - reg)
 
@@ -296,7 +301,7 @@ class PeerHeatPath(nn.Module):
 
     def forward(self, h: torch.Tensor, bobev: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
         lay = BOBEV_LAYOUTS["offset"]
-        present = (bobev[:, lay.index("count")][:, None] * COUNT_SCALE).clamp(max=1.0)
+        present = box_present(bobev)
         d2 = 4.0 * (bobev[:, lay.index("dx")][:, None] ** 2 + bobev[:, lay.index("dy")][:, None] ** 2)
         p = (bobev[:, lay.index("score")][:, None] * torch.exp(-d2 / (2.0 * PEER_HEAT_SIGMA_CELLS**2)))
         p = p.clamp(1e-3, 1.0 - 1e-3)

@@ -342,12 +342,6 @@ class ObjectRow:
             set_(self, name, _float(getattr(self, name), f"object {name}", lo=0.0))
         set_(self, "seen_by", _sysids(self.seen_by, "object seen_by"))
 
-    @classmethod
-    def from_arrays(cls, track_ids: Sequence[int], boxes_world: Any, scores: Any, seen_by: Sequence[tuple[int, ...]],
-                    velocity_xy_m_s: Any) -> list[ObjectRow]:
-        """The rows of N objects given as arrays (:meth:`ObjectColumns.of_arrays`), one :class:`ObjectRow` each."""
-        return ObjectColumns.of_arrays(track_ids, boxes_world, scores, seen_by, velocity_xy_m_s).rows()
-
 
 OBJECT_FIELDS = ("track_id", "x", "y", "z", "l", "w", "h", "yaw", "score", "seen_by", "vx", "vy")
 

@@ -35,6 +35,7 @@ from gcs.store import (
     SCHEMA_VERSION,
     GcsStore,
     MessageRow,
+    ObjectColumns,
     ObjectRow,
     SchemaVersionError,
     StatusRow,
@@ -583,7 +584,10 @@ def test_message_rows_from_decoded_codec_results():
             codec.PartHeader(7, 2**64 - 1, 0, 0, 1, (0.0, 0.0)), np.zeros((0, 7)), np.zeros(0), fused=True))
 
 
-def test_object_rows_from_arrays_are_the_rows_made_one_at_a_time_and_bad_values_are_named():
+def test_object_columns_of_arrays_are_the_rows_made_one_at_a_time_and_bad_values_are_named():
+    def rows_of(*arrays):
+        return ObjectColumns.of_arrays(*arrays).rows()
+
     rng = np.random.default_rng(3)
     n = 300
     ids = rng.permutation(10_000)[:n].tolist()
@@ -593,13 +597,13 @@ def test_object_rows_from_arrays_are_the_rows_made_one_at_a_time_and_bad_values_
     seen = [tuple(sorted(set(rng.integers(1, 256, rng.integers(1, 4)).tolist()))) for _ in range(n)]
     one_by_one = [ObjectRow(i, *b.tolist(), float(s), sb, *v.tolist())
                   for i, b, s, sb, v in zip(ids, boxes, scores, seen, vel, strict=True)]
-    assert ObjectRow.from_arrays(ids, boxes, scores, seen, vel) == one_by_one
-    assert ObjectRow.from_arrays([], np.zeros((0, 7)), [], [], np.zeros((0, 2))) == []
+    assert rows_of(ids, boxes, scores, seen, vel) == one_by_one
+    assert rows_of([], np.zeros((0, 7)), [], [], np.zeros((0, 2))) == []
     bad = boxes.copy()
     bad[17, 4] = -1.0
     with pytest.raises(StoreError, match="object w"):
-        ObjectRow.from_arrays(ids, bad, scores, seen, vel)
+        rows_of(ids, bad, scores, seen, vel)
     with pytest.raises(StoreError, match="seen_by"):
-        ObjectRow.from_arrays(ids, boxes, scores, seen[:-1] + [(300,)], vel)
+        rows_of(ids, boxes, scores, seen[:-1] + [(300,)], vel)
     with pytest.raises(StoreError, match="lengths"):
-        ObjectRow.from_arrays(ids[:-1], boxes, scores, seen, vel)
+        rows_of(ids[:-1], boxes, scores, seen, vel)
