@@ -4,7 +4,8 @@
 into the ego's BEV through the same view transform (the mean over the cameras that see a
 cell). The network is the stage-1 encoder; its image backbone stays as stage 1 trained it
 (frozen: it sees single images either way), and its BEV part (lift, BEV block, head) is
-trained on 25-camera inputs, targets every car in the ego's range, with the BEV symmetries
+trained on 25-camera inputs, targets every car in the ego's range (with ``FusionAugment.unseen_ignored``:
+those one of the 25 cameras shows, the rest ignored, as stage 2's), with the BEV symmetries
 of :mod:`export.augment`. One step = one keyframe: the 25 images' features once, then the
 BEV of every UAV as the ego. Bytes: the 5 images as JPEG.
 
@@ -35,6 +36,7 @@ from export.models import CenterHead, FusionBlock, LifEncoder, ModelConfig
 from export.train import lr_at, optimise, resume, save_checkpoint, seeded
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid, stack_slot_grids
+from lifcore.box_coding import encode_targets
 from lifcore.camera import Camera
 from lifcore.uav3d.layout import scene_name
 
@@ -73,6 +75,20 @@ def early_geometry(cams: list[Camera], origin_xy_world_m: np.ndarray, grid: BevG
     return slot_geometry(g, valid, image_height_px)
 
 
+def early_targets(ex: dict, seen: np.ndarray | None, grid: BevGrid, sym: tuple[bool, bool, bool]
+                  ) -> dict[str, np.ndarray]:
+    """Early fusion's targets for one ego (``ex``) under a BEV symmetry: the keyframe's cars in range, or with
+    ``seen`` (G,) bool only those it marks, the other cars in range as ``heat_ignore``."""
+    boxes = np.array(ex["gt_boxes_world"], dtype=np.float64, copy=True).reshape(-1, 7)
+    boxes[:, :2] -= ex["origin_xy"][:2]
+    in_range = grid.contains(boxes[:, :2])
+    t = stage1_targets(transform_boxes_bev(boxes[in_range if seen is None else in_range & seen], *sym), grid,
+                       len(ex["bev_mask"]))
+    if seen is not None:
+        t["heat_ignore"] = encode_targets(transform_boxes_bev(boxes[in_range & ~seen], *sym), grid)[0][None]
+    return t
+
+
 def train_early(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, examples: list[dict], steps: int,
                 progress: bool = True) -> Path:
     """Train Early fusion's BEV part on 25-camera keyframes (see the module docstring)."""
@@ -105,16 +121,17 @@ def train_early(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, examples: li
         with torch.no_grad():
             f4, _, _ = model.image_features(images)
         cams = keyframe_cameras(exs, cfg)
+        # the fused heads' target rule (FusionAugment.unseen_ignored): the cars one of the 25 cameras shows are
+        # positives, the other cars in range are ignored
+        seen = (np.logical_or.reduce([np.asarray(e["gt_seen"], bool) for e in exs])
+                if cfg.augment.unseen_ignored else None)
         grids, counts, targets = [], [], []
         for e in exs:
             sym = random_symmetry(rng, cfg.stage1_augment.bev_reflections)
             sg, sc = early_geometry(cams, e["origin_xy"], grid, cfg.model.image_height_px, sym)
             grids.append(sg)
             counts.append(sc)
-            boxes = e["gt_boxes_world"].copy()
-            boxes[:, :2] -= e["origin_xy"][:2]
-            boxes = transform_boxes_bev(boxes[grid.contains(boxes[:, :2])], *sym)
-            targets.append(stage1_targets(boxes, grid, len(e["bev_mask"])))
+            targets.append(early_targets(e, seen, grid, sym))
         batch = {k: torch.from_numpy(np.stack([t[k] for t in targets])).to(device) for k in targets[0]}
         n = len(exs)
         feat = f4[None].expand(n, *f4.shape)

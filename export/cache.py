@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from edge.results import FrameResults, single_agent_results
+from export.augment import Stage1Augment, augmented_example
 from export.config import TrainConfig
 from export.data import SampleStream, build_examples, collate, grid_of
 from export.models import LifEncoder
@@ -21,6 +22,10 @@ from lifcore.boxes import YAW
 from lifcore.camera import Camera
 from lifcore.rotations import wrap_angle
 from lifcore.uav3d.layout import scene_name
+
+# the clean-target rule alone: no symmetry, no photometric jitter (nothing random is drawn)
+CLEAN_TARGETS = Stage1Augment(bev_symmetries=False, brightness=0.0, contrast=0.0, colour=0.0,
+                              visible_targets_only=True, unseen_ignored=True)
 
 
 @dataclass
@@ -52,6 +57,7 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
     w, h = cfg.model.image_width_px, cfg.model.image_height_px
     if is_torch:
         encoder.eval()
+    seen_any = seen_by_any(examples)
     cache: dict[tuple[str, int, int], CacheEntry] = {}
     for i in tqdm(range(0, len(examples), batch_size), desc=f"stage-1 cache ({split})", unit="batch",
                   disable=not progress):
@@ -64,10 +70,32 @@ def build_cache(encoder: LifEncoder, cfg: TrainConfig, split: str, progress: boo
                                        r2[j].cpu().numpy(), cams, grid, ex["origin_xy"])
             scene, frame, u = (int(v) for v in ex["key"])
             key = (scene_name(scene), frame, u)
-            targets = {k: ex[k] for k in ("heatmap", "bev_cells", "bev_reg", "bev_mask")}
+            targets = fused_targets(ex, seen_any[(scene, frame)] if cfg.augment.unseen_ignored else None, grid)
             cache[key] = CacheEntry(key, ex["origin_xy"], f[j].cpu().numpy().astype(np.float16), res, targets,
                                     ex["gt_boxes_world"])
     return cache
+
+
+def seen_by_any(examples: list[dict]) -> dict[tuple[int, int], np.ndarray]:
+    """{(scene, frame): (G,) bool}: the keyframe's cars that some UAV's cameras show (its ``gt_seen`` ORed)."""
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for ex in examples:
+        k = (int(ex["key"][0]), int(ex["key"][1]))
+        seen = np.asarray(ex["gt_seen"], bool)
+        out[k] = out[k] | seen if k in out else seen.copy()
+    return out
+
+
+def fused_targets(ex: dict, seen: np.ndarray | None, grid) -> dict[str, np.ndarray]:
+    """The fused head's targets of one ego frame: every car in range (``seen`` None), or the cars ``seen`` marks
+    (some UAV shows them) as positives and the rest as ``heat_ignore`` -- stage 1's clean-target rule
+    (:func:`export.augment.augmented_example`) over the swarm's cameras instead of the ego's. Why: a car no
+    camera of the swarm shows cannot be found from what the swarm shares; as a positive it teaches the head
+    to fire on empty road, as background it punishes a lucky guess."""
+    if seen is None:
+        return {k: ex[k] for k in ("heatmap", "bev_cells", "bev_reg", "bev_mask")}
+    out = augmented_example(dict(ex, gt_seen=seen), CLEAN_TARGETS, grid, np.random.default_rng(0))
+    return {k: out[k] for k in ("heatmap", "bev_cells", "bev_reg", "bev_mask", "heat_ignore")}
 
 
 def perturb_pose(boxes_world: np.ndarray, centres_xy: np.ndarray, about_xy: np.ndarray, rng: np.random.Generator,

@@ -66,6 +66,10 @@ class FusionAugment:
     pose_noise_m: float = 0.2
     pose_noise_deg: float = 0.2
     latency_prob: float = 0.2  # use the peer's previous frame instead of this one
+    # the fused heads' targets (stage 2, Intermediate, Early): True: the cars some UAV's camera shows, the rest of
+    # the cars in range ignored (neither positives nor background: export.cache.fused_targets); False: every car
+    # in range. Off: on the shipped stage 1 it moved no row beyond a rerun's spread (README, "Results")
+    unseen_ignored: bool = False
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,9 @@ what u's node received, in a lockstep run of every UAV's node over the cache
 signed links, the inbox -- the drone's own steps), after augmentation: each packet may be lost
 (``peer_dropout``), a peer's pose is off (a rigid 2D error about its own position), or what it
 sends is its previous keyframe's view. The fused head's targets are
-every car in the ego's range (what the peers add is the point); stage 1's are the cars it sees.
+every car in the ego's range (what the peers add is the point), or with ``FusionAugment.unseen_ignored``
+the cars some UAV's cameras show, the rest ignored (:func:`export.cache.fused_targets`); stage 1's are the
+cars it sees.
 """
 
 from __future__ import annotations
@@ -33,8 +35,8 @@ from lifcore.raster import received_rasters
 
 
 def fusion_inputs(entry: CacheEntry, peers: PeerData, grid: BevGrid, bobev_layout: str) -> dict[str, np.ndarray]:
-    """One stage-2 example: the ego's F, the rasters of what its node received, and its targets (every car
-    in range)."""
+    """One stage-2 example: the ego's F, the rasters of what its node received, and its targets (the cache
+    entry's: :func:`export.cache.fused_targets`)."""
     vpe, bobev = received_rasters(peers.boxes_world, peers.box_scores, peers.centres_xy_world_m,
                                   peers.centre_confidences, entry.origin_xy_world_m, grid, bobev_layout)
     return {"bev_feat": entry.bev_feat.astype(np.float32), "vpe_map": vpe, "bobev": bobev, **entry.targets}

@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from lifcore.boxes import BOX_DIM, YAW, as_boxes
-from lifcore.merge import close_pairs, weighted_merge
+from lifcore.merge import close_pairs, weighted_merge_flat
 
 F64 = NDArray[np.float64]
 
@@ -426,23 +426,21 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
     boxes, scores, sysids = boxes[keep], scores[keep], sysids[keep]
     if len(boxes) == 0:
         return empty
-    out, out_s, members = weighted_merge(boxes, scores, radius_m)
-    sizes = np.array(list(map(len, members)), dtype=np.int64)
+    out, out_s, flat, sizes = weighted_merge_flat(boxes, scores, radius_m)
     if np.any(sizes > 1):
-        flat = np.concatenate(members)
-        cl = np.repeat(np.arange(len(members)), sizes)
-        out[:, YAW] = merge_headings(boxes[flat, YAW], np.maximum(scores[flat], 1e-6), cl, len(members))
-    return out, out_s, _seen_by(members, sizes, sysids)
+        cl = np.repeat(np.arange(len(sizes)), sizes)
+        out[:, YAW] = merge_headings(boxes[flat, YAW], np.maximum(scores[flat], 1e-6), cl, len(sizes))
+    return out, out_s, _seen_by(flat, sizes, sysids)
 
 
-def _seen_by(members: Sequence[NDArray[np.int64]], sizes: NDArray[np.int64], sysids: NDArray[np.int64]
+def _seen_by(flat: NDArray[np.int64], sizes: NDArray[np.int64], sysids: NDArray[np.int64]
              ) -> list[tuple[int, ...]]:
-    """Per cluster (its ``members``, indices into ``sysids`` (N,) of 1..255), the distinct sysids ascending: one
-    sort of (cluster, sysid) keys over the instant, not a set per cluster."""
-    n = len(members)
+    """Per cluster (its members ``flat``, cluster after cluster, ``sizes`` (M,) of them; indices into ``sysids``
+    (N,) of 1..255), the distinct sysids ascending: one sort of (cluster, sysid) keys over the instant, not a set
+    per cluster."""
+    n = len(sizes)
     if not n:
         return []
-    flat = np.concatenate(members)
     keys = np.unique(np.repeat(np.arange(n, dtype=np.int64), sizes) * 256 + sysids[flat])  # by cluster, sysid
     starts = np.searchsorted(keys, np.arange(n + 1, dtype=np.int64) * 256).tolist()
     ks = (keys % 256).tolist()
@@ -755,16 +753,20 @@ class Tracker:
 
     def state(self) -> dict[str, Any]:
         """The whole tracker as a plain JSON-able dict (parameters, id counter, last time, live tracks)."""
-        return {
-            "version": STATE_VERSION,
-            "params": {"gate_m": self.gate_m, "max_misses": self.max_misses, "min_hits": self.min_hits,
-                       "alpha": self.alpha, "speed_allowance_m_s": self.speed_allowance_m_s,
-                       "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s,
-                       "first_score": self.first_score, "moving_m_s": self.moving_m_s},
-            "next_id": self._next_id,
-            "last_t_us": self._last_t_us,
-            "tracks": self._tracks.to_dicts(),
-        }
+        return self.state_later()()
+
+    def state_later(self) -> Callable[[], dict[str, Any]]:
+        """:meth:`state` as of now, built when the returned function is called (later updates do not change
+        it). Why: building the dict costs ~10 ms at 200 UAVs; the station takes the state in an instant's
+        commit and builds it when no instant waits. Holding the track table is free: an update never changes
+        one in place, it makes a new one."""
+        params = {"gate_m": self.gate_m, "max_misses": self.max_misses, "min_hits": self.min_hits,
+                  "alpha": self.alpha, "speed_allowance_m_s": self.speed_allowance_m_s,
+                  "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s,
+                  "first_score": self.first_score, "moving_m_s": self.moving_m_s}
+        next_id, last_t_us, tracks = self._next_id, self._last_t_us, self._tracks
+        return lambda: {"version": STATE_VERSION, "params": dict(params), "next_id": next_id,
+                        "last_t_us": last_t_us, "tracks": tracks.to_dicts()}
 
     @classmethod
     def from_state(cls, d: Mapping[str, Any]) -> Tracker:

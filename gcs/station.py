@@ -164,7 +164,8 @@ class GroundStation:
             raise ValueError(f"snapshot_every must be an integer >= 1 (instants), got {snapshot_every!r}")
         self.snapshot_every = snapshot_every
         self._since_snapshot = 0  # instants committed since the last snapshot (or the start)
-        self._pending_snapshot: tuple[int, dict[str, Any]] | None = None  # (frame id, tracker state after it)
+        # (frame id, the tracker state after it, built when written: Tracker.state_later)
+        self._pending_snapshot: tuple[int, Callable[[], dict[str, Any]]] | None = None
         self._box_ids = codec.box_message_ids()
         # what the live page draws; the store and the score keep every object, with its score
         self.display_min_score = DISPLAY_MIN_SCORE
@@ -394,7 +395,7 @@ class GroundStation:
             self.statuses = []
             self._since_snapshot += 1
             if self._since_snapshot >= self.snapshot_every:  # the state now; written when nothing waits
-                self._pending_snapshot = (fid, self.aggregator.tracker.state())
+                self._pending_snapshot = (fid, self.aggregator.tracker.state_later())
                 self._since_snapshot = 0
         c5 = time.thread_time()
         self.last_t_us = slot.t_us
@@ -509,7 +510,7 @@ class GroundStation:
         if pending is None or self.store is None:
             return
         try:
-            self.store.save_snapshot(*pending)
+            self.store.save_snapshot(pending[0], pending[1]())
             self.counters["snapshots"] += 1
         except StoreError as exc:
             self.counters["snapshot_errors"] += 1

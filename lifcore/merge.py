@@ -42,9 +42,13 @@ def close_pairs(xy: F64, radius: NDArray[np.float64] | float, centres: F64 | Non
     a_parts, b_parts = [], []
 
     def windows(keys_sorted: F64, order: NDArray[np.int64], q: NDArray[np.int64], base: F64, rq: F64,
-                margin: float) -> None:
-        lo = np.searchsorted(keys_sorted, base - rq - margin, side="left")
-        hi = np.searchsorted(keys_sorted, base + rq + margin, side="right")
+                margin: float, by_base: NDArray[np.int64]) -> None:
+        # the queries searched in ascending order (``by_base``), the answers put back in q's order: a binary
+        # search per query in random order misses the cache at every step (~4x slower for thousands)
+        lo = np.empty(len(q), dtype=np.int64)
+        hi = np.empty(len(q), dtype=np.int64)
+        lo[by_base] = np.searchsorted(keys_sorted, (base - rq - margin)[by_base], side="left")
+        hi[by_base] = np.searchsorted(keys_sorted, (base + rq + margin)[by_base], side="right")
         counts = np.maximum(hi - lo, 0)
         total = int(counts.sum())
         if not total:
@@ -63,13 +67,18 @@ def close_pairs(xy: F64, radius: NDArray[np.float64] | float, centres: F64 | Non
         margin = 1e-6 + 1e-12 * float(np.abs(skey).max())
         q = np.flatnonzero(in_grid)
         strip_q = np.floor((c[q, 1] - y0) / h)
+        if centres is None and len(q) == len(xy):  # the queries are the points: their order is ``order``
+            by_base = order
+        else:  # the same order for every ds
+            by_base = np.argsort(strip_q * width + (c[q, 0] - x0), kind="stable")
         for ds in (-1.0, 0.0, 1.0):
-            windows(skey, order, q, (strip_q + ds) * width + (c[q, 0] - x0), r[q], margin)
+            windows(skey, order, q, (strip_q + ds) * width + (c[q, 0] - x0), r[q], margin, by_base)
     if not np.all(in_grid):
         order = np.argsort(xy[:, 0], kind="stable")
         skey = xy[order, 0]
         q = np.flatnonzero(~in_grid)
-        windows(skey, order, q, c[q, 0], r[q], 1e-6 + 1e-12 * float(np.abs(skey).max()))
+        windows(skey, order, q, c[q, 0], r[q], 1e-6 + 1e-12 * float(np.abs(skey).max()),
+                np.argsort(c[q, 0], kind="stable"))
     if not a_parts:
         return empty, empty, np.zeros(0)
     a = np.concatenate(a_parts)
@@ -92,10 +101,12 @@ def _components(n: int, a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[n
         labels = new
 
 
-def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> list[NDArray[np.int64]]:
+def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Greedy clusters, best score first: each takes the free boxes within ``radius_m`` of its seed, seed first,
     then by score. The same as the plain loop over seeds, in ~O(n log n).
 
+    Returns them flat: ``members`` (n,), every cluster's boxes one cluster after another, and ``sizes`` (M,)
+    (one list of small arrays per cluster cost more than the clustering for thousands of boxes).
     The greedy pass (best free box first takes every free box within ``radius_m``) only ever looks at boxes
     joined by a chain of within-radius pairs, so it runs separately in each connected component of that
     graph, in the global score order: a component of one or two boxes is one cluster; bigger ones run the
@@ -110,23 +121,18 @@ def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> list[NDArray[n
     a, b, _ = close_pairs(xy, radius_m)
     off = a != b
     labels = _components(n, a[off], b[off])
-    sizes = np.bincount(labels, minlength=n)
-    seeds: list[int] = []
-    clusters: list[NDArray[np.int64]] = []
-    node_size = sizes[labels]
+    node_size = np.bincount(labels, minlength=n)[labels]
     singles = np.flatnonzero(node_size == 1)
-    seeds += singles.tolist()
-    clusters += list(singles[:, None])
     # a component of two boxes is one cluster (the two are within radius): the better first, ties by index
     pairs = np.flatnonzero(node_size == 2)
-    if len(pairs):
-        pairs = pairs[np.argsort(labels[pairs], kind="stable")].reshape(-1, 2)  # ascending index in each
-        swap = scores[pairs[:, 1]] > scores[pairs[:, 0]]
-        pairs[swap] = pairs[swap][:, ::-1]
-        seeds += pairs[:, 0].tolist()
-        clusters += list(pairs)
+    pairs = pairs[np.argsort(labels[pairs], kind="stable")].reshape(-1, 2)  # ascending index in each
+    swap = scores[pairs[:, 1]] > scores[pairs[:, 0]]
+    pairs[swap] = pairs[swap][:, ::-1]
+    seeds, parts, sizes = [singles, pairs[:, 0]], [singles, pairs.ravel()], [np.ones(len(singles), np.int64),
+                                                                             np.full(len(pairs), 2, np.int64)]
     multi = np.flatnonzero(node_size > 2)
     if len(multi):
+        m_seeds, m_sizes = [], []
         by_label = multi[np.argsort(labels[multi], kind="stable")]  # ascending index within each component
         cuts = np.flatnonzero(np.diff(labels[by_label])) + 1
         for idx in np.split(by_label, cuts):
@@ -139,29 +145,38 @@ def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> list[NDArray[n
                 members = np.flatnonzero(free & (d <= radius_m))
                 members = members[np.argsort(-sub_s[members], kind="stable")]
                 free[members] = False
-                seeds.append(int(idx[i]))
-                clusters.append(idx[members])
-    perm = np.argsort(rank[np.asarray(seeds, dtype=np.int64)], kind="stable")
-    return [clusters[k] for k in perm.tolist()]
+                m_seeds.append(int(idx[i]))
+                m_sizes.append(len(members))
+                parts.append(idx[members])
+        seeds.append(np.asarray(m_seeds, dtype=np.int64))
+        sizes.append(np.asarray(m_sizes, dtype=np.int64))
+    flat, size = np.concatenate(parts), np.concatenate(sizes)
+    perm = np.argsort(rank[np.concatenate(seeds)], kind="stable")
+    starts = np.cumsum(size) - size
+    size = size[perm]
+    return flat[np.repeat(starts[perm] - (np.cumsum(size) - size), size) + np.arange(len(flat))], size
 
 
-def _weighted_merge(boxes: F64, scores: F64, radius_m: float) -> tuple[F64, F64, list[NDArray[np.int64]]]:
-    """:func:`weighted_merge` on validated inputs, fast for thousands of boxes per instant (the ground station).
+def weighted_merge_flat(boxes: F64, scores: F64, radius_m: float
+                        ) -> tuple[F64, F64, NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`weighted_merge` on validated inputs, its members flat: (boxes (M, 7), scores (M,), members (n,),
+    sizes (M,)) as :func:`_greedy_clusters` gives them; fast for thousands of boxes per instant (the ground
+    station).
 
-    Clusters from :func:`_greedy_clusters`; clusters of one and of two boxes (nearly all of them at the ground
-    station) are fused in one vectorised step with the same floating-point operations as the per-cluster loop
-    (a one- or two-term sum does not depend on the summation order), bigger ones by that loop.
+    Clusters of one and of two boxes (nearly all of them at the ground station) are fused in one vectorised
+    step with the same floating-point operations as the per-cluster loop (a one- or two-term sum does not depend
+    on the summation order), bigger ones by that loop.
     """
-    clusters = _greedy_clusters(boxes, scores, radius_m)
-    m = len(clusters)
+    flat, sizes = _greedy_clusters(boxes, scores, radius_m)
+    m = len(sizes)
+    first = np.cumsum(sizes) - sizes
     out = np.zeros((m, BOX_DIM))
     out_s = np.zeros(m)
-    sizes = np.fromiter((len(c) for c in clusters), dtype=np.int64, count=m)
     for size in (1, 2):
         ks = np.flatnonzero(sizes == size)
         if not len(ks):
             continue
-        idx = np.stack([clusters[k] for k in ks.tolist()])  # (K, size)
+        idx = flat[first[ks, None] + np.arange(size)]  # (K, size)
         w = np.maximum(scores[idx], 1e-6)
         tot = w[:, 0] if size == 1 else w[:, 0] + w[:, 1]
         w = w / tot[:, None]
@@ -175,33 +190,36 @@ def _weighted_merge(boxes: F64, scores: F64, radius_m: float) -> tuple[F64, F64,
         out[ks, YAW] = np.arctan2(ys, yc)
         out_s[ks] = scores[idx].max(axis=1)
     for k in np.flatnonzero(sizes > 2).tolist():
-        members = clusters[k]
+        members = flat[first[k]:first[k] + sizes[k]]
         w = np.maximum(scores[members], 1e-6)
         w = w / w.sum()
         out[k, :YAW] = (boxes[members, :YAW] * w[:, None]).sum(axis=0)
         out[k, YAW] = np.arctan2((w * np.sin(boxes[members, YAW])).sum(), (w * np.cos(boxes[members, YAW])).sum())
         out_s[k] = scores[members].max()
-    return out, out_s, clusters
+    return out, out_s, flat, sizes
 
 
-def circle_nms(boxes: ArrayLike, scores: ArrayLike, radius_m: float) -> NDArray[np.int64]:
-    """Indices of the boxes kept, best score first."""
+def _checked(boxes: ArrayLike, scores: ArrayLike) -> tuple[F64, F64]:
     b = as_boxes(boxes)
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if len(b) != len(s):
         raise ValueError(f"{len(b)} boxes but {len(s)} scores")
-    return np.array([c[0] for c in _greedy_clusters(b, s, radius_m)], dtype=np.int64)
+    return b, s
+
+
+def circle_nms(boxes: ArrayLike, scores: ArrayLike, radius_m: float) -> NDArray[np.int64]:
+    """Indices of the boxes kept, best score first."""
+    b, s = _checked(boxes, scores)
+    flat, sizes = _greedy_clusters(b, s, radius_m)
+    return flat[np.cumsum(sizes) - sizes]
 
 
 def weighted_merge(
     boxes: ArrayLike, scores: ArrayLike, radius_m: float
 ) -> tuple[F64, F64, list[NDArray[np.int64]]]:
     """Merge boxes within ``radius_m`` of a better one: (boxes (M, 7), scores (M,), members per box)."""
-    b = as_boxes(boxes)
-    s = np.asarray(scores, dtype=np.float64).reshape(-1)
-    if len(b) != len(s):
-        raise ValueError(f"{len(b)} boxes but {len(s)} scores")
-    return _weighted_merge(b, s, radius_m)
+    out, out_s, flat, sizes = weighted_merge_flat(*_checked(boxes, scores), radius_m)
+    return out, out_s, np.split(flat, np.cumsum(sizes)[:-1]) if len(sizes) else []
 
 
 LATE_FUSION_RADIUS_M = 2.0  # centre distance under which two cars are one (a car is ~4.5 x 1.9 m)

@@ -241,6 +241,15 @@ def test_state_round_trip_through_json_gives_the_same_next_update():
     assert a == b and len(a) == 3 and max(o["track_id"] for o in a) == tr.state()["next_id"] - 1
 
 
+def test_a_state_taken_for_later_is_the_state_of_when_it_was_taken():
+    tr = Tracker(gate_m=2.5)
+    tr.update(T0_US, [det(0.0, 0.0), det(20.0, 0.0)])
+    now = tr.state()
+    later = tr.state_later()
+    tr.update(T0_US + FRAME_US, [det(0.5, 0.0), det(60.0, 0.0)])  # one moves, one is born, one is missed
+    assert later() == now and later() != tr.state()
+
+
 def test_from_state_rejects_bad_dicts():
     good = Tracker().state()
     with pytest.raises(ValueError, match="version"):

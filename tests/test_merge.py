@@ -74,5 +74,6 @@ def test_fast_clusters_equal_the_plain_greedy_loop():
         b = np.zeros((n, 7))
         b[:, :2] = rng.uniform(-15, 15, (n, 2))
         s = rng.choice([0.3, 0.5, 0.9], n) if n and rng.random() < 0.3 else rng.uniform(0, 1, n)
-        got, want = _greedy_clusters(b, s, 2.0), _loop_clusters(b, s, 2.0)
+        flat, sizes = _greedy_clusters(b, s, 2.0)
+        got, want = np.split(flat, np.cumsum(sizes)[:-1]) if n else [], _loop_clusters(b, s, 2.0)
         assert [c.tolist() for c in got] == [c.tolist() for c in want]

@@ -77,3 +77,51 @@ def test_a_pass_is_reproducible_from_its_seed():
     a = received_pass(_cache(), META, aug=aug, seed=1)[EGO]
     b = received_pass(_cache(), META, aug=aug, seed=1)[EGO]
     np.testing.assert_array_equal(a.boxes_world, b.boxes_world)
+
+
+def test_the_fused_heads_targets_are_the_cars_some_uav_shows_and_the_rest_are_ignored():
+    from export.augment import stage1_targets
+    from export.cache import fused_targets, seen_by_any
+    from lifcore.bev_grid import BevGrid
+
+    grid = BevGrid()
+    gt = np.array([[10.0, 0.0, 0.8, 4.5, 1.9, 1.5, 0.0], [30.0, 20.0, 0.8, 4.5, 1.9, 1.5, 0.0],
+                   [-40.0, -8.0, 0.8, 4.5, 1.9, 1.5, 0.0]])
+    origin = np.array([5.0, 5.0])
+    base = {"gt_boxes_world": gt, "origin_xy": origin, **stage1_targets(gt[:, :] - [*origin, 0, 0, 0, 0, 0], grid, 8)}
+    n, d, w = 5, 2, grid.width
+    base |= {"sample_grid": np.zeros((n, d * grid.height, w, 2), np.float32),
+             "sample_valid": np.zeros((n, d, grid.height, w), bool)}
+    exs = [dict(base, key=np.array([3, 1, u]), gt_seen=np.array(seen)) for u, seen in
+           enumerate([[True, False, False], [False, True, False]])]  # car 2: no UAV shows it
+    seen = seen_by_any(exs)
+    assert seen[(3, 1)].tolist() == [True, True, False]
+    t = fused_targets(exs[0], seen[(3, 1)], grid)
+    assert t["bev_mask"].sum() == 2 and t["heatmap"].max() == 1.0
+    rc, _ = grid.xy_to_cell(gt[:, :2] - origin)
+    assert t["heatmap"][0, rc[2, 0], rc[2, 1]] == 0.0 and t["heat_ignore"][0, rc[2, 0], rc[2, 1]] == 1.0
+    assert t["heatmap"][0, rc[1, 0], rc[1, 1]] == 1.0  # seen by the other UAV only: a positive for this ego
+    every = fused_targets(exs[0], None, grid)  # the switch off: every car in range, nothing ignored
+    assert every["bev_mask"].sum() == 3 and "heat_ignore" not in every
+
+
+def test_early_fusions_targets_follow_the_same_rule_under_a_symmetry():
+    from export.augment import stage1_targets, transform_boxes_bev
+    from export.baselines import early_targets
+    from lifcore.bev_grid import BevGrid
+
+    grid = BevGrid()
+    gt = np.array([[10.0, 0.0, 0.8, 4.5, 1.9, 1.5, 0.3], [-40.0, -8.0, 0.8, 4.5, 1.9, 1.5, 0.0],
+                   [400.0, 0.0, 0.8, 4.5, 1.9, 1.5, 0.0]])  # the third is out of range
+    ex = {"gt_boxes_world": gt, "origin_xy": np.array([5.0, 5.0]), "bev_mask": np.zeros(8, np.float32)}
+    sym = (True, False, True)
+    t = early_targets(ex, np.array([True, False, True]), grid, sym)
+    local = gt - [5.0, 5.0, 0, 0, 0, 0, 0]
+    want = stage1_targets(transform_boxes_bev(local[:1], *sym), grid, 8)
+    for k in want:
+        np.testing.assert_array_equal(t[k], want[k])
+    rc, _ = grid.xy_to_cell(transform_boxes_bev(local[1:2], *sym)[:, :2])
+    r, c = rc[0]
+    assert t["heat_ignore"][0, r, c] == 1.0 and t["heatmap"][0, r, c] == 0.0
+    every = early_targets(ex, None, grid, sym)
+    assert every["bev_mask"].sum() == 2 and "heat_ignore" not in every
