@@ -8,7 +8,8 @@ station (every UAV's fused boxes in the world frame) use these functions.
 * :func:`weighted_merge` — the same greedy gating, but each cluster becomes one box:
   score-weighted mean of centres and sizes, score-weighted circular mean of yaw,
   and the cluster's best score; it also returns which input rows formed each
-  output box (the GCS records which UAVs saw an object).
+  output box (the GCS records which UAVs saw an object); :func:`weighted_merge_flat` gives the
+  same with the members flat (one index array and the cluster sizes), the ground station's form.
 """
 
 from __future__ import annotations

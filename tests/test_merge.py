@@ -77,3 +77,18 @@ def test_fast_clusters_equal_the_plain_greedy_loop():
         flat, sizes = _greedy_clusters(b, s, 2.0)
         got, want = np.split(flat, np.cumsum(sizes)[:-1]) if n else [], _loop_clusters(b, s, 2.0)
         assert [c.tolist() for c in got] == [c.tolist() for c in want]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 120), st.integers(0, 60), st.booleans())
+def test_close_pairs_are_exactly_the_pairs_within_each_radius(seed, n, m, with_centres):
+    from lifcore.merge import close_pairs
+
+    rng = np.random.default_rng(seed)
+    xy = np.round(rng.uniform(-40, 40, (n, 2)), 1)  # a 0.1 m lattice: pairs at exactly the radius occur
+    c = np.round(rng.uniform(-40, 40, (m, 2)), 1) if with_centres else xy
+    r = rng.choice([1.0, 2.0, 2.5, 30.0], len(c))  # mostly small radii, a few wide gates (a long gap)
+    a, b, d = close_pairs(xy, r, c if with_centres else None)
+    want = {(i, j) for i in range(len(c)) for j in range(n) if np.hypot(*(xy[j] - c[i])) <= r[i]}
+    assert sorted(zip(a.tolist(), b.tolist(), strict=True)) == sorted(want)  # each pair once
+    np.testing.assert_array_equal(d, np.hypot(xy[b, 0] - c[a, 0], xy[b, 1] - c[a, 1]))
