@@ -113,12 +113,14 @@ def retain_freed_memory() -> bool:
         return False
 
 
-def ort_session(path: str | Path, threads: int = 2, spin: bool = False) -> Any:
+def ort_session(path: str | Path, threads: int = 2, spin: bool = False, optimized_path: str | Path | None = None
+                ) -> Any:
     """An onnxruntime CPU session with ``threads`` intra-op threads (the node's compute budget).
 
     ``spin`` False stops the pool's threads from spinning after a run: a node interleaves the
     networks with numpy steps (geometry, decoding, rasterising) and the radio, and spinning
-    threads would take the cores those need.
+    threads would take the cores those need. ``optimized_path``: also write the graph as onnxruntime
+    optimised it for this CPU (:mod:`lif.ort_graph` reads it).
     """
     import onnxruntime as ort
 
@@ -127,6 +129,9 @@ def ort_session(path: str | Path, threads: int = 2, spin: bool = False) -> Any:
     opts.inter_op_num_threads = 1
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if optimized_path is not None:
+        opts.optimized_model_filepath = str(optimized_path)
+        opts.log_severity_level = 3  # not the warning that an NCHWc graph is specific to this CPU: it is the point
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
