@@ -5,7 +5,8 @@
     -> one store transaction (gcs.store, SQLite or PostgreSQL: the slot's messages, the objects, the tracker
        state) -> the live page
 
-A slot is every UAV frame whose capture time lies within ``match_tolerance_ms`` of the slot's first;
+A slot is every UAV frame whose capture time lies within ``match_tolerance_ms`` of the slot's first, at most
+one capture time per UAV (a UAV's next frame is the next instant, even when it arrives before this one closed);
 it closes when every UAV heard recently has reported, or ``frame_wait_ms`` after its first message.
 A frame older than the last committed instant is late: counted, stored nowhere. Every packet goes
 through the hardened signed receive path: forged, unsigned, replayed and malformed packets are
@@ -66,8 +67,8 @@ TRAIL_POINTS = 40
 # (8 MiB: ~8000 datagrams) capped at twice net.core.rmem_max (raise that with sysctl where it is lower); a bigger
 # buffer would only turn a sustained overload into seconds of queueing instead of drops.
 RCVBUF_BYTES = 4 << 20
-# frames one slot holds: every UAV (sysid 1..255) reports once per instant, and a slot may take a few frames of a
-# UAV (those within match_tolerance_ms); beyond this, a flooding sender's oldest frames go first
+# frames one slot holds: every UAV (sysid 1..255) reports once per instant (a few frames may share a sysid and a
+# capture time: several components, or resent frames); beyond this, a flooding sender's oldest frames go first
 SLOT_MAX_FRAMES = 4 * 256
 # collector outcome -> station counter
 _PART_DROPS = {"duplicate": "duplicate_parts", "inconsistent": "inconsistent_parts", "invalid": "invalid_parts",
@@ -135,6 +136,14 @@ class _Slot:
         default_factory=lambda: PartCollector(SLOT_MAX_FRAMES))
     n_rx: int = 0  # parts taken, for the message rows' arrival order
     blocker: tuple[Any, int] = (None, 0)  # (last_frame, sysid): the UAV of it this slot waited for last check
+    # sysid -> the capture time of its frames here: a UAV's frame of another time belongs to another instant (a
+    # station that fell behind would otherwise merge a UAV's consecutive frames, 100 ms apart at 10 Hz, into one
+    # instant, twice the boxes per UAV, and fall further behind)
+    captured: dict[int, int] = field(default_factory=dict)
+
+    def takes(self, sysid: int, t_capture_us: int, tol_us: int) -> bool:
+        """Whether a frame of ``sysid`` captured at ``t_capture_us`` belongs to this instant."""
+        return abs(self.t_us - t_capture_us) <= tol_us and self.captured.get(sysid, t_capture_us) == t_capture_us
 
     def rows(self) -> list[MessageRow]:
         """The message rows of the parts held, in arrival order."""
@@ -303,7 +312,7 @@ class GroundStation:
             self.counters["late"] += 1
             return
         stats.note_origin(h.origin_xy_world_m)
-        slot = next((s for s in self.slots if abs(s.t_us - h.t_capture_us) <= self.tol_us), None)
+        slot = next((s for s in self.slots if s.takes(h.sender_sysid, h.t_capture_us, self.tol_us)), None)
         if slot is None:
             slot = _Slot(h.t_capture_us, time.monotonic())
             self.slots.append(slot)
@@ -315,6 +324,7 @@ class GroundStation:
             self.counters[_PART_DROPS[outcome]] += 1
             return
         slot.n_rx += 1
+        slot.captured.setdefault(h.sender_sysid, h.t_capture_us)
         self.counters["fused_parts"] += 1
 
     # --- aggregate ---------------------------------------------------------------------------

@@ -135,6 +135,26 @@ def test_a_late_frame_is_late_not_lost_in_the_live_panel():
     assert station.uavs[2].panel(T0 + 5_000_000)["loss_pct"] == 0.0
 
 
+def test_a_uavs_next_frame_is_the_next_instant_even_before_this_one_closed():
+    """At 10 Hz a UAV's consecutive frames are 100 ms apart, the match tolerance. A station that fell behind took
+    the next instant's frames into the slot still open: two frames of each UAV in one instant, twice the boxes
+    (duplicates merged into clusters of 4), and it fell further behind (200 UAVs, live SQLite bench)."""
+    sinks = {u: CaptureTransport() for u in (1, 2)}
+    links = {u: SecureLink(sinks[u], KEY, 0, u, 191) for u in (1, 2)}
+    station = GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), clock_us=lambda: T0 + 5_000_000)
+    for k in range(2):  # both instants arrive before either closes
+        for u, link in links.items():
+            box = np.array([[10.0 + k, 5.0 * u, 0.8, 4.5, 1.9, 1.6, 0.0]])
+            for m in codec.encode_fused_boxes(box, [0.8], (0.0, 0.0), T0 + k * 100_000 + u * 1_000, k):
+                link.send(m)
+            station.receive(sinks[u].sent[-1])
+    aggs = station.close_due(force=True)
+    assert [a.t_us for a in aggs] == [T0 + 1_000, T0 + 101_000]  # two instants, from each slot's first frame
+    for a in aggs:
+        assert a.uavs == (1, 2) and a.n_input_boxes == 2 and len(a.objects) == 2
+        assert all(len(o.seen_by) == 1 for o in a.objects)
+
+
 def _wait_bound(port: int, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
     """Until the station holds its UDP port (a bind without SO_REUSEADDR fails): from then on datagrams queue in its
     socket while it opens its store, so a fixed start-up sleep is not needed (and is too short on a loaded box)."""
