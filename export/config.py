@@ -56,6 +56,9 @@ class StageConfig:
     weight_decay: float = 1e-4
     log_every: int = 20
     checkpoint_every: int = 200
+    # the BEV regression trained at the 8 cells around each car's centre too, at this weight (0: the centre only;
+    # export.losses.neighbour_targets)
+    neighbour_reg_weight: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -55,8 +55,46 @@ def masked_bce(logit: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
     return (bce * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The terms of stage 1 (BEV heat, BEV reg, BEV direction bin, 2D heat, 2D reg) and their sum ``total``."""
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # (d_row, d_col)
+
+
+def neighbour_targets(cells: torch.Tensor, reg: torch.Tensor, mask: torch.Tensor, shape: tuple[int, int]
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The regression targets of the 8 cells around each box's centre cell: (B, 8K, 2) cells, (B, 8K, C) targets,
+    (B, 8K) mask, from the centre rows (B, K, 2) / (B, K, C) / (B, K) of a grid of ``shape`` (H, W).
+
+    A heatmap peak one cell off its car's centre decodes that cell's regression (``lifcore.box_coding.decode``:
+    ``col + dx``); trained at the centre only, that cell's offset is whatever the head says there. Here a
+    neighbour's offset is the centre's relative to itself (``dx - d_col``, ``dy - d_row``: in [-1, 2)), the other
+    channels the box's own. Left out: cells outside the grid, cells that are some box's centre cell (theirs
+    is the centre target) and cells around two boxes."""
+    B = cells.shape[0]
+    H, W = shape
+    m = mask.float()
+    idx = (cells[..., 0].clamp(0, H - 1) * W + cells[..., 1].clamp(0, W - 1)).long()
+    occupied = torch.zeros(B, H * W, device=cells.device).scatter_add_(1, idx, m)
+    out_cells, out_reg, inside, n_idx = [], [], [], []
+    for dr, dc in _NEIGHBOURS:
+        c = cells + torch.tensor([dr, dc], device=cells.device, dtype=cells.dtype)
+        inside.append((c[..., 0] >= 0) & (c[..., 0] < H) & (c[..., 1] >= 0) & (c[..., 1] < W))
+        n_idx.append((c[..., 0].clamp(0, H - 1) * W + c[..., 1].clamp(0, W - 1)).long())
+        r = reg.clone()
+        r[..., 0] -= dc
+        r[..., 1] -= dr
+        out_cells.append(c)
+        out_reg.append(r)
+    n_idx_all, inside_all = torch.cat(n_idx, 1), torch.cat(inside, 1)
+    claimed = torch.zeros(B, H * W, device=cells.device).scatter_add_(1, n_idx_all, m.repeat(1, 8) * inside_all)
+    # a cell around two cars has no one right offset: left out like a centre cell
+    alone = (torch.gather(occupied, 1, n_idx_all) == 0) & (torch.gather(claimed, 1, n_idx_all) == 1)
+    return torch.cat(out_cells, 1), torch.cat(out_reg, 1), mask.repeat(1, 8) * (inside_all & alone).to(mask.dtype)
+
+
+def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+                     neighbour_weight: float = 0.0) -> dict[str, torch.Tensor]:
+    """The terms of stage 1 (BEV heat, BEV reg, BEV direction bin, 2D heat, 2D reg) and their sum ``total``;
+    with ``neighbour_weight`` > 0 also the BEV reg and direction terms at the 8 cells around each centre
+    (:func:`neighbour_targets`), times that weight."""
     pred = gather_cells(out["reg"], batch["bev_cells"])
     box_ch = [c for c in range(pred.shape[-1]) if c != DIR_CHANNEL]
     losses = {
@@ -65,6 +103,14 @@ def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor
         "bev_dir": DIR_WEIGHT * masked_bce(pred[..., DIR_CHANNEL], batch["bev_reg"][..., DIR_CHANNEL],
                                            batch["bev_mask"]),
     }
+    if neighbour_weight > 0:
+        n_cells, n_reg, n_mask = neighbour_targets(batch["bev_cells"], batch["bev_reg"], batch["bev_mask"],
+                                                   tuple(out["reg"].shape[-2:]))
+        n_pred = gather_cells(out["reg"], n_cells)
+        losses["bev_reg_nb"] = neighbour_weight * REG_WEIGHT * masked_l1(
+            n_pred[..., box_ch], n_reg[..., box_ch], n_mask)
+        losses["bev_dir_nb"] = neighbour_weight * DIR_WEIGHT * masked_bce(
+            n_pred[..., DIR_CHANNEL], n_reg[..., DIR_CHANNEL], n_mask)
     if "det2d_heat" in out:
         h2, r2 = out["det2d_heat"].flatten(0, 1), out["det2d_reg"].flatten(0, 1)
         losses["det2d_heat"] = focal_loss(h2, batch["det2d_heat"].flatten(0, 1))

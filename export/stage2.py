@@ -89,7 +89,7 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
                for j in order[i * bs : (i + 1) * bs]]
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
         heat, reg = model(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
-        losses = detection_losses({"heatmap": heat, "reg": reg}, batch)
+        losses = detection_losses({"heatmap": heat, "reg": reg}, batch, cfg.stage2.neighbour_reg_weight)
         optimise(opt, model.parameters(), losses["total"])
         if step % cfg.stage2.log_every == 0:
             rate = (step + 1 - start) * cfg.stage2.batch_size / (time.perf_counter() - t0)

@@ -125,7 +125,8 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
         picked = rng.sample(examples, min(cfg.stage1.batch_size, len(examples)))
         batch = collate([augmented_example(e, cfg.stage1_augment, grid, np_rng) for e in picked], device)
         _, heat, reg, h2, r2 = net(batch["images"], batch["sample_grid"], batch["sample_count"])
-        losses = detection_losses({"heatmap": heat, "reg": reg, "det2d_heat": h2, "det2d_reg": r2}, batch)
+        losses = detection_losses({"heatmap": heat, "reg": reg, "det2d_heat": h2, "det2d_reg": r2}, batch,
+                                  cfg.stage1.neighbour_reg_weight)
         optimise(opt, model.parameters(), losses["total"])
         if step % cfg.stage1.log_every == 0:
             rate = (step + 1 - start) * cfg.stage1.batch_size * world / (time.perf_counter() - t0)

@@ -125,3 +125,45 @@ def test_unseen_cars_are_ignored_not_background_and_turn_with_the_grid():
         assert abs(focal_loss(fires, t, ignore=i) - focal_loss(quiet, t, ignore=i)) < 1e-6
     off = augmented_example(ex, Stage1Augment(unseen_ignored=False), GRID, np.random.default_rng(0))
     assert "heat_ignore" not in off
+
+
+def test_neighbour_targets_decode_a_peak_one_cell_off_to_the_cars_centre():
+    """A peak at any of the 8 cells around a car's centre decodes (``decode``: cell + offset) to the car's centre;
+    cells outside the grid, another car's centre cell and a cell around two cars get no neighbour target."""
+    torch = pytest.importorskip("torch", reason="needs the [train] extra")
+    from export.losses import detection_losses, neighbour_targets
+    from lifcore.box_coding import decode
+
+    grid = BevGrid(0.0, 8.0, 0.0, 8.0, 1.0)
+    boxes = np.array([[5.3, 4.7, 0.8, 4.5, 1.9, 1.6, 0.4],   # centre cell (row 4, col 5)
+                      [6.6, 4.2, 0.8, 4.5, 1.9, 1.6, -2.0],  # its neighbour (4, 6): another car's centre
+                      [0.2, 0.9, 0.8, 4.5, 1.9, 1.6, 1.0]])  # the corner cell (0, 0): 5 neighbours outside
+    heat, cells, reg = encode_targets(boxes, grid)
+    c, r, m = neighbour_targets(torch.from_numpy(cells)[None], torch.from_numpy(reg)[None],
+                                torch.ones(1, len(cells)), grid.shape)
+    c, r, m = c[0].numpy(), r[0].numpy(), m[0].numpy()
+    kept = m > 0
+    # the first two lose the other's centre and the 4 cells around both; the corner car the 5 outside the grid
+    assert kept.sum() == (8 - 1 - 4) + (8 - 1 - 4) + 3
+    owner = np.tile(np.arange(len(cells)), 8)  # the rows are the 8 offsets in turn, K boxes each
+    for (row, col), rr, k in zip(c[kept], r[kept], owner[kept], strict=True):
+        one = np.zeros(grid.shape, np.float32)
+        one[row, col] = 1.0
+        maps = np.zeros((len(rr), *grid.shape), np.float32)
+        maps[:, row, col] = rr
+        (b,), _ = decode(one, maps, grid, score_threshold=0.5)
+        assert np.allclose(b[:2], boxes[k, :2], atol=1e-5) and np.isclose(b[6], boxes[k, 6], atol=1e-5)
+    # a head that predicts every target exactly has no neighbour loss; an untrained one has
+    pred = np.zeros((1, reg.shape[1], *grid.shape), np.float32)
+    for (row, col), rr in zip(c[kept], r[kept], strict=True):
+        pred[0, :, row, col] = rr
+    pred[0][:, cells[:, 0], cells[:, 1]] = reg.T
+    pred[0, -1] = np.where(pred[0, -1] > 0.5, 30.0, -30.0)  # the direction bin as a sure logit
+    batch = {"heatmap": torch.from_numpy(heat)[None, None], "bev_cells": torch.from_numpy(cells)[None],
+             "bev_reg": torch.from_numpy(reg)[None], "bev_mask": torch.ones(1, len(cells))}
+    out = {"heatmap": torch.from_numpy(heat)[None, None].clamp(1e-3, 1 - 1e-3), "reg": torch.from_numpy(pred)}
+    exact = detection_losses(out, batch, neighbour_weight=0.5)
+    assert exact["bev_reg_nb"].item() < 1e-6 and exact["bev_dir_nb"].item() < 1e-6
+    assert "bev_reg_nb" not in detection_losses(out, batch)
+    out["reg"] = torch.zeros_like(out["reg"])
+    assert detection_losses(out, batch, neighbour_weight=0.5)["bev_reg_nb"].item() > 0.1
