@@ -54,12 +54,16 @@ def save_checkpoint(path: Path, payload: dict) -> None:
 
 
 def resume(ckpt: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, device: torch.device) -> dict:
-    """Load a run's checkpoint into model and optimiser if there is one; returns it ({} if none)."""
+    """Load a run's checkpoint into model and optimiser if there is one; returns it ({} if none).
+
+    A shipped (slim) checkpoint has no optimiser state (``lif.ship``): the run then continues from its weights
+    and step with a fresh optimiser, so that a longer preset can start from the shipped weights."""
     if not ckpt.exists():
         return {}
     state = torch.load(ckpt, map_location=device, weights_only=False)
     model.load_state_dict(state["model"])
-    opt.load_state_dict(state["opt"])
+    if "opt" in state:
+        opt.load_state_dict(state["opt"])
     return state
 
 

@@ -149,3 +149,22 @@ def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, ca
     assert fig.stat().st_size > 0 and len(list(pred.glob("*.json"))) == len(METHOD_ROWS)
     out = capsys.readouterr().out
     assert "LIF full" in out and "bytes/frame" in out and f"| {full} | " in out
+
+
+def test_a_run_resumes_from_a_shipped_checkpoint_with_a_fresh_optimiser(tmp_path):
+    """`lif.ship` keeps no optimiser state: a run folder holding a shipped stage1.pt continues from its weights and
+    step (a longer preset started from the shipped weights) instead of failing on the missing state."""
+    from export.train import resume, save_checkpoint
+
+    src = torch.nn.Linear(3, 2)
+    save_checkpoint(tmp_path / "stage1.pt", {"stage": 1, "step": 7, "model": src.state_dict()})  # as lif.ship writes
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    assert resume(tmp_path / "stage1.pt", model, opt, torch.device("cpu"))["step"] == 7
+    assert torch.equal(model.weight, src.weight) and not opt.state
+    model(torch.ones(1, 3)).sum().backward()
+    opt.step()  # a full checkpoint brings its optimiser state back
+    save_checkpoint(tmp_path / "full.pt", {"step": 8, "model": model.state_dict(), "opt": opt.state_dict()})
+    opt2 = torch.optim.AdamW(torch.nn.Linear(3, 2).parameters(), lr=1e-3)
+    resume(tmp_path / "full.pt", torch.nn.Linear(3, 2), opt2, torch.device("cpu"))
+    assert len(opt2.state) == 2
