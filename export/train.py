@@ -110,7 +110,7 @@ def train_stage1(cfg: TrainConfig, out_dir: Path, examples: list[dict] | None = 
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.stage1.lr, weight_decay=cfg.stage1.weight_decay)
     state = resume(ckpt, model, opt, device)
     start = int(state.get("step", 0))
-    if state:
+    if "py_rng" in state:  # a shipped checkpoint has none (resume): its run continues on fresh draws
         rng.setstate(state["py_rng"])
         if "np_rng" in state:
             np_rng.bit_generator.state = state["np_rng"]

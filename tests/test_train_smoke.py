@@ -151,20 +151,23 @@ def test_methods_bench_scores_every_method_and_draws_fig3(tiny_run, tmp_path, ca
     assert "LIF full" in out and "bytes/frame" in out and f"| {full} | " in out
 
 
-def test_a_run_resumes_from_a_shipped_checkpoint_with_a_fresh_optimiser(tmp_path):
-    """`lif.ship` keeps no optimiser state: a run folder holding a shipped stage1.pt continues from its weights and
-    step (a longer preset started from the shipped weights) instead of failing on the missing state."""
-    from export.train import resume, save_checkpoint
+def test_a_longer_run_starts_from_the_shipped_weights(tiny_run, tmp_path):
+    """`lif.ship` keeps no optimiser or RNG state: a run folder holding a shipped stage1.pt continues from its
+    weights and step with a fresh optimiser (a longer preset started from the shipped weights, e.g. on a GPU)
+    instead of failing on the missing state."""
+    from lif.cli import main
+    from lif.ship import ship
 
-    src = torch.nn.Linear(3, 2)
-    save_checkpoint(tmp_path / "stage1.pt", {"stage": 1, "step": 7, "model": src.state_dict()})  # as lif.ship writes
-    model = torch.nn.Linear(3, 2)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    assert resume(tmp_path / "stage1.pt", model, opt, torch.device("cpu"))["step"] == 7
-    assert torch.equal(model.weight, src.weight) and not opt.state
-    model(torch.ones(1, 3)).sum().backward()
-    opt.step()  # a full checkpoint brings its optimiser state back
-    save_checkpoint(tmp_path / "full.pt", {"step": 8, "model": model.state_dict(), "opt": opt.state_dict()})
-    opt2 = torch.optim.AdamW(torch.nn.Linear(3, 2).parameters(), lr=1e-3)
-    resume(tmp_path / "full.pt", torch.nn.Linear(3, 2), opt2, torch.device("cpu"))
-    assert len(opt2.state) == 2
+    shipped = tmp_path / "shipped"
+    ship(tiny_run, shipped)
+    assert "opt" not in torch.load(shipped / "stage1.pt", weights_only=False)
+    run = tmp_path / "longer"
+    run.mkdir()
+    (run / "stage1.pt").write_bytes((shipped / "stage1.pt").read_bytes())
+    longer = tmp_path / "longer.toml"
+    longer.write_text(open(TINY).read().replace("[stage1]\nsteps = 3", "[stage1]\nsteps = 5"))
+    assert main(["train", "--config", str(longer), "--out", str(run), "--stage", "1"]) == 0
+    after = torch.load(run / "stage1.pt", weights_only=False)
+    assert after["step"] == 5 and "opt" in after
+    before = torch.load(shipped / "stage1.pt", weights_only=False)["model"]
+    assert any(not torch.equal(after["model"][k], v) for k, v in before.items())  # it trained on from them
