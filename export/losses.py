@@ -27,10 +27,15 @@ def focal_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-4,
     return -(pos_loss.sum() + neg_loss.sum()) / n_pos.clamp(min=1.0)
 
 
+def _flat_index(cells: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(..., 2) integer (row, col) cells -> their index in a row-major (H, W) map, clamped into it."""
+    return (cells[..., 0].clamp(0, H - 1) * W + cells[..., 1].clamp(0, W - 1)).long()
+
+
 def gather_cells(maps: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
     """Values of (B, C, H, W) maps at (B, K, 2) integer (row, col) cells -> (B, K, C)."""
     B, C, H, W = maps.shape
-    idx = (cells[..., 0].clamp(0, H - 1) * W + cells[..., 1].clamp(0, W - 1)).long()  # (B, K)
+    idx = _flat_index(cells, H, W)  # (B, K)
     flat = maps.reshape(B, C, H * W)
     return torch.gather(flat, 2, idx.unsqueeze(1).expand(B, C, idx.shape[1])).transpose(1, 2)
 
@@ -68,26 +73,22 @@ def neighbour_targets(cells: torch.Tensor, reg: torch.Tensor, mask: torch.Tensor
     neighbour's offset is the centre's relative to itself (``dx - d_col``, ``dy - d_row``: in [-1, 2)), the other
     channels the box's own. Left out: cells outside the grid, cells that are some box's centre cell (theirs
     is the centre target) and cells around two boxes."""
-    B = cells.shape[0]
+    B, K, _ = cells.shape
     H, W = shape
     m = mask.float()
-    idx = (cells[..., 0].clamp(0, H - 1) * W + cells[..., 1].clamp(0, W - 1)).long()
-    occupied = torch.zeros(B, H * W, device=cells.device).scatter_add_(1, idx, m)
-    out_cells, out_reg, inside, n_idx = [], [], [], []
-    for dr, dc in _NEIGHBOURS:
-        c = cells + torch.tensor([dr, dc], device=cells.device, dtype=cells.dtype)
-        inside.append((c[..., 0] >= 0) & (c[..., 0] < H) & (c[..., 1] >= 0) & (c[..., 1] < W))
-        n_idx.append((c[..., 0].clamp(0, H - 1) * W + c[..., 1].clamp(0, W - 1)).long())
-        r = reg.clone()
-        r[..., 0] -= dc
-        r[..., 1] -= dr
-        out_cells.append(c)
-        out_reg.append(r)
-    n_idx_all, inside_all = torch.cat(n_idx, 1), torch.cat(inside, 1)
-    claimed = torch.zeros(B, H * W, device=cells.device).scatter_add_(1, n_idx_all, m.repeat(1, 8) * inside_all)
+    offsets = torch.tensor(_NEIGHBOURS, device=cells.device, dtype=cells.dtype)  # (8, 2)
+    n_cells = (cells[:, None] + offsets[None, :, None]).reshape(B, 8 * K, 2)  # offset after offset, K boxes each
+    n_reg = reg[:, None].repeat(1, 8, 1, 1)
+    n_reg[..., 0] -= offsets[:, 1, None].to(reg.dtype)
+    n_reg[..., 1] -= offsets[:, 0, None].to(reg.dtype)
+    inside = (n_cells[..., 0] >= 0) & (n_cells[..., 0] < H) & (n_cells[..., 1] >= 0) & (n_cells[..., 1] < W)
+    n_idx = _flat_index(n_cells, H, W)
+    n_m = m.repeat(1, 8)
+    occupied = torch.zeros(B, H * W, device=cells.device).scatter_add_(1, _flat_index(cells, H, W), m)
+    claimed = torch.zeros(B, H * W, device=cells.device).scatter_add_(1, n_idx, n_m * inside)
     # a cell around two cars has no one right offset: left out like a centre cell
-    alone = (torch.gather(occupied, 1, n_idx_all) == 0) & (torch.gather(claimed, 1, n_idx_all) == 1)
-    return torch.cat(out_cells, 1), torch.cat(out_reg, 1), mask.repeat(1, 8) * (inside_all & alone).to(mask.dtype)
+    alone = (torch.gather(occupied, 1, n_idx) == 0) & (torch.gather(claimed, 1, n_idx) == 1)
+    return n_cells, n_reg.reshape(B, 8 * K, -1), mask.repeat(1, 8) * (inside & alone).to(mask.dtype)
 
 
 def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
