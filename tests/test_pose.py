@@ -429,7 +429,8 @@ def test_source_over_tcp_like_ardupilot_sitl():
     src = MavlinkPoseSource.open(f"tcp:127.0.0.1:{port}")
     try:
         t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end and src.buffer.span_us is None:
+        # until poses arrived and the vehicle's thread has handled the rate requests (poses can come first)
+        while time.monotonic() < t_end and (src.buffer.span_us is None or not vehicle.received["COMMAND_LONG"]):
             src.poll(0.05)
     finally:
         stop.set()
