@@ -13,9 +13,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lifcore.bev_grid import BevGrid
-from lifcore.box_coding import decode, decode_2d
+from lifcore.box_coding import decode, decode_2d_cameras
 from lifcore.boxes import translate_boxes
-from lifcore.camera import CAR_HEIGHT_PRIOR_M, Camera, pixels_to_plane
+from lifcore.camera import CAR_HEIGHT_PRIOR_M, Camera, pixels_to_plane_cameras
 
 F64 = NDArray[np.float64]
 FEATURE_STRIDE = 8
@@ -65,20 +65,14 @@ def single_agent_results(
     det2d_reg (N, 4, h, w); ``cameras`` at the network's input size."""
     t = thr or Thresholds()
     boxes_world, scores = decode_boxes_world(heatmap[0], reg, grid, origin_xy_world_m, t)
-    pts, confs, cams = [], [], []
-    for c, cam in enumerate(cameras):
-        d = decode_2d(det2d_heat[c, 0], det2d_reg[c], FEATURE_STRIDE, t.centre_score, t.max_centres_per_camera)
-        if len(d) == 0:
-            continue
-        xyz, ok = pixels_to_plane(cam.K, cam.world_from_cam, d[:, :2], CAR_HEIGHT_PRIOR_M)
-        pts.append(xyz[ok, :2])
-        confs.append(d[ok, 4])
-        cams.append(np.full(int(ok.sum()), c))
+    cams, d = decode_2d_cameras(det2d_heat[:, 0], det2d_reg, FEATURE_STRIDE, t.centre_score, t.max_centres_per_camera)
+    xyz, ok = pixels_to_plane_cameras(np.stack([c.K for c in cameras]), np.stack([c.world_from_cam for c in cameras]),
+                                      cams, d[:, :2], CAR_HEIGHT_PRIOR_M)
     return FrameResults(
         boxes_world=boxes_world,
         box_scores=scores,
-        centres_xy_world_m=np.concatenate(pts) if pts else np.zeros((0, 2)),
-        centre_scores=np.concatenate(confs) if confs else np.zeros(0),
-        centre_camera=np.concatenate(cams).astype(np.int64) if cams else np.zeros(0, np.int64),
+        centres_xy_world_m=xyz[ok, :2],
+        centre_scores=d[ok, 4],
+        centre_camera=cams[ok],
         heatmap=np.asarray(heatmap[0], dtype=np.float32),
     )

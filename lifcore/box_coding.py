@@ -125,17 +125,18 @@ def encode_targets(
 
 
 def local_maxima(heatmap: F32) -> NDArray[np.bool_]:
-    """Cells that equal the maximum of their 3x3 neighbourhood (CenterNet max-pool NMS).
+    """Cells that equal the maximum of their 3x3 neighbourhood (CenterNet max-pool NMS), of an (H, W) map or of
+    each map of a stack (..., H, W).
 
     The 3x3 maximum is separable (rows, then columns: 4 ``np.maximum`` instead of a stack of 9 shifted
     copies), exact like any maximum; outside the map counts as −inf.
     """
     h = np.asarray(heatmap, dtype=np.float32)
-    if h.ndim != 2:
-        raise ValueError(f"heatmap of shape {h.shape}; expected (H, W)")
-    pad = np.pad(h, 1, mode="constant", constant_values=-np.inf)
-    rows = np.maximum(np.maximum(pad[:, :-2], pad[:, 1:-1]), pad[:, 2:])
-    neigh = np.maximum(np.maximum(rows[:-2], rows[1:-1]), rows[2:])
+    if h.ndim < 2:
+        raise ValueError(f"heatmap of shape {h.shape}; expected (H, W) or (..., H, W)")
+    pad = np.pad(h, [(0, 0)] * (h.ndim - 2) + [(1, 1), (1, 1)], mode="constant", constant_values=-np.inf)
+    rows = np.maximum(np.maximum(pad[..., :-2], pad[..., 1:-1]), pad[..., 2:])
+    neigh = np.maximum(np.maximum(rows[..., :-2, :], rows[..., 1:-1, :]), rows[..., 2:, :])
     return h >= neigh
 
 
@@ -198,13 +199,34 @@ def decode_2d(
     """2D head outputs of one camera -> (K, 5) detections [u, v, w, h, score] in input pixels."""
     hm = np.asarray(heatmap, dtype=np.float32)
     rg = np.asarray(reg, dtype=np.float32)
-    if rg.shape != (4, *hm.shape):
+    if hm.ndim != 2 or rg.shape != (4, *hm.shape):
         raise ValueError(f"2D head outputs {hm.shape}, {rg.shape} do not match")
-    rows, cols, scores = _top_peaks(hm, score_threshold, max_dets)
-    v = rg[:, rows, cols].astype(np.float64)
+    return decode_2d_cameras(hm[None], rg[None], stride, score_threshold, max_dets)[1]
+
+
+def decode_2d_cameras(
+    heatmaps: F32, reg: F32, stride: int, score_threshold: float = 0.2, max_dets: int = 100
+) -> tuple[NDArray[np.int64], F64]:
+    """The 2D head outputs of N cameras at once: heatmaps (N, h, w), reg (N, 4, h, w) -> (camera (K,),
+    detections (K, 5) [u, v, w, h, score] in input pixels), camera by camera and best first within each
+    camera, at most ``max_dets`` per camera: the rows :func:`decode_2d` gives each camera, concatenated.
+    Equal scores keep row-major order, as a stable sort of each camera's peaks does.
+    """
+    hm = np.asarray(heatmaps, dtype=np.float32)
+    rg = np.asarray(reg, dtype=np.float32)
+    if hm.ndim != 3 or rg.shape != (hm.shape[0], 4, *hm.shape[1:]):
+        raise ValueError(f"2D head outputs {hm.shape}, {rg.shape} do not match (N, h, w) and (N, 4, h, w)")
+    cams, rows, cols = np.nonzero(local_maxima(hm) & (hm >= score_threshold))  # camera-major, then row-major
+    scores = hm[cams, rows, cols].astype(np.float64)
+    order = np.lexsort((-scores, cams))  # stable: per camera best first, ties in row-major order
+    cams, rows, cols, scores = cams[order], rows[order], cols[order], scores[order]
+    rank = np.arange(len(cams)) - np.searchsorted(cams, cams)  # place within its camera
+    keep = rank < max_dets
+    cams, rows, cols, scores = cams[keep], rows[keep], cols[keep], scores[keep]
+    v = rg[cams, :, rows, cols].T.astype(np.float64)  # (4, K)
     out = np.empty((len(rows), 5))
     out[:, 0] = (cols + v[0]) * stride - 0.5
     out[:, 1] = (rows + v[1]) * stride - 0.5
     out[:, 2:4] = np.exp(np.clip(v[2:4].T, -5.0, 8.0))
     out[:, 4] = scores
-    return out
+    return cams.astype(np.int64), out

@@ -112,6 +112,31 @@ def pixels_to_plane(
     return pts, valid
 
 
+def pixels_to_plane_cameras(
+    Ks: ArrayLike, world_from_cams: ArrayLike, camera: ArrayLike, uv: ArrayLike,
+    plane_z_m: float = CAR_HEIGHT_PRIOR_M,
+) -> tuple[F64, NDArray[np.bool_]]:
+    """:func:`pixels_to_plane` of pixels from several cameras at once: ``Ks`` (N, 3, 3), ``world_from_cams``
+    (N, 4, 4), ``camera`` (M,) the camera of each pixel of ``uv`` (M, 2) -> world points (M, 3) on the plane
+    z = plane_z_m and their validity (M,), as :func:`pixels_to_plane` defines it (equal to it within float
+    rounding: each camera's inverse K and rotation are applied as one 3x3 matrix)."""
+    k = np.asarray(Ks, dtype=np.float64).reshape(-1, 3, 3)
+    T = np.asarray(world_from_cams, dtype=np.float64).reshape(-1, 4, 4)
+    cam = np.asarray(camera, dtype=np.int64).reshape(-1)
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if len(k) != len(T) or len(cam) != len(uv) or (len(cam) and (cam.min() < 0 or cam.max() >= len(k))):
+        raise ValueError(f"{len(k)} K, {len(T)} poses, cameras {np.unique(cam).tolist()} for {len(uv)} pixels")
+    m = T[:, :3, :3] @ np.linalg.inv(k)  # (N, 3, 3): pixel (u, v, 1) -> world ray direction
+    pix = np.concatenate([uv, np.ones((len(uv), 1))], axis=1)
+    dirs_world = np.einsum("mij,mj->mi", m[cam], pix)
+    origin = T[cam, :3, 3]
+    dz = dirs_world[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (plane_z_m - origin[:, 2]) / dz
+    valid = np.isfinite(s) & (s > 0) & (np.abs(dz) > 1e-12)
+    return origin + dirs_world * np.where(valid, s, np.nan)[:, None], valid
+
+
 def in_image(uv: ArrayLike, depth_m: ArrayLike, width_px: int, height_px: int) -> NDArray[np.bool_]:
     """True for points in front of the camera whose pixel lies inside the image.
 

@@ -20,9 +20,9 @@ from edge.preprocess import area_resize_rows, frame_geometry, frame_slot_geometr
 from lifcore import raster
 from lifcore.bev_grid import BevGrid
 from lifcore.bev_sampling import bev_sampling_grid, bev_slot_grid, slot_sampling, visible_points
-from lifcore.box_coding import local_maxima
+from lifcore.box_coding import decode_2d_cameras, local_maxima
 from lifcore.boxes import YAW, L, W, X, Y, bev_corners
-from lifcore.camera import Camera, in_image, intrinsics_from_hfov
+from lifcore.camera import Camera, in_image, intrinsics_from_hfov, pixels_to_plane, pixels_to_plane_cameras
 from lifcore.rotations import FLU_FROM_OPTICAL, rot_x, rot_y, rot_z
 from lifcore.transforms import make_transform
 
@@ -129,6 +129,38 @@ def ref_local_maxima(heatmap):
     neigh = np.max(np.stack([pad[dr: dr + h.shape[0], dc: dc + h.shape[1]] for dr in range(3) for dc in range(3)]),
                    axis=0)
     return h >= neigh
+
+
+def ref_decode_2d(heatmap, reg, stride, score_threshold, max_dets):
+    hm = np.asarray(heatmap, dtype=np.float32)
+    peaks = ref_local_maxima(hm) & (hm >= score_threshold)
+    rows, cols = np.nonzero(peaks)
+    scores = hm[rows, cols].astype(np.float64)
+    order = np.argsort(-scores, kind="stable")[:max_dets]
+    rows, cols, scores = rows[order], cols[order], scores[order]
+    v = np.asarray(reg, dtype=np.float32)[:, rows, cols].astype(np.float64)
+    out = np.empty((len(rows), 5))
+    out[:, 0] = (cols + v[0]) * stride - 0.5
+    out[:, 1] = (rows + v[1]) * stride - 0.5
+    out[:, 2:4] = np.exp(np.clip(v[2:4].T, -5.0, 8.0))
+    out[:, 4] = scores
+    return out
+
+
+def ref_single_agent_centres(det2d_heat, det2d_reg, cameras, thr):
+    """The per-camera loop of edge.results.single_agent_results before issue 16: (centres, scores, cameras)."""
+    pts, confs, cams = [], [], []
+    for c, cam in enumerate(cameras):
+        d = ref_decode_2d(det2d_heat[c, 0], det2d_reg[c], 8, thr.centre_score, thr.max_centres_per_camera)
+        if len(d) == 0:
+            continue
+        xyz, ok = pixels_to_plane(cam.K, cam.world_from_cam, d[:, :2], 1.5)
+        pts.append(xyz[ok, :2])
+        confs.append(d[ok, 4])
+        cams.append(np.full(int(ok.sum()), c))
+    if not pts:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
+    return np.concatenate(pts), np.concatenate(confs), np.concatenate(cams)
 
 
 # --- inputs --------------------------------------------------------------------------------------------------------
@@ -339,3 +371,54 @@ def test_local_maxima_match_the_padded_max_pool(h, w, levels, seed):
     heat = (np.round(rng.random((h, w)) * levels) / levels).astype(np.float32)  # few levels: plateaus, ties
     heat[rng.random((h, w)) < 0.05] = -np.inf
     np.testing.assert_array_equal(local_maxima(heat), ref_local_maxima(heat))
+
+
+@SETTINGS
+@given(n=st.integers(1, 6), h=st.integers(1, 30), w=st.integers(1, 30), levels=st.integers(1, 64),
+       max_dets=st.integers(1, 30), thr=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+def test_2d_decode_of_all_cameras_is_the_per_camera_decode(n, h, w, levels, max_dets, thr, seed):
+    rng = np.random.default_rng(seed)
+    heat = (np.round(rng.random((n, h, w)) * levels) / levels).astype(np.float32)  # plateaus and ties across cells
+    reg = rng.normal(0.0, 2.0, (n, 4, h, w)).astype(np.float32)
+    cams, got = decode_2d_cameras(heat, reg, 8, thr, max_dets)
+    want = [ref_decode_2d(heat[c], reg[c], 8, thr, max_dets) for c in range(n)]
+    np.testing.assert_array_equal(got, np.concatenate(want))  # the same rows, in the same order, to the bit
+    np.testing.assert_array_equal(cams, np.repeat(np.arange(n), [len(x) for x in want]))
+
+
+@SETTINGS
+@given(yaw=st.floats(-3.1, 3.1), pitch=st.floats(-0.3, 0.3), roll=st.floats(-0.3, 0.3), alt=st.floats(20.0, 120.0),
+       hfov=st.floats(50.0, 110.0), n_cams=st.integers(1, 6), seed=st.integers(0, 2**31 - 1))
+def test_the_projector_of_all_cameras_is_the_per_camera_projector(yaw, pitch, roll, alt, hfov, n_cams, seed):
+    cams = _ring_rig(yaw, pitch, roll, alt, np.zeros(2), hfov, 0.6, n_cams, (400, 224))
+    rng = np.random.default_rng(seed)
+    which = rng.integers(0, n_cams, 200)
+    uv = rng.uniform(-50.0, 450.0, (200, 2))
+    pts, ok = pixels_to_plane_cameras(np.stack([c.K for c in cams]), np.stack([c.world_from_cam for c in cams]),
+                                      which, uv, 1.5)
+    for c, cam in enumerate(cams):
+        want, want_ok = pixels_to_plane(cam.K, cam.world_from_cam, uv[which == c], 1.5)
+        np.testing.assert_array_equal(ok[which == c], want_ok)
+        np.testing.assert_allclose(pts[which == c][want_ok], want[want_ok], rtol=1e-9, atol=1e-9)
+
+
+def test_the_centres_of_the_bench_frame_are_the_per_camera_loops(bench_frames):
+    from edge.detector import LifOnnxDetector
+    from edge.node import frame_cameras
+    from edge.results import single_agent_results
+    from lif.bench_edge import DEFAULT_MODELS
+
+    det = LifOnnxDetector(DEFAULT_MODELS, threads=1)
+    f = bench_frames[0]
+    pose = f.gt_world_from_body
+    cams = frame_cameras(f, pose)
+    images = np.empty((1, 5, 3, det.height_px, det.width_px), np.float32)
+    preprocess_images(f.images_bgr, det.width_px, det.height_px, out=images[0])
+    slot_grid, count, resized = frame_slot_geometry(cams, det.grid, pose[:2, 3], det.width_px, det.height_px)
+    _, heat, reg, h2, r2 = det.encoder({"images": images, "sample_grid": slot_grid[None], "sample_count": count[None]})
+    res = single_agent_results(heat[0], reg[0], h2[0], r2[0], resized, det.grid, pose[:2, 3], det.thresholds)
+    pts, confs, which = ref_single_agent_centres(h2[0], r2[0], resized, det.thresholds)
+    assert len(pts) > 20  # the frame has cars in several cameras
+    np.testing.assert_array_equal(res.centre_camera, which)
+    np.testing.assert_array_equal(res.centre_scores, confs)
+    np.testing.assert_allclose(res.centres_xy_world_m, pts, rtol=0, atol=1e-7)
