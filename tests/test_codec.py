@@ -339,3 +339,47 @@ def test_node_status_round_trips_any_valid_status(counters: list[int], rate_hz: 
     assert got.frame_rate_hz == pytest.approx(min(round(rate_hz * 100), 65535) / 100)
     assert (got.peers_heard, got.cpu_load_pct) == (min(peers, 255), min(cpu, 255))
     assert got.latency_p50_ms == min(status.latency_p50_ms, 65535)
+
+
+# --- the record bit streams against the big-integer definition ----------------------------------------------------
+
+def _ref_pack(codes, layout, field_b):
+    acc, shift = 0, 0
+    for row in codes.tolist():
+        for value, (_, bits) in zip(row, layout.fields, strict=True):
+            acc |= int(value) << shift
+            shift += bits
+    return acc.to_bytes(field_b, "little")
+
+
+def _ref_unpack(data, n, layout):
+    acc = int.from_bytes(data, "little")
+    out = np.empty((n, len(layout.fields)), dtype=np.int64)
+    for i in range(n):
+        for j, (_, bits) in enumerate(layout.fields):
+            out[i, j] = acc & ((1 << bits) - 1)
+            acc >>= bits
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(which=st.sampled_from(["box", "center"]), n=st.integers(0, 52), seed=st.integers(0, 2**31 - 1))
+def test_records_pack_and_unpack_as_one_little_endian_bit_stream(which, n, seed):
+    layout, field_b, most = ((codec.BOX_LAYOUT, codec.BOX_RECORDS_FIELD_B, codec.MAX_BOXES_PER_PACKET) if which == "box"
+                             else (codec.CENTER_LAYOUT, codec.CENTER_RECORDS_FIELD_B, codec.MAX_CENTERS_PER_PACKET))
+    n = min(n, most)
+    rng = np.random.default_rng(seed)
+    codes = np.stack([rng.integers(0, 1 << bits, n) for _, bits in layout.fields], axis=1)
+    data = codec.pack_records(codes, layout, field_b)
+    assert data == _ref_pack(codes, layout, field_b)
+    np.testing.assert_array_equal(codec.unpack_records(data, n, layout), codes)
+    noise = rng.integers(0, 256, field_b, dtype=np.uint8).tobytes()  # any bytes: what arrives on the wire
+    np.testing.assert_array_equal(codec.unpack_records(noise, n, layout), _ref_unpack(noise, n, layout))
+    np.testing.assert_array_equal(codec.unpack_records(noise[:5], n, layout), _ref_unpack(noise[:5], n, layout))
+
+
+def test_a_record_code_too_wide_for_its_field_is_refused():
+    codes = np.zeros((1, len(codec.CENTER_LAYOUT.fields)), dtype=np.int64)
+    codes[0, 2] = 256  # conf is 8 bits
+    with pytest.raises(ValueError, match="does not fit"):
+        codec.pack_records(codes, codec.CENTER_LAYOUT, codec.CENTER_RECORDS_FIELD_B)

@@ -126,27 +126,44 @@ CENTER_LAYOUT = RecordLayout((("x", 14), ("y", 14), ("conf", 8)))
 assert BOX_LAYOUT.bits == 8 * BOX_RECORD_B and CENTER_LAYOUT.bits == CENTER_RECORD_BITS
 
 
+@functools.lru_cache(maxsize=8)
+def _record_bits(layout: RecordLayout) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """For each bit of a record (lowest first): the field holding it, its place in that field, and its weight
+    there, ``1 << place`` (read-only)."""
+    field = np.repeat(np.arange(len(layout.fields)), [b for _, b in layout.fields])
+    place = np.concatenate([np.arange(b) for _, b in layout.fields])
+    weight = np.int64(1) << place
+    for a in (field, place, weight):
+        a.flags.writeable = False
+    return field, place, weight
+
+
 def pack_records(codes: NDArray[np.int64], layout: RecordLayout, field_b: int) -> bytes:
-    """(N, F) non-negative integer codes -> the records byte array, zero-padded to ``field_b`` bytes."""
-    acc = 0
-    shift = 0
-    widths = [b for _, b in layout.fields]
-    for row in codes.tolist():
-        for value, bits in zip(row, widths, strict=True):
-            acc |= int(value) << shift
-            shift += bits
-    return acc.to_bytes(field_b, "little")
+    """(N, F) non-negative integer codes -> the records byte array, zero-padded to ``field_b`` bytes: record i's
+    fields from bit i·bits on, each lowest bit first (a little-endian bit stream, all records at once).
+    ValueError for a code that does not fit its field or records that do not fit ``field_b`` bytes."""
+    c = np.asarray(codes, dtype=np.int64).reshape(-1, len(layout.fields))
+    widths = np.array([b for _, b in layout.fields], dtype=np.int64)
+    if np.any((c < 0) | (c >> widths != 0)):
+        raise ValueError(f"a record code does not fit its field ({dict(layout.fields)} bits)")
+    if layout.nbytes(len(c)) > field_b:
+        raise ValueError(f"{len(c)} records of {layout.bits} bits do not fit {field_b} bytes")
+    field, place, _ = _record_bits(layout)
+    packed = np.packbits(((c[:, field] >> place) & 1).astype(np.uint8).ravel(), bitorder="little")
+    out = np.zeros(field_b, dtype=np.uint8)
+    out[:len(packed)] = packed
+    return out.tobytes()
 
 
 def unpack_records(data: bytes, n_records: int, layout: RecordLayout) -> NDArray[np.int64]:
-    """The records byte array -> (n_records, F) integer codes."""
-    acc = int.from_bytes(data, "little")
-    out = np.empty((n_records, len(layout.fields)), dtype=np.int64)
-    for i in range(n_records):
-        for j, (_, bits) in enumerate(layout.fields):
-            out[i, j] = acc & ((1 << bits) - 1)
-            acc >>= bits
-    return out
+    """The records byte array -> (n_records, F) integer codes (bits past the end of ``data`` read as 0)."""
+    n = max(0, int(n_records))
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8), bitorder="little")[:n * layout.bits]
+    stream = np.zeros(n * layout.bits, dtype=np.int64)
+    stream[:len(bits)] = bits
+    _, place, weight = _record_bits(layout)
+    # each field the sum of its bits times their weights: one sum per run of a field's bits
+    return np.add.reduceat(stream.reshape(n, layout.bits) * weight, np.flatnonzero(place == 0), axis=1)
 
 
 # --- quantisation -------------------------------------------------------------------------------------------------
