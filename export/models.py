@@ -336,6 +336,7 @@ class LifFusion(nn.Module):
             if use_bobev and bobev_layout == "offset" else None
         self.heat_path = PeerHeatPath(cfg.bev_channels, self.bobev_channels) \
             if use_bobev and bobev_layout == "offset" else None
+        self.block_input_pad = 0  # zero channels after concat(F', BoBEV): 0 in training (see padded_for_export)
 
     def init_from_encoder(self, encoder: LifEncoder) -> None:
         """Start the fused head from the single-agent head of a trained encoder."""
@@ -346,7 +347,10 @@ class LifFusion(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
-        h = f + self.block(torch.cat([f, b], dim=1))
+        x = [f, b]
+        if self.block_input_pad:
+            x.append(torch.zeros_like(b[:, :1]).expand(-1, self.block_input_pad, -1, -1))
+        h = f + self.block(torch.cat(x, dim=1))
         hs = self.head.shared(h)
         logit, reg = self.head.heat(hs), self.head.reg(hs)
         if self.heat_path is not None:
@@ -355,6 +359,54 @@ class LifFusion(nn.Module):
         if self.peer_path is not None:
             reg = self.peer_path(h, b, reg)
         return heat, reg
+
+
+def padded_for_export(fusion: LifFusion, multiple: int = 16) -> LifFusion:
+    """The same function as ``fusion`` (a copy, eval mode) with its block's input concat(F', BoBEV) widened by
+    zero channels to a multiple of ``multiple``.
+
+    Why: onnxruntime runs a convolution in its blocked NCHWc layout only when its input channels are a
+    multiple of the block (8 with AVX2, 16 with AVX-512); at 64 + 10 BoBEV channels the block's stride-2
+    3x3 and its depthwise 3x3 ran in the plain layout. The extra input channels are zeros and every weight
+    that reads them is zero (their depthwise BatchNorm maps 0 to 0), so each output is the same sum plus
+    zero terms; only the order of the float additions may change (the export's parity check compares the
+    result with ``fusion`` itself).
+    """
+    import copy
+
+    out = copy.deepcopy(fusion).eval()
+    blk = out.block
+    c_in = blk.local[0].in_channels
+    pad = -c_in % multiple
+    if pad == 0 or out.block_input_pad:
+        return out
+    wide = c_in + pad
+    with torch.no_grad():
+        down0 = blk.down[0][0]
+        conv = nn.Conv2d(wide, down0.out_channels, 3, down0.stride, 1, bias=False)
+        conv.weight.zero_()
+        conv.weight[:, :c_in] = down0.weight
+        blk.down[0][0] = conv
+        dw = nn.Conv2d(wide, wide, 3, 1, 1, groups=wide, bias=False)
+        dw.weight.zero_()
+        dw.weight[:c_in] = blk.local[0].weight
+        bn_old = blk.local[1]
+        bn = nn.BatchNorm2d(wide, eps=bn_old.eps).eval()
+        bn.weight.zero_()  # the zero channels: gamma = beta = 0 and mean 0, var 1, so BN(0) = 0
+        bn.bias.zero_()
+        bn.running_mean.zero_()
+        bn.running_var.fill_(1.0)
+        for name in ("weight", "bias", "running_mean", "running_var"):
+            getattr(bn, name)[:c_in] = getattr(bn_old, name)
+        blk.local[0], blk.local[1] = dw, bn
+        skip = nn.Conv2d(2 * wide, blk.skip.out_channels, 1)
+        skip.weight.zero_()
+        skip.weight[:, :c_in] = blk.skip.weight[:, :c_in]  # over x, then local(x), each now ``wide`` channels
+        skip.weight[:, wide:wide + c_in] = blk.skip.weight[:, c_in:]
+        skip.bias.copy_(blk.skip.bias)
+        blk.skip = skip
+    out.block_input_pad = pad
+    return out
 
 
 @dataclass(frozen=True)

@@ -287,8 +287,10 @@ def export_encoder(encoder: LifEncoder, cfg: TrainConfig, path: Path, opset: int
 
 def export_fusion(fusion: LifFusion, cfg: TrainConfig, variant: str, path: Path, opset: int = DEFAULT_OPSET) -> Path:
     """Write one fusion variant with all three inputs and its metadata; the checker must pass."""
+    from export.models import padded_for_export  # lazy: torch
+
     _, feeds = example_feeds(cfg, fusion.bobev_layout)
-    model = _torch_export(fusion, feeds, FUSION_OUTPUTS, path, opset)
+    model = _torch_export(padded_for_export(fusion), feeds, FUSION_OUTPUTS, path, opset)
     _restore_inputs(model, feeds)
     meta = model_metadata(cfg, "fusion", variant, fusion.use_vpe, fusion.use_bobev,
                           bobev_layout=fusion.bobev_layout)

@@ -137,6 +137,36 @@ def test_peer_heat_path_moves_the_heat_towards_the_peers_score_only_where_a_box_
     assert abs(float(logit(at[1]) - want)) < 1e-3
 
 
+@pytest.mark.parametrize("layout", ["offset", "paper"])
+def test_fusion_padded_for_export_computes_the_same_function(layout):
+    """The exported fusion widens its block's input with zero channels (onnxruntime's blocked layout
+    needs a multiple of 16): with every weight trained (random here, BatchNorm statistics too), the
+    widened copy gives the original's outputs, and the original is left as it was."""
+    from export.models import LifFusion, ModelConfig, padded_for_export
+
+    torch.manual_seed(1)
+    cfg = ModelConfig(**SMALL)
+    fusion = LifFusion(cfg, use_vpe=True, use_bobev=True, bobev_layout=layout).eval()
+    with torch.no_grad():
+        for p in fusion.parameters():
+            p.copy_(torch.randn_like(p) * 0.3)
+        for m in fusion.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.copy_(torch.randn_like(m.running_mean) * 0.2)
+                m.running_var.copy_(torch.rand_like(m.running_var) + 0.5)
+    before = {k: v.clone() for k, v in fusion.state_dict().items()}
+    wide = padded_for_export(fusion)
+    c_in = fusion.block.local[0].in_channels
+    assert wide.block.local[0].in_channels % 16 == 0 and wide.block_input_pad == -c_in % 16 > 0
+    f, vpe = torch.rand(2, 16, 64, 64), torch.rand(2, 1, 64, 64)
+    bobev = torch.rand(2, fusion.bobev_channels, 64, 64)
+    with torch.no_grad():
+        for a, b in zip(fusion(f, vpe, bobev), wide(f, vpe, bobev), strict=True):
+            assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert all(torch.equal(v, fusion.state_dict()[k]) for k, v in before.items())
+    assert padded_for_export(wide).block_input_pad == wide.block_input_pad  # idempotent
+
+
 def test_untrained_intermediate_fusion_is_the_single_agent_head():
     from export.baselines import IntermediateFusion
     from export.models import LifEncoder, ModelConfig
