@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -490,10 +490,16 @@ def run_model(model: Any, feeds: Feeds) -> dict[str, np.ndarray]:
 def compare(name: str, reference: Any, tested: Any, cases: Sequence[Feeds], grid: BevGrid,
             atol: float = PARITY_ATOL) -> Parity:
     """Run two models (torch modules or onnxruntime sessions) on ``cases``; compare outputs and decoded boxes."""
+    return compare_outputs(name, ((run_model(reference, feeds), run_model(tested, feeds)) for feeds in cases), grid,
+                           atol)
+
+
+def compare_outputs(name: str, pairs: Iterable[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]], grid: BevGrid,
+                    atol: float = PARITY_ATOL) -> Parity:
+    """:func:`compare` of outputs already computed: (reference outputs, tested outputs) by name, per case."""
     p = Parity(name, atol)
     nb, nc = [0, 0], [0, 0]
-    for feeds in cases:
-        ref, got = run_model(reference, feeds), run_model(tested, feeds)
+    for ref, got in pairs:
         for k, v in ref.items():
             if got[k].shape != v.shape:
                 raise ValueError(f"{name}: output {k} has shape {got[k].shape}, expected {v.shape}")
@@ -503,9 +509,9 @@ def compare(name: str, reference: Any, tested: Any, cases: Sequence[Feeds], grid
             counts = nb if k == 0 else nc
             counts[0] += len(a)
             counts[1] += len(b)
-            pairs, worst = pair_rows(a, b, atol, angle_cols=(YAW,) if k == 0 else ())
+            n_pairs, worst = pair_rows(a, b, atol, angle_cols=(YAW,) if k == 0 else ())
             p.box_max_abs = max(p.box_max_abs, worst)
-            p.n_unpaired += len(a) + len(b) - 2 * pairs
+            p.n_unpaired += len(a) + len(b) - 2 * n_pairs
             boundary, unexplained = peak_flips(hm_a, hm_b, thr, atol)
             p.n_boundary += boundary
             p.n_unexplained += unexplained

@@ -24,7 +24,8 @@ def test_core_data_and_edge_modules_import_without_torch():
             "lifcore.uav3d.reader", "sim_link.replay.swarm", "sim_link.radio.emulator", "edge.pose.source",
             "edge.preprocess", "edge.results", "lif.data_cli", "lif.eval_cli", "edge.model_files",
             "edge.exchange", "edge.inbox", "edge.camera", "edge.config", "edge.checks", "edge.detector", "edge.node",
-            "edge.run", "edge.swarm", "lif.edge_cli", "lif.bench_edge", "lif.bench"]
+            "edge.run", "edge.swarm", "lif.edge_cli", "lif.bench_edge", "lif.bench", "lif.cross_arch",
+            "export.onnx_export"]
     r = _run("import importlib\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods))
     assert r.returncode == 0, r.stderr
 
