@@ -42,7 +42,9 @@ def test_busy_cores_spin_while_held_and_are_not_counted_as_others() -> None:
     with BusyCores(1) as load:
         start = _cpu_snapshot(load)
         t_end = time.monotonic() + 30.0
-        while (load.cpu_s() or 0.0) - start[3] < 0.05 and time.monotonic() < t_end:  # a shared machine: wait
+        # a shared machine: wait for 0.5 s of its CPU (/proc counts 10 ms ticks: over 0.05 s, one tick more read as
+        # 1.18 cores busy)
+        while (load.cpu_s() or 0.0) - start[3] < 0.5 and time.monotonic() < t_end:
             time.sleep(0.05)
         end = _cpu_snapshot(load)
         procs = list(load.procs)
