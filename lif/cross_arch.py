@@ -39,7 +39,7 @@ import numpy as np
 from edge.detector import LifOnnxDetector, Runner, grid_from_metadata
 from edge.exchange import ExchangeConfig
 from edge.model_files import ENCODER_OUTPUTS, FUSION_OUTPUTS
-from lif.bench_edge import DEFAULT_MODELS, ORT_FILES, measure, prepare_inputs, synthetic_frames
+from lif.bench_edge import DEFAULT_MODELS, ORT_FILES, machine_info, measure, prepare_inputs, synthetic_frames
 
 BACKENDS = ("ort-fp32", "ort-int8")
 FRAMES = 2  # the node's first frame and one more (the measured one: the second)
@@ -91,11 +91,8 @@ def _load(path: Path) -> dict[str, tuple[Outputs, Outputs]]:
 
 
 def machine() -> dict[str, Any]:
-    """Where a record or a check ran."""
-    import onnxruntime as ort
-
-    return {"machine": platform.machine(), "python": platform.python_version(), "numpy": np.__version__,
-            "onnxruntime": ort.__version__, "platform": platform.platform()}
+    """Where a record or a check ran: the benchmark's machine record plus the architecture."""
+    return {**machine_info(), "machine": platform.machine()}
 
 
 def record(out: Path, model_dir: Path = DEFAULT_MODELS, threads: int = 2) -> dict[str, Any]:
@@ -140,10 +137,10 @@ def _int8_error_row(backend: str, role: str, model_dir: Path, recorded: tuple[Ou
     """Mean |INT8 heatmap - FP32 heatmap| on the recorded inputs, here and on the recording machine (FP32 run
     here: it agrees with the recording machine's to ~1e-5, far below INT8's error)."""
     from edge.detector import ort_session
+    from export.onnx_export import run_model
 
     fp32 = ort_session(Path(model_dir) / ORT_FILES["ort-fp32"][0 if role == "encoder" else 1], threads)
-    names = [o.name for o in fp32.get_outputs()]
-    ref_hm = dict(zip(names, fp32.run(None, recorded[0]), strict=True))["heatmap"]
+    ref_hm = run_model(fp32, recorded[0])["heatmap"]
     here = float(np.abs(got["heatmap"] - ref_hm).mean())
     there = float(np.abs(recorded[1]["heatmap"] - ref_hm).mean())
     return {"backend": backend, "check": f"{role} heatmap error vs FP32 (mean |diff|)", "max_abs": here,
