@@ -57,9 +57,10 @@ from edge.preprocess import slot_geometry
 from edge.results import FEATURE_STRIDE, Thresholds, single_agent_results
 from lifcore import __version__
 from lifcore.bev_sampling import DEFAULT_HEIGHTS_M, VIEW_FEATURE_STRIDE
-from lifcore.box_coding import REG_CHANNELS, decode, decode_2d, local_maxima
+from lifcore.box_coding import DECODE_NMS_RADIUS_M, REG_CHANNELS, decode, decode_2d, decode_candidates, local_maxima
 from lifcore.boxes import YAW
 from lifcore.errors import LifError
+from lifcore.merge import close_pairs
 from lifcore.raster import BOBEV_LAYOUTS, bobev_channels, received_rasters
 from lifcore.uav3d.layout import first_scenes_of_split
 
@@ -423,9 +424,28 @@ def pair_rows(a: np.ndarray, b: np.ndarray, atol: float, angle_cols: Sequence[in
     return pairs, worst
 
 
+def bev_decode_flips(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], grid: BevGrid, threshold: float,
+                     atol: float) -> tuple[int, int]:
+    """Decisions of the BEV decode (:func:`lifcore.box_coding.decode`) that may differ between two models' outputs:
+    (at a decision boundary, elsewhere). A cell is a candidate iff its heat is at or above ``threshold``: a flip
+    within ``2 atol`` of it is at the boundary, any other is not. The circle NMS decides at a boundary for each
+    reference candidate pair whose centres lie within ``2 atol`` cells of the NMS radius, or within the radius
+    with scores within ``2 atol`` (either may be kept)."""
+    hm_a, hm_b = ref["heatmap"][0, 0], got["heatmap"][0, 0]
+    flips = (hm_a >= threshold) ^ (hm_b >= threshold)
+    at_boundary = np.abs(hm_a - threshold) <= 2 * atol
+    boxes, scores = decode_candidates(hm_a, ref["reg"][0], grid, threshold)
+    slack_m = 2 * atol * grid.cell_m
+    a, b, d = close_pairs(boxes[:, :2], DECODE_NMS_RADIUS_M + slack_m)
+    pair = a < b
+    a, b, d = a[pair], b[pair], d[pair]
+    ties = (np.abs(d - DECODE_NMS_RADIUS_M) <= slack_m) | (np.abs(scores[a] - scores[b]) <= 2 * atol)
+    return int((flips & at_boundary).sum()) + int(ties.sum()), int((flips & ~at_boundary).sum())
+
+
 def peak_flips(hm_ref: np.ndarray, hm_got: np.ndarray, threshold: float, atol: float) -> tuple[int, int]:
-    """Cells that are a decoded peak (a 3x3 local maximum at or above ``threshold``) in one heatmap and
-    not the other: (at a decision boundary, elsewhere). At a boundary means the cell is within
+    """Cells that are a decoded peak of the 2D decode (a 3x3 local maximum at or above ``threshold``) in one
+    heatmap and not the other: (at a decision boundary, elsewhere). At a boundary means the cell is within
     ``2 atol`` of the threshold or of its largest neighbour, where outputs equal to ``atol`` may
     decide either way (an untrained head is nearly flat, so such ties are common there)."""
     def peaks(h: np.ndarray) -> np.ndarray:
@@ -504,15 +524,16 @@ def compare_outputs(name: str, pairs: Iterable[tuple[dict[str, np.ndarray], dict
             if got[k].shape != v.shape:
                 raise ValueError(f"{name}: output {k} has shape {got[k].shape}, expected {v.shape}")
             p.max_abs[k] = max(p.max_abs.get(k, 0.0), float(np.abs(got[k] - v).max()))
-        for k, ((a, hm_a, thr), (b, hm_b, _)) in enumerate(zip(_decoded(ref, grid), _decoded(got, grid),
-                                                            strict=True)):
+        for k, ((a, src_a, thr), (b, src_b, _)) in enumerate(zip(_decoded(ref, grid), _decoded(got, grid),
+                                                              strict=True)):
             counts = nb if k == 0 else nc
             counts[0] += len(a)
             counts[1] += len(b)
             n_pairs, worst = pair_rows(a, b, atol, angle_cols=(YAW,) if k == 0 else ())
             p.box_max_abs = max(p.box_max_abs, worst)
             p.n_unpaired += len(a) + len(b) - 2 * n_pairs
-            boundary, unexplained = peak_flips(hm_a, hm_b, thr, atol)
+            boundary, unexplained = (bev_decode_flips(ref, got, grid, thr, atol) if k == 0
+                                     else peak_flips(src_a, src_b, thr, atol))
             p.n_boundary += boundary
             p.n_unexplained += unexplained
         p.cases += 1

@@ -19,9 +19,15 @@ seen from 65 m a car is nearly symmetric front to back (its windscreen is 2-3 px
 axis is learnt without that ambiguity, and a separate direction bin (SECOND's trick) says
 which end is the front: a wrong bin costs π, a right one leaves only the axis error. The
 bin's border is the diagonal at DIR_NORMAL_RAD ± 90° (−45° and 135°), away from the
-road grid's headings (0°, ±90°, 180°), so a car on a road never sits on the border. Decoding keeps
-local maxima of the heatmap (3x3, like CenterNet's max-pool NMS), the top ``k`` by
-score above a threshold, and rebuilds boxes in the BEV frame.
+road grid's headings (0°, ±90°, 180°), so a car on a road never sits on the border.
+
+Decoding takes every cell at or above a score threshold as a candidate (best first, at most
+``MAX_CANDIDATES_PER_BOX`` x ``k``), rebuilds each candidate's box in the BEV frame from its own
+regression, and keeps the top ``k`` of a circle NMS on the rebuilt centres (``DECODE_NMS_RADIUS_M``).
+Why not CenterNet's 3x3 max-pool: at 1.6 m cells two cars parked side by side (~2.5 m apart) have adjacent
+centre cells, and the max-pool keeps only the higher one; each cell's regression says where its own car's
+centre is, so the NMS on centres keeps both (issue 13: every BEV row of the val table gains, LIF full
+0.540 -> 0.618 mAP with the same weights).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from numpy.typing import NDArray
 
 from lifcore.bev_grid import BevGrid
 from lifcore.boxes import BOX_DIM, YAW, H, L, W, Z, as_boxes
+from lifcore.merge import circle_nms
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -88,10 +95,13 @@ def _splat_gaussian(heat: F32, row: int, col: int, radius: int) -> None:
     heat[r0:r1, c0:c1] = np.maximum(heat[r0:r1, c0:c1], g)
 
 
-def _top_peaks(heatmap: F32, score_threshold: float, k: int) -> tuple[NDArray[np.int64], NDArray[np.int64], F64]:
-    """(rows, cols, scores) of the local maxima above the threshold, best ``k`` first."""
-    peaks = local_maxima(heatmap) & (heatmap >= score_threshold)
-    rows, cols = np.nonzero(peaks)
+DECODE_NMS_RADIUS_M = 1.2  # rebuilt centres closer than this are one car (two parked cars lie ~2.5 m apart)
+MAX_CANDIDATES_PER_BOX = 4  # candidate cells per box kept (the cells around a peak are candidates too)
+
+
+def _candidates(heatmap: F32, score_threshold: float, k: int) -> tuple[NDArray[np.int64], NDArray[np.int64], F64]:
+    """(rows, cols, scores) of the cells at or above the threshold, best ``k`` first (ties row-major)."""
+    rows, cols = np.nonzero(heatmap >= score_threshold)
     scores = heatmap[rows, cols].astype(np.float64)
     order = np.argsort(-scores, kind="stable")[:k]
     return rows[order], cols[order], scores[order]
@@ -140,18 +150,16 @@ def local_maxima(heatmap: F32) -> NDArray[np.bool_]:
     return h >= neigh
 
 
-def decode(
-    heatmap: F32, reg: F32, grid: BevGrid, score_threshold: float = 0.1, max_boxes: int = 500
+def decode_candidates(
+    heatmap: F32, reg: F32, grid: BevGrid, score_threshold: float = 0.1, max_candidates: int = 2000
 ) -> tuple[F64, F64]:
-    """Head outputs -> boxes (M, 7) in the BEV frame and scores (M,), best first.
-
-    ``heatmap`` is (H, W) after the sigmoid; ``reg`` is (9, H, W) in REG_CHANNELS order.
-    """
+    """Every candidate cell's box (M, 7) in the BEV frame from its own regression, and its score (M,), best first:
+    what :func:`decode` runs its circle NMS on. Shapes as :func:`decode`."""
     hm = np.asarray(heatmap, dtype=np.float32)
     rg = np.asarray(reg, dtype=np.float32)
     if hm.shape != grid.shape or rg.shape != (N_REG, *grid.shape):
         raise ValueError(f"head outputs {hm.shape}, {rg.shape} do not match the grid {grid.shape}")
-    rows, cols, scores = _top_peaks(hm, score_threshold, max_boxes)
+    rows, cols, scores = _candidates(hm, score_threshold, max_candidates)
     v = rg[:, rows, cols].astype(np.float64)
     out = np.zeros((len(rows), BOX_DIM))
     out[:, :2] = grid.cell_to_xy(np.stack([rows + v[1], cols + v[0]], axis=-1))
@@ -159,6 +167,20 @@ def decode(
     out[:, L : H + 1] = np.exp(np.clip(v[3:6].T, -5.0, 5.0))
     out[:, YAW] = yaw_from_axis_dir(v[6], v[7], v[DIR_CHANNEL])
     return out, scores
+
+
+def decode(
+    heatmap: F32, reg: F32, grid: BevGrid, score_threshold: float = 0.1, max_boxes: int = 500
+) -> tuple[F64, F64]:
+    """Head outputs -> boxes (M, 7) in the BEV frame and scores (M,), best first: the candidates
+    (:func:`decode_candidates`, at most ``MAX_CANDIDATES_PER_BOX`` x ``max_boxes``) through a circle NMS of
+    radius ``DECODE_NMS_RADIUS_M`` on their centres, the best ``max_boxes`` kept (module docstring).
+
+    ``heatmap`` is (H, W) after the sigmoid; ``reg`` is (9, H, W) in REG_CHANNELS order.
+    """
+    out, scores = decode_candidates(heatmap, reg, grid, score_threshold, MAX_CANDIDATES_PER_BOX * max_boxes)
+    keep = circle_nms(out, scores, DECODE_NMS_RADIUS_M)[:max_boxes]  # best first, as the candidates
+    return out[keep], scores[keep]
 
 
 # --- the 2D head (per camera, CenterNet on the stride-8 feature map) ---------------

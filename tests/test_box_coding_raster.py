@@ -55,6 +55,25 @@ def test_decode_rejects_wrong_shapes_and_keeps_best_first():
         bc.decode(heat[:10], np.zeros((bc.N_REG, 10, 128)), GRID)
 
 
+def test_decode_keeps_two_cars_in_adjacent_cells_and_drops_a_cells_echo_of_its_car():
+    # two cars parked side by side 2.5 m apart: their centre cells touch, and a max-pool kept only the better one
+    boxes = np.array([[0.2, 0.9, 0.8, 4.6, 1.9, 1.55, np.pi / 2], [2.7, 0.9, 0.8, 4.6, 1.9, 1.55, np.pi / 2]])
+    heat, cells, reg = bc.encode_targets(boxes, GRID)
+    assert abs(int(cells[0, 1]) - int(cells[1, 1])) == 1 and cells[0, 0] == cells[1, 0]
+    heat = np.clip(heat * 0.9, 0, 1)
+    heat[cells[1, 0], cells[1, 1]] = 0.8  # the second car's peak is lower than the first's
+    reg_map = np.zeros((bc.N_REG, *GRID.shape), np.float32)
+    reg_map[:, cells[:, 0], cells[:, 1]] = reg.T
+    r, c = int(cells[0, 0]) + 1, int(cells[0, 1])  # a cell next to the first car that points at its centre
+    reg_map[:, r, c] = reg[0]
+    reg_map[1, r, c] = reg[0, 1] - 1.0
+    heat[r, c] = 0.85
+    out, scores = bc.decode(heat, reg_map, GRID, score_threshold=0.5)
+    assert len(out) == 2 and scores.tolist() == pytest.approx([0.9, 0.8])
+    assert np.allclose(out[:, :2], boxes[:, :2], atol=1e-4)
+    assert not bc.local_maxima(heat)[cells[1, 0], cells[1, 1]]  # what the max-pool would have lost
+
+
 def test_local_maxima_suppresses_neighbours():
     h = np.zeros((5, 5), np.float32)
     h[2, 2], h[2, 3] = 1.0, 0.8

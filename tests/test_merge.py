@@ -92,3 +92,17 @@ def test_close_pairs_are_exactly_the_pairs_within_each_radius(seed, n, m, with_c
     want = {(i, j) for i in range(len(c)) for j in range(n) if np.hypot(*(xy[j] - c[i])) <= r[i]}
     assert sorted(zip(a.tolist(), b.tolist(), strict=True)) == sorted(want)  # each pair once
     np.testing.assert_array_equal(d, np.hypot(xy[b, 0] - c[a, 0], xy[b, 1] - c[a, 1]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.sampled_from([0.1, 0.5, 0.5, 0.9])),
+                min_size=0, max_size=60), st.floats(0.3, 6))
+def test_circle_nms_equals_the_plain_greedy_loop(rows, radius):
+    # dense clusters and tied scores: chains of overlapping boxes, where a seed-by-seed shortcut would go wrong
+    b = np.array([_box(x, y) for x, y, _ in rows]).reshape(-1, 7)
+    s = np.array([r[2] for r in rows])
+    want = []
+    for i in np.argsort(-s, kind="stable"):
+        if all(np.hypot(*(b[i, :2] - b[j, :2])) > radius for j in want):
+            want.append(int(i))
+    assert circle_nms(b, s, radius).tolist() == want

@@ -318,3 +318,22 @@ def test_shipped_int8_fusion_is_finite_with_nothing_received_and_with_one_box(va
         for want, got in zip(fp32.run(None, feeds), int8.run(None, feeds), strict=True):
             assert np.all(np.isfinite(got)), f"fusion_{variant}_int8: {int(np.sum(~np.isfinite(got)))} cells not finite"
             assert np.abs(got - want).max() < 2.0
+
+
+def test_bev_decode_comparison_excuses_nms_ties_and_threshold_ties_only():
+    from export.onnx_export import bev_decode_flips
+    from lifcore.bev_grid import BevGrid
+    from lifcore.box_coding import N_REG
+
+    grid = BevGrid(-6.4, 6.4, -6.4, 6.4, 1.6)
+    hm = np.full((1, 1, 8, 8), 0.01, np.float32)
+    hm[0, 0, 2, 2], hm[0, 0, 2, 3] = 0.5, 0.5 - 1e-7  # two candidates 1.6 m apart: no NMS decision between them
+    hm[0, 0, 6, 6] = 0.8
+    ref = {"heatmap": hm, "reg": np.zeros((1, N_REG, 8, 8), np.float32)}
+    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL) == (0, 0)
+    near = {"heatmap": hm, "reg": ref["reg"].copy()}
+    near["reg"][0, 0, 2, 3] = -0.5  # now 0.8 m from the other, scores tied: either may be kept
+    assert bev_decode_flips(near, near, grid, 0.1, ATOL) == (1, 0)
+    crossed = {"heatmap": hm.copy(), "reg": ref["reg"]}
+    crossed["heatmap"][0, 0, 6, 6] = 0.01  # a candidate lost away from the threshold: a real difference
+    assert bev_decode_flips(ref, crossed, grid, 0.1, ATOL) == (0, 1)
