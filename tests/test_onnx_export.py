@@ -330,10 +330,12 @@ def test_bev_decode_comparison_excuses_nms_ties_and_threshold_ties_only():
     hm[0, 0, 2, 2], hm[0, 0, 2, 3] = 0.5, 0.5 - 1e-7  # two candidates 1.6 m apart: no NMS decision between them
     hm[0, 0, 6, 6] = 0.8
     ref = {"heatmap": hm, "reg": np.zeros((1, N_REG, 8, 8), np.float32)}
-    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL) == (0, 0)
+    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL, 500) == (0, 0)
     near = {"heatmap": hm, "reg": ref["reg"].copy()}
     near["reg"][0, 0, 2, 3] = -0.5  # now 0.8 m from the other, scores tied: either may be kept
-    assert bev_decode_flips(near, near, grid, 0.1, ATOL) == (1, 0)
+    assert bev_decode_flips(near, near, grid, 0.1, ATOL, 500) == (1, 0)
     crossed = {"heatmap": hm.copy(), "reg": ref["reg"]}
     crossed["heatmap"][0, 0, 6, 6] = 0.01  # a candidate lost away from the threshold: a real difference
-    assert bev_decode_flips(ref, crossed, grid, 0.1, ATOL) == (0, 1)
+    assert bev_decode_flips(ref, crossed, grid, 0.1, ATOL, 500) == (0, 1)
+    # two boxes kept at most: the two near-equal candidates at 0.5 straddle the cut, either may be the one kept
+    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL, 2) == (2, 0)
