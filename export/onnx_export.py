@@ -481,9 +481,10 @@ class Parity:
     """onnxruntime against torch (or INT8 against FP32) on the same inputs.
 
     Decoded boxes (BEV boxes and scores; for the encoder also every camera's 2D detections)
-    are paired one to one within ``atol``. A box without a pair is excused only by a peak
-    decided differently at a decision boundary (``n_boundary``, see :func:`peak_flips`);
-    each such flip leaves one box unpaired, two when it moves another across ``max_boxes``.
+    are paired one to one within ``atol``. A box without a pair is excused only by a decision
+    of the decode taken at a boundary (``n_boundary``: :func:`bev_decode_flips` for the BEV
+    decode, :func:`peak_flips` for the 2D one); each such decision leaves one box unpaired,
+    two when it moves another across ``max_boxes``.
     """
 
     model: str
