@@ -433,14 +433,15 @@ def pair_rows(a: np.ndarray, b: np.ndarray, atol: float, angle_cols: Sequence[in
 
 
 def bev_decode_flips(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], grid: BevGrid, threshold: float,
-                     atol: float, max_boxes: int) -> tuple[int, int]:
+                     atol: float, max_boxes: int, kept_scores: np.ndarray) -> tuple[int, int]:
     """Decisions of the BEV decode (:func:`lifcore.box_coding.decode`) that may differ between two models' outputs:
     (at a decision boundary, elsewhere). A cell is a candidate iff its heat is at or above ``threshold``: a flip
     within ``2 atol`` of it is at the boundary, any other is not. The circle NMS decides at a boundary for each
     reference candidate pair whose centres lie within ``2 atol`` cells of the NMS radius, or within the radius
     with scores within ``2 atol`` (either may be kept). The two cuts by rank decide at a boundary too: a cell
     within ``2 atol`` of the last candidate's score when there are more than ``max_candidates``, and a candidate
-    within ``2 atol`` of the last kept box's score when ``max_boxes`` were kept (an untrained head's flat heat)."""
+    within ``2 atol`` of the last kept box's score when ``max_boxes`` were kept (an untrained head's flat heat;
+    ``kept_scores``: the scores :func:`lifcore.box_coding.decode` kept from ``ref``, best first)."""
     hm_a, hm_b = ref["heatmap"][0, 0], got["heatmap"][0, 0]
     flips = (hm_a >= threshold) ^ (hm_b >= threshold)
     at_boundary = np.abs(hm_a - threshold) <= 2 * atol
@@ -453,9 +454,8 @@ def bev_decode_flips(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], gri
     ties = int(((np.abs(d - DECODE_NMS_RADIUS_M) <= slack_m) | (np.abs(scores[a] - scores[b]) <= 2 * atol)).sum())
     if len(scores) == max_candidates:
         ties += int((np.abs(hm_a - scores[-1]) <= 2 * atol).sum())
-    _, kept = decode(hm_a, ref["reg"][0], grid, threshold, max_boxes)
-    if len(kept) == max_boxes:
-        ties += int((np.abs(scores - kept[-1]) <= 2 * atol).sum())
+    if len(kept_scores) == max_boxes:
+        ties += int((np.abs(scores - kept_scores[-1]) <= 2 * atol).sum())
     return int((flips & at_boundary).sum()) + ties, int((flips & ~at_boundary).sum())
 
 
@@ -549,7 +549,8 @@ def compare_outputs(name: str, pairs: Iterable[tuple[dict[str, np.ndarray], dict
             n_pairs, worst = pair_rows(a, b, atol, angle_cols=(YAW,) if k == 0 else ())
             p.box_max_abs = max(p.box_max_abs, worst)
             p.n_unpaired += len(a) + len(b) - 2 * n_pairs
-            boundary, unexplained = (bev_decode_flips(ref, got, grid, thr, atol, Thresholds().max_boxes) if k == 0
+            boundary, unexplained = (bev_decode_flips(ref, got, grid, thr, atol, Thresholds().max_boxes, a[:, -1])
+                                     if k == 0
                                      else peak_flips(src_a, src_b, thr, atol))
             p.n_boundary += boundary
             p.n_unexplained += unexplained

@@ -151,7 +151,8 @@ def local_maxima(heatmap: F32) -> NDArray[np.bool_]:
 
 
 def decode_candidates(
-    heatmap: F32, reg: F32, grid: BevGrid, score_threshold: float = 0.1, max_candidates: int = 2000
+    heatmap: F32, reg: F32, grid: BevGrid, score_threshold: float = 0.1,
+    max_candidates: int = MAX_CANDIDATES_PER_BOX * 500
 ) -> tuple[F64, F64]:
     """Every candidate cell's box (M, 7) in the BEV frame from its own regression, and its score (M,), best first:
     what :func:`decode` runs its circle NMS on. Shapes as :func:`decode`."""

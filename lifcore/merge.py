@@ -215,7 +215,7 @@ def circle_nms(boxes: ArrayLike, scores: ArrayLike, radius_m: float) -> NDArray[
     (:func:`close_pairs`) rather than seed by seed: each round decides every box whose better neighbours are
     all decided (suppressed if one is kept, else kept), so it takes as many rounds as the longest chain of
     overlapping boxes, each one vectorised over the pairs (the BEV decode runs it on ~1,000 candidate cells
-    per frame: ~10x faster than the per-cluster loop of :func:`_greedy_clusters`).
+    per frame, where it is several times faster than the per-cluster loop of :func:`_greedy_clusters`).
     """
     b, s = _checked(boxes, scores)
     n = len(b)
@@ -223,9 +223,10 @@ def circle_nms(boxes: ArrayLike, scores: ArrayLike, radius_m: float) -> NDArray[
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n)
     a, c, _ = close_pairs(b[:, :2], radius_m)
-    better, worse = np.where(rank[a] < rank[c], a, c), np.where(rank[a] < rank[c], c, a)
     off = a != c
-    better, worse = better[off], worse[off]
+    a, c = a[off], c[off]
+    a_first = rank[a] < rank[c]
+    better, worse = np.where(a_first, a, c), np.where(a_first, c, a)
     undecided, kept = np.ones(n, dtype=bool), np.zeros(n, dtype=bool)
     while undecided.any():  # bounded: the best undecided box is decided in every round
         waits = np.bincount(worse[undecided[better]], minlength=n) > 0

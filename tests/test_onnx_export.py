@@ -323,19 +323,23 @@ def test_shipped_int8_fusion_is_finite_with_nothing_received_and_with_one_box(va
 def test_bev_decode_comparison_excuses_nms_ties_and_threshold_ties_only():
     from export.onnx_export import bev_decode_flips
     from lifcore.bev_grid import BevGrid
-    from lifcore.box_coding import N_REG
+    from lifcore.box_coding import N_REG, decode
 
     grid = BevGrid(-6.4, 6.4, -6.4, 6.4, 1.6)
+
+    def kept(outs: dict, max_boxes: int) -> np.ndarray:
+        return decode(outs["heatmap"][0, 0], outs["reg"][0], grid, 0.1, max_boxes)[1]
+
     hm = np.full((1, 1, 8, 8), 0.01, np.float32)
     hm[0, 0, 2, 2], hm[0, 0, 2, 3] = 0.5, 0.5 - 1e-7  # two candidates 1.6 m apart: no NMS decision between them
     hm[0, 0, 6, 6] = 0.8
     ref = {"heatmap": hm, "reg": np.zeros((1, N_REG, 8, 8), np.float32)}
-    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL, 500) == (0, 0)
+    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL, 500, kept(ref, 500)) == (0, 0)
     near = {"heatmap": hm, "reg": ref["reg"].copy()}
     near["reg"][0, 0, 2, 3] = -0.5  # now 0.8 m from the other, scores tied: either may be kept
-    assert bev_decode_flips(near, near, grid, 0.1, ATOL, 500) == (1, 0)
+    assert bev_decode_flips(near, near, grid, 0.1, ATOL, 500, kept(near, 500)) == (1, 0)
     crossed = {"heatmap": hm.copy(), "reg": ref["reg"]}
     crossed["heatmap"][0, 0, 6, 6] = 0.01  # a candidate lost away from the threshold: a real difference
-    assert bev_decode_flips(ref, crossed, grid, 0.1, ATOL, 500) == (0, 1)
+    assert bev_decode_flips(ref, crossed, grid, 0.1, ATOL, 500, kept(ref, 500)) == (0, 1)
     # two boxes kept at most: the two near-equal candidates at 0.5 straddle the cut, either may be the one kept
-    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL, 2) == (2, 0)
+    assert bev_decode_flips(ref, ref, grid, 0.1, ATOL, 2, kept(ref, 2)) == (2, 0)
