@@ -25,10 +25,16 @@ the station resumes from the newest snapshot and replays the instants committed 
 messages -- the same decode, merge and track, so the tracker and its track ids are exactly those of a station
 that never stopped (each replayed instant is checked against its stored objects) -- and from the signing marks
 stored with them: a datagram captured before the restart and sent again is rejected as a replay.
+
+With ``idle_upkeep`` (``lif gcs run``, ``lif bench gcs``) the work that need not delay an instant waits for a
+moment when none is waiting: SQLite's WAL checkpoint and Python's cyclic garbage collection (automatic collection
+off; the generation CPython would have collected, :func:`due_gc_generation`), each at the latest after
+:data:`UPKEEP_MAX_DEFERRED_INSTANTS` instants of a station that is never idle.
 """
 
 from __future__ import annotations
 
+import gc
 import math
 import socket
 import time
@@ -58,6 +64,9 @@ FRAME_WAIT_MS = 600  # an instant closes this long after its first packet at the
 # (~30 ms of JSON at 200 UAVs) is then written once per 10 s at 10 Hz instead of with every instant
 SNAPSHOT_EVERY = 100
 PUBLISH_PERIOD_S = 0.25
+# with idle_upkeep, at most this many instants go without a WAL checkpoint / a due garbage collection when the
+# station is never idle (behind): then they run after a commit, as they would have without it
+UPKEEP_MAX_DEFERRED_INSTANTS = 50
 RATE_WINDOW_S = 5.0
 TRAIL_POINTS = 40
 # UDP receive buffer the station asks for: every UAV reports the same instant, so 100 UAVs arrive as a burst of
@@ -159,7 +168,7 @@ class GroundStation:
                  match_tolerance_ms: int = 100,
                  origin: GeoOrigin = DEFAULT_ORIGIN, gt_at: Callable[[dict[int, tuple[float, float]]], list] | None
                  = None, clock_us: Callable[[], int] = now_us, shard: ShardRole | None = None,
-                 snapshot_every: int = SNAPSHOT_EVERY) -> None:
+                 snapshot_every: int = SNAPSHOT_EVERY, idle_upkeep: bool = False) -> None:
         self.link = link
         self.store = store
         self.live = live
@@ -175,6 +184,14 @@ class GroundStation:
         self._since_snapshot = 0  # instants committed since the last snapshot (or the start)
         # (frame id, the tracker state after it, built when written: Tracker.state_later)
         self._pending_snapshot: tuple[int, Callable[[], dict[str, Any]]] | None = None
+        # idle_upkeep: the store's WAL checkpoint and Python's cyclic garbage collector run when no instant waits
+        # (step), not inside a commit; it turns the process's automatic collection off (lif gcs run, lif bench gcs)
+        self.idle_upkeep = idle_upkeep
+        self._deferred_instants = 0  # instants committed since the last upkeep
+        if idle_upkeep:
+            gc.disable()
+            if store is not None:
+                store.defer_checkpoints()
         self._box_ids = codec.box_message_ids()
         # what the live page draws; the store and the score keep every object, with its score
         self.display_min_score = DISPLAY_MIN_SCORE
@@ -416,6 +433,10 @@ class GroundStation:
         c6 = time.thread_time()
         self.stage_ms = {"join": 1e3 * (c1 - c0), **self.aggregator.stage_ms, "shard": 1e3 * (c3 - c2),
                          "rows": 1e3 * (c4 - c3), "store": 1e3 * (c5 - c4), "trails": 1e3 * (c6 - c5)}
+        if self.idle_upkeep:
+            self._deferred_instants += 1
+            if self._deferred_instants >= UPKEEP_MAX_DEFERRED_INSTANTS:  # never idle: do not put it off for ever
+                self.upkeep()
         return agg
 
     def _add_trails(self, agg: AggregatedFrame) -> None:
@@ -484,8 +505,11 @@ class GroundStation:
             if data:
                 self.receive(data)
         self.close_due()
-        if self._pending_snapshot is not None and not self.slots:  # no instant is waiting for us
-            self.save_snapshot()
+        if not self.slots:  # no instant is waiting for us
+            if self._pending_snapshot is not None:
+                self.save_snapshot()
+            if self.idle_upkeep:
+                self.upkeep()
         now = time.monotonic()
         if now >= self._next_hb:  # a GCS heartbeat: routers and the radio emulator learn where we are
             self._next_hb = now + HEARTBEAT_PERIOD_S
@@ -526,6 +550,20 @@ class GroundStation:
             self.counters["snapshot_errors"] += 1
             self.last_error = str(exc)
 
+    def upkeep(self) -> None:
+        """With ``idle_upkeep``: the store's checkpoint (a failure is counted: the frames are committed) and the
+        garbage collection Python would have run by now, of the generation it would have chosen."""
+        if self.store is not None and self._deferred_instants:
+            try:
+                self.store.checkpoint()
+            except StoreError as exc:
+                self.counters["checkpoint_errors"] += 1
+                self.last_error = str(exc)
+        self._deferred_instants = 0
+        generation = due_gc_generation(gc.get_count(), gc.get_threshold())
+        if generation is not None:
+            gc.collect(generation)
+
     def save_signing_streams(self) -> None:
         """Store the signing marks that moved since the last commit (at shutdown: heartbeats and the like commit
         nothing else, and a clean restart should not accept their replays either)."""
@@ -536,6 +574,20 @@ class GroundStation:
             self.store.save_signing_streams(marks)
             self.link.verifier.mark_saved(marks)
 
+
+
+def due_gc_generation(counts: tuple[int, int, int], thresholds: tuple[int, ...]) -> int | None:
+    """The generation CPython's collector would collect now (``gc.get_count()``, ``gc.get_threshold()``): none
+    before generation 0 holds ``threshold0`` new objects, then the oldest generation whose count would pass its
+    threshold with this collection (CPython 3.11 also defers full collections while few long-lived objects are
+    pending; here a full collection runs on the counts alone, in idle time). None when collection is off
+    (``threshold0`` 0)."""
+    t0, t1, t2 = (list(thresholds) + [0, 0])[:3]
+    if t0 <= 0 or counts[0] < t0:
+        return None
+    if counts[1] + 1 <= t1:
+        return 0
+    return 2 if counts[2] + 1 > t2 else 1
 
 
 def replay_frames(rows: list[MessageRow]) -> list[UavFrame]:

@@ -37,6 +37,9 @@ its objects, messages and statuses are on disk (the WAL is fsynced at every COMM
 power cut; an interrupted transaction leaves nothing behind. Cost measured on the dev machine (ext4 on a virtual
 disk), a frame of 20 objects + 5 messages: median 0.43 ms, p90 0.62 ms, p99 1.5 ms per commit with FULL, against
 0.18 / 0.29 / 2.8 ms with NORMAL (which may lose the last commits on power loss) -- noise next to a 100 ms frame.
+Checkpoints: SQLite moves the WAL into the database file inside whichever commit passes 1,000 WAL pages; the
+ground station instead calls :meth:`Store.defer_checkpoints` and :meth:`Store.checkpoint` when no instant waits
+(``GroundStation(idle_upkeep=True)``), so that no instant's commit pays for copying its predecessors' pages.
 
 One :class:`GcsStore` is one connection guarded by a lock, so the aggregator thread and a web/export thread may
 share it. Other processes may read (and export) concurrently: WAL readers never block the writer.
@@ -613,6 +616,15 @@ class Store:
                 self._conn.close()
                 self._conn = None
 
+    def defer_checkpoints(self) -> None:
+        """Leave moving the write-ahead log into the database to :meth:`checkpoint` (the station calls it when no
+        instant waits) instead of doing it inside whichever commit crosses the log's size limit. PostgreSQL:
+        nothing to do (its server checkpoints in processes of its own)."""
+
+    def checkpoint(self) -> None:
+        """Move what the write-ahead log holds into the database, as far as open readers allow (SQLite's passive
+        checkpoint; PostgreSQL: nothing). StoreError on failure; committed frames stay durable either way."""
+
     def commit_frame(self, messages: Sequence[MessageRow], t_us: int, objects: Sequence[ObjectRow] | ObjectColumns,
                      uavs: Sequence[int], tracker_state: dict[str, Any] | None,
                      statuses: Sequence[StatusRow] = (),
@@ -914,6 +926,19 @@ class GcsStore(Store):
             first = self._next_track_id
             self._next_track_id += n
         return list(range(first, first + n))
+
+    def defer_checkpoints(self) -> None:
+        # why: SQLite's automatic checkpoint (every 1,000 WAL pages) runs inside the commit that crosses it: at 200
+        # UAVs (~0.8 MB of WAL per instant) one commit in ~5 copied ~4 MB and was the p99 of the station's commits
+        with self._lock:
+            self._connection().execute("PRAGMA wal_autocheckpoint = 0")
+
+    def checkpoint(self) -> None:
+        with self._lock:
+            try:
+                self._connection().execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: checkpoint failed: {exc}") from exc
 
     def _write_snapshot(self, frame_id: int, state_json: str) -> None:
         with self._lock:

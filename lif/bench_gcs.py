@@ -18,7 +18,8 @@ Per UAV count N, three processes (``python -m lif.bench_gcs --station | --load``
   ``lif gcs run`` builds it -- a :class:`~lifcore.mavlink.secure_link.SecureLink` on ``udpin:127.0.0.1:PORT``
   (every packet through the hardened signed receive path), the store (SQLite: WAL, ``synchronous=FULL``;
   PostgreSQL: ``synchronous_commit`` on; one durable transaction per instant, a tracker snapshot every
-  :data:`~gcs.station.SNAPSHOT_EVERY` instants), no live page (``--http-port 0``),
+  :data:`~gcs.station.SNAPSHOT_EVERY` instants; the WAL checkpoint and the garbage collector when no instant waits:
+  ``idle_upkeep``), no live page (``--http-port 0``),
   ``frame_wait_ms`` 600 (``lif gcs run``'s default) -- driven by ``GroundStation.step`` in a loop;
 * **the load**, pinned to another core: N UAVs, sysid 1..N, each its own ``SecureLink`` (its own link id, signing
   key of the swarm, timestamps) over one shared UDP socket. Every ``1 / rate`` seconds each UAV sends one fused
@@ -273,7 +274,7 @@ def station_worker(a: argparse.Namespace) -> int:
     link = SecureLink(open_transport("udpin:127.0.0.1:0"), load_key(a.key), 250, GCS_SYSID, GCS_COMPID)
     port = int(link.transport.local_address[1])
     store = _timed_store(a.db)
-    station = GroundStation(link, store, None, frame_wait_ms=a.frame_wait_ms)
+    station = GroundStation(link, store, None, frame_wait_ms=a.frame_wait_ms, idle_upkeep=True)
     rcvbuf = link.transport.sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # what the kernel granted
     calib_ms = speed_calibration_ms()
     commit = station._commit

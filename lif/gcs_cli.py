@@ -169,7 +169,8 @@ def _run(args: argparse.Namespace) -> int:
         link.close()
         raise CliError(str(exc)) from None
     gt = gt_provider(args.dataset, args.split, args.scene) if args.dataset and args.scene else None
-    station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt, shard=shard)
+    station = GroundStation(link, store, live, frame_wait_ms=args.frame_wait_ms, gt_at=gt, shard=shard,
+                            idle_upkeep=True)
     if station.counters["resumed"]:
         print(f"lif gcs: resumed {store.path} after t = {station.last_t_us} us", file=sys.stderr, flush=True)
     stop = threading.Event()

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from gcs.station import GroundStation, ResumeError
+from gcs.station import GroundStation, ResumeError, due_gc_generation
 from gcs.store import GcsStore
 from gcs.stores import open_store
 from lifcore.mavlink import codec
@@ -308,3 +308,93 @@ def test_resume_refuses_a_store_its_replay_does_not_reproduce(tmp_path):
         s._conn.execute("UPDATE objects SET track_id = track_id + 1000 WHERE frame_id = 2")
     with pytest.raises(ResumeError, match="replaying frame 2"):
         _gcs(db, 100)
+
+
+# --- idle upkeep: the WAL checkpoint and the garbage collector wait for a moment no instant waits ------------------
+
+def test_due_gc_generation_follows_cpythons_counts():
+    th = (700, 10, 10)
+    assert due_gc_generation((699, 9, 9), th) is None  # generation 0 not full yet
+    assert due_gc_generation((700, 0, 0), th) == 0
+    assert due_gc_generation((900, 9, 3), th) == 0  # this collection makes generation 1's count 10: not past
+    assert due_gc_generation((900, 10, 3), th) == 1
+    assert due_gc_generation((900, 10, 10), th) == 2
+    assert due_gc_generation((10**6, 10, 10), (0, 10, 10)) is None  # collection switched off
+
+
+def test_idle_upkeep_checkpoints_between_instants_and_collects_cycles(tmp_path):
+    """With ``idle_upkeep`` no commit runs SQLite's automatic checkpoint: the log grows while instants follow one
+    another and is moved into the database when nothing waits (the next commits reuse it from its start); the
+    process's automatic collector is off and the station collects cycles itself; a station that is never idle
+    still checkpoints every UPKEEP_MAX_DEFERRED_INSTANTS instants."""
+    import gc
+    import weakref
+
+    from gcs.station import UPKEEP_MAX_DEFERRED_INSTANTS
+
+    db = tmp_path / "gcs.sqlite"
+    wal = tmp_path / "gcs.sqlite-wal"
+    instants = _instants(2 * UPKEEP_MAX_DEFERRED_INSTANTS + 6)
+    station = GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), open_store(db),
+                            clock_us=lambda: T0 + 10**9, idle_upkeep=True)
+    checkpoints = []
+    checkpoint = station.store.checkpoint
+    station.store.checkpoint = lambda: (checkpoints.append(station.counters["frames"]), checkpoint())[1]
+    try:
+        assert not gc.isenabled()
+        sizes = []
+        for k in range(3):  # one instant after another, never idle: the log grows with each commit
+            _feed(station, instants[k : k + 1])
+            sizes.append(wal.stat().st_size)
+        assert sizes[0] < sizes[1] < sizes[2] and checkpoints == []
+        for k in range(3, 6):  # idle after each: checkpointed, and the next commit writes the log from its start
+            station.step(0.0)
+            _feed(station, instants[k : k + 1])
+        assert checkpoints == [3, 4, 5] and wal.stat().st_size <= sizes[2]
+
+        class Cycle:
+            pass
+
+        a, b = Cycle(), Cycle()
+        a.other, b.other = b, a
+        gone = weakref.ref(a)
+        del a, b
+        junk = []
+        while gc.get_count()[0] < gc.get_threshold()[0]:  # generation 0 due (while these live); bounded by it
+            junk.append([])
+        assert gone() is not None  # the automatic collector is off
+        station.step(0.0)
+        assert gone() is None  # collected by the station's upkeep
+        del junk
+
+        checkpoints.clear()
+        _feed(station, instants[6:])  # never idle again: upkeep after every UPKEEP_MAX_DEFERRED_INSTANTS commits
+        assert checkpoints == [6 + UPKEEP_MAX_DEFERRED_INSTANTS, 6 + 2 * UPKEEP_MAX_DEFERRED_INSTANTS]
+        assert station.counters["frames"] == len(instants) and not station.counters["checkpoint_errors"]
+    finally:
+        station.store.close()
+        gc.enable()
+
+
+def test_a_failed_idle_checkpoint_is_counted_and_loses_no_instant(tmp_path):
+    from gcs.store import StoreError
+
+    instants = _instants(3)
+    station = GroundStation(SecureLink(CaptureTransport(), KEY, 250, 255, 190), open_store(tmp_path / "g.sqlite"),
+                            clock_us=lambda: T0 + 10**9, idle_upkeep=True)
+
+    def fail() -> None:
+        raise StoreError("disk full")
+
+    station.store.checkpoint = fail
+    try:
+        for k in range(3):
+            _feed(station, instants[k : k + 1])
+            station.step(0.0)
+        assert station.counters["checkpoint_errors"] == 3 and "disk full" in station.last_error
+        assert len(station.store.frames()) == 3
+    finally:
+        station.store.close()
+        import gc
+
+        gc.enable()
