@@ -188,10 +188,6 @@ class GroundStation:
         # (step), not inside a commit; it turns the process's automatic collection off (lif gcs run, lif bench gcs)
         self.idle_upkeep = idle_upkeep
         self._deferred_instants = 0  # instants committed since the last upkeep
-        if idle_upkeep:
-            gc.disable()
-            if store is not None:
-                store.defer_checkpoints()
         self._box_ids = codec.box_message_ids()
         # what the live page draws; the store and the score keep every object, with its score
         self.display_min_score = DISPLAY_MIN_SCORE
@@ -225,6 +221,10 @@ class GroundStation:
         if shard is not None and store is not None:  # the resumed tracker is the one that draws the swarm-wide ids
             self.aggregator.tracker.id_source = store.allocate_track_ids
             shard.resume(store)
+        if idle_upkeep:  # last: a station that failed to start leaves the process's collector as it was
+            if store is not None:
+                store.defer_checkpoints()
+            gc.disable()
 
     def _resume(self, store: Store) -> None:
         """Continue where the last run committed: the newest tracker snapshot, then every instant after it replayed
