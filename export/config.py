@@ -59,6 +59,9 @@ class StageConfig:
     # the BEV regression trained at the 8 cells around each car's centre too, at this weight (0: the centre only;
     # export.losses.neighbour_targets)
     neighbour_reg_weight: float = 0.0
+    # stage 2: the peer-box gate supervised toward whichever of the head's value and the peer's is closer to the
+    # target, at this weight (0: trained only through the fused regression; export.losses.gate_loss)
+    gate_weight: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,29 @@ def neighbour_targets(cells: torch.Tensor, reg: torch.Tensor, mask: torch.Tensor
     return n_cells, n_reg.reshape(B, 8 * K, -1), mask.repeat(1, 8) * (inside & alone).to(mask.dtype)
 
 
+def gate_loss(parts: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The peer-box gate's supervision (:class:`export.models.PeerBoxPath`): at each car's centre cell where a
+    peer's box is present, per regression channel, binary cross-entropy of the gate toward 1 where the peer's value
+    is closer to the target than the head's own, else toward 0 (the direction bin compared as probabilities).
+
+    Why: trained only through the fused regression, the gate stayed near its even start and LIF's box of a car
+    only a peer sees lay farther from it than the peer's own box (issue 13's probe: 0.60 against 0.48 m median).
+    The target compares values the head and the peer already have (detached): it moves the gate, not them.
+    """
+    cells, gt, mask = batch["bev_cells"], batch["bev_reg"], batch["bev_mask"]
+    logit = gather_cells(parts["gate_logit"], cells)
+    own, peer = gather_cells(parts["reg_own"], cells).detach(), gather_cells(parts["peer"], cells).detach()
+    present = gather_cells(parts["present"].expand_as(parts["gate_logit"]), cells)
+    own = own.clone()
+    peer = peer.clone()
+    own[..., DIR_CHANNEL] = torch.sigmoid(own[..., DIR_CHANNEL])
+    peer[..., DIR_CHANNEL] = torch.sigmoid(peer[..., DIR_CHANNEL])
+    target = (torch.abs(peer - gt) < torch.abs(own - gt)).float()
+    m = mask.unsqueeze(-1) * present
+    bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    return (bce * m).sum() / m.sum().clamp(min=1.0)
+
+
 def detection_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                      neighbour_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """The terms of stage 1 (BEV heat, BEV reg, BEV direction bin, 2D heat, 2D reg) and their sum ``total``;

@@ -280,6 +280,12 @@ class PeerBoxPath(nn.Module):
         g = torch.sigmoid(self.gate(torch.cat([h, bobev], dim=1))) * present * self.takes
         return reg + g * (peer_box_code(bobev) - reg)
 
+    def parts(self, h: torch.Tensor, bobev: torch.Tensor) -> dict[str, torch.Tensor]:
+        """What the gate decides between, for its supervision in training (:func:`export.losses.gate_loss`):
+        the gate's logits (B, 9, H, W), the peer's box code, and where a box is present (B, 1, H, W)."""
+        return {"gate_logit": self.gate(torch.cat([h, bobev], dim=1)), "peer": peer_box_code(bobev),
+                "present": box_present(bobev) * self.takes}
+
 
 PEER_HEAT_SIGMA_CELLS = 5.0 / 6.0  # the targets' Gaussian at the smallest radius (2 cells: lifcore.box_coding)
 
@@ -345,6 +351,14 @@ class LifFusion(nn.Module):
     def forward(
         self, bev_feat: torch.Tensor, vpe_map: torch.Tensor, bobev: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        heat, reg, _ = self.forward_parts(bev_feat, vpe_map, bobev)
+        return heat, reg
+
+    def forward_parts(
+        self, bev_feat: torch.Tensor, vpe_map: torch.Tensor, bobev: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """:meth:`forward` and, with the peer-box path, its gate's parts (:meth:`PeerBoxPath.parts`) with the
+        head's own regression before the path (``reg_own``); empty without the path."""
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
         x = [f, b]
@@ -356,9 +370,12 @@ class LifFusion(nn.Module):
         if self.heat_path is not None:
             logit = self.heat_path(h, b, logit)
         heat = torch.sigmoid(logit)
+        parts: dict[str, torch.Tensor] = {}
         if self.peer_path is not None:
+            if self.training:
+                parts = {"reg_own": reg, **self.peer_path.parts(h, b)}
             reg = self.peer_path(h, b, reg)
-        return heat, reg
+        return heat, reg, parts
 
 
 def padded_for_export(fusion: LifFusion, multiple: int = 16) -> LifFusion:

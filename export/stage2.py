@@ -25,7 +25,7 @@ from edge.inbox import PeerData
 from export.cache import CacheEntry, build_cache
 from export.config import TrainConfig, config_to_dict
 from export.data import SampleStream, grid_of
-from export.losses import detection_losses
+from export.losses import detection_losses, gate_loss
 from export.models import FUSION_VARIANTS, LifEncoder, LifFusion
 from export.onnx_export import model_metadata
 from export.replay import received_pass
@@ -88,8 +88,11 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
         exs = [fusion_inputs(cache[keys[j]], received[keys[j]], grid, v.bobev_layout)
                for j in order[i * bs : (i + 1) * bs]]
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
-        heat, reg = model(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
+        heat, reg, parts = model.forward_parts(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
         losses = detection_losses({"heatmap": heat, "reg": reg}, batch, cfg.stage2.neighbour_reg_weight)
+        if cfg.stage2.gate_weight > 0 and parts:
+            losses["gate"] = cfg.stage2.gate_weight * gate_loss(parts, batch)
+            losses["total"] = losses["total"] + losses["gate"]
         optimise(opt, model.parameters(), losses["total"])
         if step % cfg.stage2.log_every == 0:
             rate = (step + 1 - start) * cfg.stage2.batch_size / (time.perf_counter() - t0)

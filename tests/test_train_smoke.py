@@ -171,3 +171,38 @@ def test_a_longer_run_starts_from_the_shipped_weights(tiny_run, tmp_path):
     assert after["step"] == 5 and "opt" in after
     before = torch.load(shipped / "stage1.pt", weights_only=False)["model"]
     assert any(not torch.equal(after["model"][k], v) for k, v in before.items())  # it trained on from them
+
+
+def test_gate_loss_pulls_the_gate_toward_the_value_nearer_the_target_where_a_peer_box_is():
+    """``export.losses.gate_loss``: at an object's centre cell with a peer's box, per channel, BCE toward 1 where the
+    peer's value is nearer the target than the head's own, toward 0 where the head's is; cells without a peer
+    box and padded objects do not count."""
+    from export.losses import gate_loss
+    from lifcore.box_coding import DIR_CHANNEL
+
+    C = 9
+    gt = torch.zeros(1, 2, C)
+    gt[0, :, DIR_CHANNEL] = 1.0  # heading along the bin's normal: sigmoid(logit) -> 1 is right
+    own = torch.zeros(1, C, 4, 4)
+    peer = torch.zeros(1, C, 4, 4)
+    own[0, :, 1, 1], peer[0, :, 1, 1] = 0.5, 0.1  # at cell (1, 1) the peer is nearer on every channel ...
+    own[0, DIR_CHANNEL, 1, 1], peer[0, DIR_CHANNEL, 1, 1] = -4.0, 4.0  # ... the direction bin too (as a logit)
+    own[0, 0, 1, 1], peer[0, 0, 1, 1] = 0.1, 0.5  # ... but channel 0, where the head's own value is
+    present = torch.zeros(1, 1, 4, 4)
+    present[0, 0, 1, 1] = 1.0
+    batch = {"bev_cells": torch.tensor([[[1, 1], [2, 2]]]), "bev_reg": gt, "bev_mask": torch.tensor([[1.0, 1.0]])}
+    big = 20.0
+    right = torch.full((1, C, 4, 4), big)
+    right[0, 0] = -big
+    parts = {"gate_logit": right, "reg_own": own, "peer": peer, "present": present}
+    assert float(gate_loss(parts, batch)) < 1e-6  # every channel's gate already on the nearer side
+    parts["gate_logit"] = -right
+    assert float(gate_loss(parts, batch)) == pytest.approx(big, rel=1e-3)  # each on the wrong side: BCE ~ |logit|
+    parts["gate_logit"] = torch.zeros(1, C, 4, 4)
+    assert float(gate_loss(parts, batch)) == pytest.approx(np.log(2.0), rel=1e-6)
+    # the second object's cell (2, 2) has no peer box: whatever its gate says costs nothing
+    parts["gate_logit"] = right.clone()
+    parts["gate_logit"][0, :, 2, 2] = -big * right[0, :, 2, 2].sign()
+    assert float(gate_loss(parts, batch)) < 1e-6
+    present[0, 0, 1, 1] = 0.0  # no peer box anywhere: no term
+    assert float(gate_loss(parts, batch)) == 0.0
