@@ -66,7 +66,7 @@ SNAPSHOT_EVERY = 100
 PUBLISH_PERIOD_S = 0.25
 # with idle_upkeep, at most this many instants go without a WAL checkpoint / a due garbage collection when the
 # station is never idle (behind): then they run after a commit, as they would have without it
-UPKEEP_MAX_DEFERRED_INSTANTS = 50
+UPKEEP_MAX_DEFERRED_INSTANTS = 10  # ~8 MB of WAL at 200 UAVs: about twice SQLite's own cadence
 RATE_WINDOW_S = 5.0
 TRAIL_POINTS = 40
 # UDP receive buffer the station asks for: every UAV reports the same instant, so 100 UAVs arrive as a burst of
