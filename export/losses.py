@@ -104,8 +104,6 @@ def gate_loss(parts: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) ->
     logit = gather_cells(parts["gate_logit"], cells)
     own, peer = gather_cells(parts["reg_own"], cells).detach(), gather_cells(parts["peer"], cells).detach()
     present = gather_cells(parts["present"].expand_as(parts["gate_logit"]), cells)
-    own = own.clone()
-    peer = peer.clone()
     own[..., DIR_CHANNEL] = torch.sigmoid(own[..., DIR_CHANNEL])
     peer[..., DIR_CHANNEL] = torch.sigmoid(peer[..., DIR_CHANNEL])
     target = (torch.abs(peer - gt) < torch.abs(own - gt)).float()

@@ -351,7 +351,7 @@ class LifFusion(nn.Module):
     def forward(
         self, bev_feat: torch.Tensor, vpe_map: torch.Tensor, bobev: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        heat, reg, _ = self.forward_parts(bev_feat, vpe_map, bobev)
+        heat, reg, _ = self._run(bev_feat, vpe_map, bobev, with_parts=False)
         return heat, reg
 
     def forward_parts(
@@ -359,6 +359,10 @@ class LifFusion(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """:meth:`forward` and, with the peer-box path, its gate's parts (:meth:`PeerBoxPath.parts`) with the
         head's own regression before the path (``reg_own``); empty without the path."""
+        return self._run(bev_feat, vpe_map, bobev, with_parts=True)
+
+    def _run(self, bev_feat: torch.Tensor, vpe_map: torch.Tensor, bobev: torch.Tensor, with_parts: bool
+             ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         f = bev_feat + vpe_map * self.q if self.use_vpe else bev_feat
         b = bobev if self.use_bobev else torch.zeros_like(bobev)
         x = [f, b]
@@ -372,7 +376,7 @@ class LifFusion(nn.Module):
         heat = torch.sigmoid(logit)
         parts: dict[str, torch.Tensor] = {}
         if self.peer_path is not None:
-            if self.training:
+            if with_parts:  # the gate's conv again: only the supervised runs pay for it
                 parts = {"reg_own": reg, **self.peer_path.parts(h, b)}
             reg = self.peer_path(h, b, reg)
         return heat, reg, parts

@@ -88,9 +88,11 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
         exs = [fusion_inputs(cache[keys[j]], received[keys[j]], grid, v.bobev_layout)
                for j in order[i * bs : (i + 1) * bs]]
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
-        heat, reg, parts = model.forward_parts(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
+        supervised = cfg.stage2.gate_weight > 0
+        run = model.forward_parts if supervised else lambda *x: (*model(*x), {})
+        heat, reg, parts = run(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
         losses = detection_losses({"heatmap": heat, "reg": reg}, batch, cfg.stage2.neighbour_reg_weight)
-        if cfg.stage2.gate_weight > 0 and parts:
+        if supervised and parts:
             losses["gate"] = cfg.stage2.gate_weight * gate_loss(parts, batch)
             losses["total"] = losses["total"] + losses["gate"]
         optimise(opt, model.parameters(), losses["total"])
