@@ -10,8 +10,8 @@ Flow for one instant::
 
 * :func:`merge_views` drops boxes under ``min_score`` and clusters all UAVs' boxes as
   :func:`lifcore.merge.weighted_merge` does (greedy distance gating around the best box, score-weighted
-  fusion, in about O(n log n): thousands of boxes per instant at 100 UAVs);
-  each merged object records the sysids of the UAVs whose boxes formed it.
+  fusion, in about O(n log n): thousands of boxes per instant at 100 UAVs), at most one box of each UAV per
+  object; each merged object records the sysids of the UAVs whose boxes formed it.
 * :class:`Tracker` keeps identities across instants: constant-velocity prediction of every live track,
   greedy association by increasing predicted distance inside a gate, an exponential velocity filter,
   new tracks for unmatched detections (ids from 1, never reused) and an end for tracks missed too often.
@@ -41,13 +41,18 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from lifcore.boxes import BOX_DIM, YAW, as_boxes
-from lifcore.merge import close_pairs, weighted_merge_flat
+from lifcore.merge import circle_nms, close_pairs, weighted_merge_flat
 
 F64 = NDArray[np.float64]
 
 STATE_VERSION = 1
-DISPLAY_MIN_SCORE = 0.3  # the live page draws (and trails) objects from this score up; scoring keeps every score
+# the live page draws (and trails) objects from this score up, and the tracks are scored on those (lif gcs score);
+# detection scoring keeps every score. 0.45: the best HOTA of 0.3 / 0.4 / 0.45 / 0.5 on val4 (README)
+DISPLAY_MIN_SCORE = 0.45
+STRONG_SCORE = 0.3  # the tracker's first association round takes detections and tracks from this score up
 MOVING_M_S = 3.0  # a track this fast has a heading from its motion (velocity noise at 0.5 s keyframes: ~1 m/s)
+DUPLICATE_FACTOR = 0.5  # merge_views' soft-NMS: an object within the radius of a better one, its score times this
+SCORE_MEMORY = 0.3  # share of a track's previous score in its new one (Tracker; 0.3 measured best of 0 / 0.3 / 0.5)
 MergedBox = tuple[F64, float, tuple[int, ...]]  # (box_world (7,), score, seen_by sysids ascending)
 
 
@@ -207,7 +212,8 @@ class UavFrame:
 class AggObject:
     """One tracked object at one instant (world frame).
 
-    ``box_world`` (7,) is the merged detection; ``score`` its best member score; ``seen_by`` the sysids
+    ``box_world`` (7,) is the merged detection; ``score`` the track's score (its merged detection's best member
+    score, with :attr:`Tracker.score_memory` of the track's previous score); ``seen_by`` the sysids
     (ascending) whose boxes formed it; ``velocity_xy_m_s`` (2,) the filtered ground velocity (zero until the
     track's second detection); ``age_frames`` tracker updates since the track began (1 at birth);
     ``hits`` updates in which it was detected.
@@ -373,16 +379,21 @@ class AggregatedFrame:
 
 # --- merging --------------------------------------------------------------------------------------------------
 
-def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.0) -> list[MergedBox]:
+def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.0,
+                duplicate_factor: float = DUPLICATE_FACTOR, one_box_per_uav: bool = True) -> list[MergedBox]:
     """Merge the UAVs' boxes of one instant into objects: [(box_world (7,), score, seen_by)], best first.
 
     Boxes with score < ``min_score`` are dropped (default: none; a cut for display belongs to the display, and
-    the protocol ranks by score); the rest are clustered by :func:`lifcore.merge.weighted_merge` with
-    ``radius_m`` (centre distance, metres): score-weighted centre and size, the cluster's best score. The heading
-    is :func:`merge_headings`' (not the circular mean of the members' yaws). ``seen_by`` lists the distinct
-    sysids of a cluster's members, ascending. The caller groups frames of the same instant.
+    the protocol ranks by score); the rest are clustered by :func:`lifcore.merge.weighted_merge_flat` with
+    ``radius_m`` (centre distance, metres), at most one box of each UAV per cluster unless ``one_box_per_uav`` is
+    False (two boxes one UAV reported apart are two cars to it: parked cars stand ~2.5 m apart, inside the
+    radius): score-weighted centre and size, the cluster's best score. The heading is :func:`merge_headings`'
+    (not the circular mean of the members' yaws). An object within ``radius_m`` of a better one, among the
+    objects whose seeds are chained to another's by within-radius boxes, has its score times
+    ``duplicate_factor`` (soft-NMS; 1 = off). ``seen_by`` lists the distinct sysids of a cluster's members,
+    ascending. The caller groups frames of the same instant.
     """
-    out, out_s, seen = _merge_arrays(frames, radius_m, min_score)
+    out, out_s, seen = _merge_arrays(frames, radius_m, min_score, duplicate_factor, one_box_per_uav)
     return [(out[k], float(out_s[k]), seen[k]) for k in range(len(seen))]
 
 
@@ -406,12 +417,16 @@ def _wrap(yaw_rad: F64) -> F64:
     return (yaw_rad + np.pi) % (2 * np.pi) - np.pi
 
 
-def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
+def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float,
+                  duplicate_factor: float = DUPLICATE_FACTOR, one_box_per_uav: bool = True
                   ) -> tuple[F64, F64, list[tuple[int, ...]]]:
     """:func:`merge_views` as arrays: merged boxes (M, 7), scores (M,), seen_by per merged box."""
     radius_m = _finite(radius_m, "radius_m")
     if radius_m <= 0:
         raise ValueError(f"radius_m must be > 0, got {radius_m}")
+    duplicate_factor = _finite(duplicate_factor, "duplicate_factor")
+    if not 0 <= duplicate_factor <= 1:
+        raise ValueError(f"duplicate_factor must be in [0, 1], got {duplicate_factor}")
     min_score = _finite(min_score, "min_score")
     for f in frames:
         if not isinstance(f, UavFrame):
@@ -426,11 +441,25 @@ def _merge_arrays(frames: Sequence[UavFrame], radius_m: float, min_score: float
     boxes, scores, sysids = boxes[keep], scores[keep], sysids[keep]
     if len(boxes) == 0:
         return empty
-    out, out_s, flat, sizes = weighted_merge_flat(boxes, scores, radius_m)
+    out, out_s, flat, sizes, crowded = weighted_merge_flat(boxes, scores, radius_m,
+                                                           sysids if one_box_per_uav else None)
     if np.any(sizes > 1):
         cl = np.repeat(np.arange(len(sizes)), sizes)
         out[:, YAW] = merge_headings(boxes[flat, YAW], np.maximum(scores[flat], 1e-6), cl, len(sizes))
-    return out, out_s, _seen_by(flat, sizes, sysids)
+    seen = _seen_by(flat, sizes, sysids)
+    near = np.flatnonzero(crowded)  # objects whose seed is chained to another's (lifcore.merge._greedy_clusters)
+    if duplicate_factor != 1.0 and len(near) > 1:
+        # soft-NMS: an object within radius_m of a better one (what one UAV's decode kept apart and nothing else
+        # confirmed: a car's echo more often than a second car) keeps its place in the ranking below it but
+        # falls under the display cut; removing it would lose the cars that are real (mAP, README)
+        beaten = np.ones(len(near), dtype=bool)
+        beaten[circle_nms(out[near], out_s[near], radius_m)] = False
+        if beaten.any():
+            out_s = out_s.copy()
+            out_s[near[beaten]] *= duplicate_factor
+            order = np.argsort(-out_s, kind="stable")
+            out, out_s, seen = out[order], out_s[order], [seen[i] for i in order.tolist()]
+    return out, out_s, seen
 
 
 def _seen_by(flat: NDArray[np.int64], sizes: NDArray[np.int64], sysids: NDArray[np.int64]
@@ -573,14 +602,20 @@ class Tracker:
     times the seconds since the track's last detection (module docstring). ``max_misses``: a track missed in
     more than this many consecutive updates ends. ``min_hits``: tracks are reported once detected this many
     times. ``alpha``: weight of the newest velocity measurement in the exponential filter. ``max_gap_s``:
-    tracks not detected for longer than this end regardless of the update count.
+    tracks not detected for longer than this end regardless of the update count. ``score_memory``: a detected
+    track's score is ``(1 - score_memory) * detection score + score_memory * its previous score`` (a car seen
+    strongly in the instants before keeps some of that confidence, a box that flickers up once does not; 0 = the
+    detection's own score). Measured on val4 by ``lif gcs score``: README, "The station's aggregate".
     """
 
     def __init__(self, gate_m: float = 3.0, max_misses: int = 2, min_hits: int = 1, *, alpha: float = 0.5,
                  speed_allowance_m_s: float = 2.0, new_track_speed_m_s: float = 20.0,
-                 max_gap_s: float = 5.0, first_score: float = DISPLAY_MIN_SCORE,
-                 moving_m_s: float = MOVING_M_S) -> None:
+                 max_gap_s: float = 5.0, first_score: float = STRONG_SCORE,
+                 moving_m_s: float = MOVING_M_S, score_memory: float = SCORE_MEMORY) -> None:
         self.gate_m = _finite(gate_m, "gate_m")
+        self.score_memory = _finite(score_memory, "score_memory")
+        if not 0 <= self.score_memory < 1:
+            raise ValueError(f"score_memory must be in [0, 1), got {self.score_memory}")
         self.first_score = _finite(first_score, "first_score")
         self.moving_m_s = _finite(moving_m_s, "moving_m_s")
         self.alpha = _finite(alpha, "alpha")
@@ -720,7 +755,7 @@ class Tracker:
             back = np.cos(box[go, YAW] - np.arctan2(vel[go, 1], vel[go, 0])) < 0
             box[go[back], YAW] = _wrap(box[go[back], YAW] + np.pi)
         score = lv.score.copy()
-        score[mi] = det_scores[dm]
+        score[mi] = (1 - self.score_memory) * det_scores[dm] + self.score_memory * lv.score[mi]
         det_seen = _tuples(seen_by)
         seen = lv.seen.copy()
         seen[mi] = det_seen[dm]
@@ -763,7 +798,7 @@ class Tracker:
         params = {"gate_m": self.gate_m, "max_misses": self.max_misses, "min_hits": self.min_hits,
                   "alpha": self.alpha, "speed_allowance_m_s": self.speed_allowance_m_s,
                   "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s,
-                  "first_score": self.first_score, "moving_m_s": self.moving_m_s}
+                  "first_score": self.first_score, "moving_m_s": self.moving_m_s, "score_memory": self.score_memory}
         next_id, last_t_us, tracks = self._next_id, self._last_t_us, self._tracks
         return lambda: {"version": STATE_VERSION, "params": dict(params), "next_id": next_id,
                         "last_t_us": last_t_us, "tracks": tracks.to_dicts()}
@@ -783,8 +818,9 @@ class Tracker:
             p = d["params"]
             tr = cls(p["gate_m"], p["max_misses"], p["min_hits"], alpha=p["alpha"],
                      speed_allowance_m_s=p["speed_allowance_m_s"], new_track_speed_m_s=p["new_track_speed_m_s"],
-                     max_gap_s=p["max_gap_s"], first_score=p.get("first_score", DISPLAY_MIN_SCORE),
-                     moving_m_s=p.get("moving_m_s", MOVING_M_S))  # states saved before these parameters
+                     max_gap_s=p["max_gap_s"], first_score=p.get("first_score", STRONG_SCORE),
+                     moving_m_s=p.get("moving_m_s", MOVING_M_S),  # states saved before these parameters
+                     score_memory=p.get("score_memory", 0.0))  # ... resume as they were saved
             tracks = [_Track.from_dict(t) for t in d["tracks"]]
             next_id = int(d["next_id"])
             last = d["last_t_us"]
@@ -806,10 +842,13 @@ class Aggregator:
     """One instant's UAV frames -> :class:`AggregatedFrame` (:func:`merge_views` then :meth:`Tracker.update`)."""
 
     def __init__(self, radius_m: float = 2.0, min_score: float = 0.0, tracker: Tracker | None = None,
-                 area: tuple[float, float, float, float] | None = None) -> None:
-        merge_views([], radius_m, min_score)  # validates the parameters
+                 area: tuple[float, float, float, float] | None = None,
+                 duplicate_factor: float = DUPLICATE_FACTOR, one_box_per_uav: bool = True) -> None:
+        merge_views([], radius_m, min_score, duplicate_factor)  # validates the parameters
+        self.one_box_per_uav = bool(one_box_per_uav)
         self.radius_m = float(radius_m)
         self.min_score = float(min_score)
+        self.duplicate_factor = float(duplicate_factor)
         self.tracker = tracker if tracker is not None else Tracker()
         # (x_min, x_max, y_min, y_max), half-open, world metres: merged objects centred outside are not tracked
         # (a shard's core and its handover band: gcs.shards); None = everywhere
@@ -820,7 +859,8 @@ class Aggregator:
         """Merge and track the frames of instant ``t_us`` (Unix µs). Out-of-order ``t_us`` -> ValueError,
         and the tracker is unchanged. :attr:`stage_ms` says what the merge and the track took (CPU ms)."""
         c0 = time.thread_time()
-        boxes, scores, seen = _merge_arrays(frames, self.radius_m, self.min_score)
+        boxes, scores, seen = _merge_arrays(frames, self.radius_m, self.min_score, self.duplicate_factor,
+                                            self.one_box_per_uav)
         if self.area is not None and len(boxes):
             x0, x1, y0, y1 = self.area
             x, y = boxes[:, 0], boxes[:, 1]

@@ -8,9 +8,10 @@ sources (a lockstep swarm through a real station, or a station's database) read 
 they live above both, in :mod:`lif.gcs_score`.
 
 Detection (:func:`score_instants`) is the UAV3D protocol (DESIGN.md §5, :mod:`lifcore.metrics.detection`) with
-every score kept (the 0.3 cut is the live page's): per ego, exactly as the nodes are scored (GT and predictions
-within the ego's ±102.4 m range), the node's fused boxes and the station's objects on the same GT; and over the
-union of the UAVs' ranges (GT within range of any UAV), where a node can only find what its range holds.
+every score kept (the display cut, ``DISPLAY_MIN_SCORE``, is the live page's): per ego, exactly as the nodes are
+scored (GT and predictions within the ego's ±102.4 m range), the node's fused boxes and the station's objects on
+the same GT; and over the union of the UAVs' ranges (GT within range of any UAV), where a node can only find what
+its range holds.
 
 Tracking (:func:`track_metrics`): MOTA, IDF1, HOTA and ID switches by TrackEval (CLEAR, Identity, HOTA) over each
 scene, the GT's identities being the dataset's instance tokens; GT within the union of the ranges, the station's
@@ -230,7 +231,12 @@ def format_score(det: Mapping[str, Any], mot: Mapping[str, Any] | None = None) -
     rows.append(f"  union of the ranges: station {_m(u['station'])}; best node there (UAV {u['best_node']['sysid']}) "
                 f"mAP {u['best_node']['mAP']:.3f}")
     if mot:
-        rows.append(f"  tracks (TrackEval, score >= {mot['min_score']:g}, {mot['scenes']} scenes): MOTA "
-                    f"{mot['MOTA']:.3f} IDF1 {mot['IDF1']:.3f} HOTA {mot['HOTA']:.3f} (DetA {mot['DetA']:.3f} "
-                    f"AssA {mot['AssA']:.3f}) MOTP {mot['MOTP']:.3f} ID switches {mot['IDSW']}")
+        rows.append(format_tracks(mot))
     return "\n".join(rows)
+
+
+def format_tracks(mot: Mapping[str, Any]) -> str:
+    """One line of :func:`track_metrics`' scores."""
+    return (f"  tracks (TrackEval, score >= {mot['min_score']:g}, {mot['scenes']} scenes): MOTA {mot['MOTA']:.3f} "
+            f"IDF1 {mot['IDF1']:.3f} HOTA {mot['HOTA']:.3f} (DetA {mot['DetA']:.3f} AssA {mot['AssA']:.3f}) MOTP "
+            f"{mot['MOTP']:.3f} ID switches {mot['IDSW']}")

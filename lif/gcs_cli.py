@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -336,18 +337,61 @@ def register_score(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=None, help="first N scenes only")
     p.add_argument("--frames", type=int, default=None, help="first N keyframes of each scene only")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    g = p.add_argument_group("the station's aggregation (without --db; defaults: what lif gcs run does)")
+    g.add_argument("--merge-radius", type=float, default=2.0, metavar="M", help="merge radius, metres (2)")
+    g.add_argument("--duplicate-factor", type=float, default=None, metavar="F",
+                   help="soft-NMS factor for an object within the radius of a better one (1 = off)")
+    g.add_argument("--score-memory", type=float, default=None, metavar="M",
+                   help="share of a track's previous score in its new one (0 = the detection's own)")
+    g.add_argument("--any-boxes-per-object", action="store_true",
+                   help="let one object take several boxes of one UAV (the merge before issue 15's fix)")
+    p.add_argument("--track-min-scores", default="", metavar="S,S",
+                   help="also score the tracks shown from these scores up (comma-separated; default: the live "
+                        "page's cut only)")
     p.add_argument("--json", default="", metavar="FILE", help="also write the scores here")
     p.set_defaults(func=_cmd_score)
     return p
 
 
+def _aggregator_factory(args: argparse.Namespace) -> Callable[[], Any]:
+    """A fresh station aggregator per scene with ``lif gcs score``'s aggregation options (ValueError if bad)."""
+    from gcs.aggregate import DUPLICATE_FACTOR, SCORE_MEMORY, Aggregator, Tracker
+
+    dup = DUPLICATE_FACTOR if args.duplicate_factor is None else args.duplicate_factor
+    mem = SCORE_MEMORY if args.score_memory is None else args.score_memory
+
+    def make() -> Aggregator:
+        return Aggregator(args.merge_radius, tracker=Tracker(score_memory=mem), duplicate_factor=dup,
+                          one_box_per_uav=not args.any_boxes_per_object)
+
+    make()  # the options' errors before the swarm runs
+    return make
+
+
+def _score_list(text: str) -> list[float]:
+    """``--track-min-scores``: comma-separated scores in [0, 1]; ValueError naming the bad item."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        try:
+            v = float(item)
+        except ValueError:
+            raise ValueError(f"--track-min-scores: {item!r} is not a number") from None
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"--track-min-scores: {v:g} is not a score in [0, 1]")
+        out.append(v)
+    return out
+
+
 def _cmd_score(args: argparse.Namespace) -> int:
     import json
 
-    from gcs.score import format_score, score_instants, track_metrics
+    from gcs.score import format_score, format_tracks, score_instants, track_metrics
     from lif.gcs_score import instants_from_run, instants_from_store
 
     try:
+        cuts = _score_list(args.track_min_scores)
         if args.db:
             if not args.scene:
                 raise CliError("--db needs --scene: the scene that was replayed into it")
@@ -355,18 +399,23 @@ def _cmd_score(args: argparse.Namespace) -> int:
         else:
             from edge.swarm import run_swarm
 
+            make_aggregator = _aggregator_factory(args)
             specs = [s.strip() for s in args.uavs.split(",") if s.strip()]
             run = run_swarm(args.dataset, args.split, specs, args.models, scenes=args.scenes, frames=args.frames,
                             threads=args.threads)
-            instants = instants_from_run(run, args.dataset, args.split)
+            instants = instants_from_run(run, args.dataset, args.split, make_aggregator)
         if not instants:
             raise CliError("nothing to score: no instant with fused boxes" + (f" in {args.db}" if args.db else ""))
         det = score_instants(instants)
         mot = track_metrics(instants)
+        more = [track_metrics(instants, c) for c in cuts if c != mot["min_score"]]
     except (FileNotFoundError, ValueError, gstore.StoreError, ImportError) as exc:
         raise CliError(str(exc)) from None
     print(format_score(det, mot))
+    for m in more:
+        print(format_tracks(m))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"detection": det, "tracking": mot}, indent=2, default=float) + "\n")
+        Path(args.json).write_text(json.dumps({"detection": det, "tracking": mot, "tracking_at": more}, indent=2,
+                                              default=float) + "\n")
     return 0

@@ -102,12 +102,19 @@ def _components(n: int, a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[n
         labels = new
 
 
-def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+def _greedy_clusters(boxes: F64, scores: F64, radius_m: float, groups: NDArray[np.int64] | None = None
+                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
     """Greedy clusters, best score first: each takes the free boxes within ``radius_m`` of its seed, seed first,
-    then by score. The same as the plain loop over seeds, in ~O(n log n).
+    then by score. The same as the plain loop over seeds, in ~O(n log n). With ``groups`` (n,) (e.g. the UAV
+    each box came from), a cluster takes at most one box of each group: the seed's own, and of every other group
+    its free box nearest the seed (ties: the better score, then the first given). Two boxes one source kept apart
+    are two objects to that source (its decode's NMS separated them), so a merge must not join them.
 
     Returns them flat: ``members`` (n,), every cluster's boxes one cluster after another, and ``sizes`` (M,)
-    (one list of small arrays per cluster cost more than the clustering for thousands of boxes).
+    (one list of small arrays per cluster cost more than the clustering for thousands of boxes); and
+    ``crowded`` (M,): the cluster's seed is joined by a chain of within-radius pairs to another cluster's seed
+    (a cluster alone in its chain has no other cluster's seed within the radius: a soft-NMS after the merge
+    need only look at the crowded ones).
     The greedy pass (best free box first takes every free box within ``radius_m``) only ever looks at boxes
     joined by a chain of within-radius pairs, so it runs separately in each connected component of that
     graph, in the global score order: a component of one or two boxes is one cluster; bigger ones run the
@@ -127,6 +134,11 @@ def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> tuple[NDArray[
     # a component of two boxes is one cluster (the two are within radius): the better first, ties by index
     pairs = np.flatnonzero(node_size == 2)
     pairs = pairs[np.argsort(labels[pairs], kind="stable")].reshape(-1, 2)  # ascending index in each
+    if groups is not None:  # a pair of one group is two clusters of one
+        same = groups[pairs[:, 0]] == groups[pairs[:, 1]]
+        if np.any(same):
+            singles = np.sort(np.concatenate([singles, pairs[same].ravel()]))
+            pairs = pairs[~same]
     swap = scores[pairs[:, 1]] > scores[pairs[:, 0]]
     pairs[swap] = pairs[swap][:, ::-1]
     seeds, parts, sizes = [singles, pairs[:, 0]], [singles, pairs.ravel()], [np.ones(len(singles), np.int64),
@@ -144,6 +156,8 @@ def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> tuple[NDArray[
                     continue
                 d = np.hypot(*(sub_xy - sub_xy[i]).T)
                 members = np.flatnonzero(free & (d <= radius_m))
+                if groups is not None:
+                    members = _one_per_group(members, i, groups[idx], d, sub_s)
                 members = members[np.argsort(-sub_s[members], kind="stable")]
                 free[members] = False
                 m_seeds.append(int(idx[i]))
@@ -152,23 +166,39 @@ def _greedy_clusters(boxes: F64, scores: F64, radius_m: float) -> tuple[NDArray[
         seeds.append(np.asarray(m_seeds, dtype=np.int64))
         sizes.append(np.asarray(m_sizes, dtype=np.int64))
     flat, size = np.concatenate(parts), np.concatenate(sizes)
-    perm = np.argsort(rank[np.concatenate(seeds)], kind="stable")
+    seed = np.concatenate(seeds)
+    perm = np.argsort(rank[seed], kind="stable")
     starts = np.cumsum(size) - size
     size = size[perm]
-    return flat[np.repeat(starts[perm] - (np.cumsum(size) - size), size) + np.arange(len(flat))], size
+    lab = labels[seed[perm]]
+    crowded = np.bincount(lab, minlength=n)[lab] > 1
+    return flat[np.repeat(starts[perm] - (np.cumsum(size) - size), size) + np.arange(len(flat))], size, crowded
 
 
-def weighted_merge_flat(boxes: F64, scores: F64, radius_m: float
-                        ) -> tuple[F64, F64, NDArray[np.int64], NDArray[np.int64]]:
+def _one_per_group(members: NDArray[np.int64], seed: int, groups: NDArray[np.int64], d: F64, scores: F64
+                   ) -> NDArray[np.int64]:
+    """Of the candidate ``members`` (ascending, the seed among them) the seed and, for every other group than the
+    seed's, the member nearest the seed (``d``), ties by the better score then the lower index; ascending."""
+    others = members[(groups[members] != groups[seed])]
+    if not len(others):
+        return np.array([seed], dtype=np.int64)
+    others = others[np.lexsort((others, -scores[others], d[others], groups[others]))]  # by group, best first
+    first = np.ones(len(others), dtype=bool)
+    first[1:] = groups[others[1:]] != groups[others[:-1]]
+    return np.sort(np.concatenate([[seed], others[first]])).astype(np.int64)
+
+
+def weighted_merge_flat(boxes: F64, scores: F64, radius_m: float, groups: NDArray[np.int64] | None = None
+                        ) -> tuple[F64, F64, NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
     """:func:`weighted_merge` on validated inputs, its members flat: (boxes (M, 7), scores (M,), members (n,),
-    sizes (M,)) as :func:`_greedy_clusters` gives them; fast for thousands of boxes per instant (the ground
-    station).
+    sizes (M,), crowded (M,)) as :func:`_greedy_clusters` gives them (``groups``: at most one box of each group
+    per cluster); fast for thousands of boxes per instant (the ground station).
 
     Clusters of one and of two boxes (nearly all of them at the ground station) are fused in one vectorised
     step with the same floating-point operations as the per-cluster loop (a one- or two-term sum does not depend
     on the summation order), bigger ones by that loop.
     """
-    flat, sizes = _greedy_clusters(boxes, scores, radius_m)
+    flat, sizes, crowded = _greedy_clusters(boxes, scores, radius_m, groups)
     m = len(sizes)
     first = np.cumsum(sizes) - sizes
     out = np.zeros((m, BOX_DIM))
@@ -197,7 +227,7 @@ def weighted_merge_flat(boxes: F64, scores: F64, radius_m: float
         out[k, :YAW] = (boxes[members, :YAW] * w[:, None]).sum(axis=0)
         out[k, YAW] = np.arctan2((w * np.sin(boxes[members, YAW])).sum(), (w * np.cos(boxes[members, YAW])).sum())
         out_s[k] = scores[members].max()
-    return out, out_s, flat, sizes
+    return out, out_s, flat, sizes, crowded
 
 
 def _checked(boxes: ArrayLike, scores: ArrayLike) -> tuple[F64, F64]:
@@ -240,7 +270,7 @@ def weighted_merge(
     boxes: ArrayLike, scores: ArrayLike, radius_m: float
 ) -> tuple[F64, F64, list[NDArray[np.int64]]]:
     """Merge boxes within ``radius_m`` of a better one: (boxes (M, 7), scores (M,), members per box)."""
-    out, out_s, flat, sizes = weighted_merge_flat(*_checked(boxes, scores), radius_m)
+    out, out_s, flat, sizes, _ = weighted_merge_flat(*_checked(boxes, scores), radius_m)
     return out, out_s, np.split(flat, np.cumsum(sizes)[:-1]) if len(sizes) else []
 
 

@@ -385,8 +385,27 @@ def test_a_weak_box_closer_to_a_track_does_not_steal_it_from_the_car():
     (first,) = tr.update(T0_US, [det(0.0, 0.0, 0.9)])
     objs = tr.update(T0_US + FRAME_US, [det(0.3, 0.0, 0.1), det(1.8, 0.0, 0.8)])
     by_id = {o.track_id: o for o in objs}
-    assert by_id[first.track_id].box_world[0] == 1.8 and by_id[first.track_id].score == 0.8
+    assert by_id[first.track_id].box_world[0] == 1.8
+    assert by_id[first.track_id].score == pytest.approx(0.7 * 0.8 + 0.3 * 0.9)  # with its memory of the 0.9
     assert len(objs) == 2  # the weak box is still reported (a new track), with its score
+
+
+def test_a_track_score_remembers_its_past_and_a_new_track_has_its_detections_score():
+    """score = (1 - m) * detection + m * the track's previous score: known values over three instants."""
+    tr = Tracker(score_memory=0.3)
+    (a,) = tr.update(T0_US, [det(0.0, 0.0, 0.9)])
+    assert a.score == 0.9
+    objs = tr.update(T0_US + FRAME_US, [det(0.2, 0.0, 0.4), det(30.0, 0.0, 0.6)])
+    by_id = {o.track_id: o.score for o in objs}
+    assert by_id[a.track_id] == pytest.approx(0.7 * 0.4 + 0.3 * 0.9) and sorted(by_id.values())[1] == 0.6
+    (c, _) = tr.update(T0_US + 2 * FRAME_US, [det(0.4, 0.0, 0.5), det(30.0, 0.0, 0.6)])
+    assert c.track_id == a.track_id and c.score == pytest.approx(0.7 * 0.5 + 0.3 * (0.7 * 0.4 + 0.3 * 0.9))
+    plain = Tracker(score_memory=0.0)
+    plain.update(T0_US, [det(0.0, 0.0, 0.9)])
+    assert plain.update(T0_US + FRAME_US, [det(0.2, 0.0, 0.4)])[0].score == 0.4
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="score_memory"):
+            Tracker(score_memory=bad)
 
 
 def test_tracker_state_of_before_the_new_parameters_still_loads():
@@ -402,8 +421,8 @@ def test_tracker_state_of_before_the_new_parameters_still_loads():
 
 def test_seen_by_is_the_distinct_sysids_of_each_merged_cluster_on_a_random_crowded_instant():
     """merge_views' seen_by (one sort over the instant) against the per-cluster sets it replaced: 60 UAVs
-    whose views of 400 objects overlap, several boxes of a UAV in one cluster."""
-    from lifcore.merge import weighted_merge
+    whose views of 400 objects overlap; a UAV's boxes within the radius of each other stay apart."""
+    from lifcore.merge import weighted_merge, weighted_merge_flat
 
     rng = np.random.default_rng(7)
     objects = rng.uniform(0, 150, (400, 2))
@@ -414,9 +433,28 @@ def test_seen_by_is_the_distinct_sysids_of_each_merged_cluster_on_a_random_crowd
         boxes[:, :2] = objects[pick] + rng.normal(0, 0.4, (40, 2))
         boxes[:, 2:6] = (0.8, 4.5, 1.9, 1.6)
         frames.append(UavFrame(sysid, 1, (75.0, 75.0), boxes, rng.uniform(0.1, 0.95, 40)))
-    merged = merge_views(frames)
+    merged = merge_views(frames, duplicate_factor=1.0)  # in cluster order (the soft-NMS reorders)
     boxes = np.concatenate([f.boxes_world for f in frames])
     sysids = np.concatenate([np.full(len(f.scores), f.sysid) for f in frames]).tolist()
-    _, _, members = weighted_merge(boxes, np.concatenate([f.scores for f in frames]), 2.0)
-    assert any(len(m) > len({sysids[i] for i in m.tolist()}) for m in members)  # a UAV twice in a cluster
+    scores = np.concatenate([f.scores for f in frames])
+    _, _, free_members = weighted_merge(boxes, scores, 2.0)
+    assert any(len(m) > len({sysids[i] for i in m.tolist()}) for m in free_members)  # without groups: a UAV twice
+    _, _, flat, sizes, _ = weighted_merge_flat(boxes, scores, 2.0, np.array(sysids))
+    members = np.split(flat, np.cumsum(sizes)[:-1])
+    assert all(len(m) == len({sysids[i] for i in m.tolist()}) for m in members)
     assert [s for _, _, s in merged] == [tuple(sorted({sysids[i] for i in m.tolist()})) for m in members]
+
+
+def test_two_boxes_of_one_uav_stay_two_objects_and_the_weaker_is_softly_suppressed():
+    """A UAV's two boxes 1.6 m apart (its decode kept them apart) are two objects, the weaker one's score halved
+    (soft-NMS: ranked below, under the display cut); another UAV's box between them joins the nearer one."""
+    car = [0.0, 0.0, 0.75, 4.5, 1.9, 1.5, 0.0]
+    two = frame(1, [car, [1.6, *car[1:]]], [0.9, 0.8])
+    merged = merge_views([two])
+    assert [round(s, 6) for _, s, _ in merged] == [0.9, 0.4] and [b[0] for b, _, _ in merged] == [0.0, 1.6]
+    merged = merge_views([two, frame(2, [[0.5, *car[1:]]], [0.7])])
+    assert [(round(s, 6), seen) for _, s, seen in merged] == [(0.9, (1, 2)), (0.4, (1,))]
+    assert merged[0][0][0] == pytest.approx(0.5 * 0.7 / 1.6)  # score-weighted centre of 0.0 and 0.5
+    assert [s for _, s, _ in merge_views([two], duplicate_factor=1.0)] == [0.9, 0.8]
+    with pytest.raises(ValueError, match="duplicate_factor"):
+        merge_views([two], duplicate_factor=1.5)

@@ -96,3 +96,13 @@ def test_nearest_keyframe_matches_reported_origins_to_the_truth():
     pos = np.array([[[0.0, 0.0], [50.0, 0.0]], [[5.0, 0.0], [55.0, 0.0]], [[10.0, 0.0], [60.0, 0.0]]])
     assert nearest_keyframe(pos, {1: (5.4, 0.2), 2: (54.0, 0.0)}) == 1
     assert nearest_keyframe(pos, {2: (61.0, 0.0), 9: (0.0, 0.0)}) == 2  # an unknown sysid is ignored
+
+
+def test_track_min_scores_option_reads_scores_and_names_a_bad_one():
+    from lif.gcs_cli import _score_list
+
+    assert _score_list("0.3, 0.45,") == [0.3, 0.45] and _score_list("") == []
+    with pytest.raises(ValueError, match="'high' is not a number"):
+        _score_list("0.3,high")
+    with pytest.raises(ValueError, match=r"1\.5 is not a score"):
+        _score_list("1.5")

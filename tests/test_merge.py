@@ -50,8 +50,9 @@ def test_merge_partitions_inputs_and_kept_boxes_are_apart(rows, radius):
     assert np.allclose(out_s, s[keep]) if len(b) else len(out) == 0
 
 
-def _loop_clusters(b, s, radius_m):
-    """The plain greedy loop the fast clustering must equal (seed = best free box, then its free neighbours)."""
+def _loop_clusters(b, s, radius_m, groups=None):
+    """The plain greedy loop the fast clustering must equal (seed = best free box, then its free neighbours; with
+    groups, the seed and per other group its nearest free neighbour, ties by score then index)."""
     order = np.argsort(-s, kind="stable")
     free = np.ones(len(b), dtype=bool)
     out = []
@@ -59,6 +60,13 @@ def _loop_clusters(b, s, radius_m):
         if free[i]:
             d = np.hypot(*(b[:, :2] - b[i, :2]).T)
             members = np.flatnonzero(free & (d <= radius_m))
+            if groups is not None:
+                best = {}
+                for j in members.tolist():
+                    g = groups[j]
+                    if j != i and g != groups[i] and (g not in best or (d[j], -s[j], j) < best[g][0]):
+                        best[g] = ((d[j], -s[j], j), j)
+                members = np.array(sorted([i] + [j for _, j in best.values()]), dtype=np.int64)
             members = members[np.argsort(-s[members], kind="stable")]
             free[members] = False
             out.append(members)
@@ -74,9 +82,38 @@ def test_fast_clusters_equal_the_plain_greedy_loop():
         b = np.zeros((n, 7))
         b[:, :2] = rng.uniform(-15, 15, (n, 2))
         s = rng.choice([0.3, 0.5, 0.9], n) if n and rng.random() < 0.3 else rng.uniform(0, 1, n)
-        flat, sizes = _greedy_clusters(b, s, 2.0)
+        flat, sizes, _ = _greedy_clusters(b, s, 2.0)
         got, want = np.split(flat, np.cumsum(sizes)[:-1]) if n else [], _loop_clusters(b, s, 2.0)
         assert [c.tolist() for c in got] == [c.tolist() for c in want]
+
+
+def test_clusters_of_groups_take_one_box_per_group_as_the_plain_loop_does():
+    """The ground station's form: two boxes one UAV reported apart are two objects, whatever the radius."""
+    from lifcore.merge import _greedy_clusters
+
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n = int(rng.integers(0, 70))
+        b = np.zeros((n, 7))
+        b[:, :2] = np.round(rng.uniform(-10, 10, (n, 2)), 1)  # ties in distance occur on the 0.1 m lattice
+        s = rng.choice([0.3, 0.5, 0.9], n) if n and rng.random() < 0.3 else rng.uniform(0, 1, n)
+        g = rng.integers(1, 5, n)
+        flat, sizes, crowded = _greedy_clusters(b, s, 2.0, g)
+        got = np.split(flat, np.cumsum(sizes)[:-1]) if n else []
+        assert [c.tolist() for c in got] == [c.tolist() for c in _loop_clusters(b, s, 2.0, g)]
+        assert all(len(set(g[c].tolist())) == len(c) for c in got)
+        comp = np.arange(n)  # connected components of the within-radius graph, by repeated relabelling
+        near = np.hypot(b[:, None, 0] - b[None, :, 0], b[:, None, 1] - b[None, :, 1]) <= 2.0
+        for _ in range(n):
+            comp = np.where(near, comp[None, :], n).min(axis=1)
+        seed_comp = [comp[c[0]] for c in got]
+        assert crowded.tolist() == [seed_comp.count(k) > 1 for k in seed_comp]
+    # two cars 1.6 m apart from one UAV and a third UAV's box between them: two objects, not one
+    two = np.array([[0.0, 0, 0, 4.5, 1.9, 1.5, 0], [1.6, 0, 0, 4.5, 1.9, 1.5, 0], [0.7, 0, 0, 4.5, 1.9, 1.5, 0]])
+    flat, sizes, _ = _greedy_clusters(two, np.array([0.9, 0.8, 0.7]), 2.0, np.array([1, 1, 2]))
+    assert sizes.tolist() == [2, 1] and flat.tolist() == [0, 2, 1]
+    flat, sizes, _ = _greedy_clusters(two, np.array([0.9, 0.8, 0.7]), 2.0)
+    assert sizes.tolist() == [3]
 
 
 @settings(max_examples=60, deadline=None)
