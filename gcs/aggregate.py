@@ -12,7 +12,7 @@ Flow for one instant::
   :func:`lifcore.merge.weighted_merge` does (greedy distance gating around the best box, score-weighted
   fusion, in about O(n log n): thousands of boxes per instant at 100 UAVs), at most one box of each UAV per
   object; each merged object records the sysids of the UAVs whose boxes formed it.
-* :class:`Tracker` keeps identities across instants: constant-velocity prediction of every live track,
+* :class:`Tracker` keeps identities across instants: constant-velocity prediction of every moving track,
   greedy association by increasing predicted distance inside a gate, an exponential velocity filter,
   new tracks for unmatched detections (ids from 1, never reused) and an end for tracks missed too often.
   Its whole state is a plain JSON-able dict (:meth:`Tracker.state` / :meth:`Tracker.from_state`) so the
@@ -52,6 +52,7 @@ DISPLAY_MIN_SCORE = 0.45
 STRONG_SCORE = 0.3  # the tracker's first association round takes detections and tracks from this score up
 MOVING_M_S = 3.0  # a track this fast has a heading from its motion (velocity noise at 0.5 s keyframes: ~1 m/s)
 DUPLICATE_FACTOR = 0.5  # merge_views' soft-NMS: an object within the radius of a better one, its score times this
+STILL_M_S = 2.5  # Tracker: slower tracks are predicted where they were (parked cars' jitter; 1.5 / 2.5 / 4 on val4)
 SCORE_MEMORY = 0.3  # share of a track's previous score in its new one (Tracker; 0.3 measured best of 0 / 0.3 / 0.5)
 MergedBox = tuple[F64, float, tuple[int, ...]]  # (box_world (7,), score, seen_by sysids ascending)
 
@@ -605,17 +606,24 @@ class Tracker:
     tracks not detected for longer than this end regardless of the update count. ``score_memory``: a detected
     track's score is ``(1 - score_memory) * detection score + score_memory * its previous score`` (a car seen
     strongly in the instants before keeps some of that confidence, a box that flickers up once does not; 0 = the
-    detection's own score). Measured on val4 by ``lif gcs score``: README, "The station's aggregate".
+    detection's own score). ``still_m_s``: a track whose velocity estimate is below this is predicted at its
+    last box (a parked car's boxes jitter by ~0.5 m, i.e. ~1 m/s over 0.5 s keyframes, and a prediction that
+    drifts with it takes a neighbour's detection); 0 = constant velocity for every track. Both measured on val4 by
+    ``lif gcs score``: README, "The station's aggregate".
     """
 
     def __init__(self, gate_m: float = 3.0, max_misses: int = 2, min_hits: int = 1, *, alpha: float = 0.5,
                  speed_allowance_m_s: float = 2.0, new_track_speed_m_s: float = 20.0,
                  max_gap_s: float = 5.0, first_score: float = STRONG_SCORE,
-                 moving_m_s: float = MOVING_M_S, score_memory: float = SCORE_MEMORY) -> None:
+                 moving_m_s: float = MOVING_M_S, score_memory: float = SCORE_MEMORY,
+                 still_m_s: float = STILL_M_S) -> None:
         self.gate_m = _finite(gate_m, "gate_m")
         self.score_memory = _finite(score_memory, "score_memory")
+        self.still_m_s = _finite(still_m_s, "still_m_s")
         if not 0 <= self.score_memory < 1:
             raise ValueError(f"score_memory must be in [0, 1), got {self.score_memory}")
+        if self.still_m_s < 0:
+            raise ValueError(f"still_m_s must be >= 0 m/s, got {self.still_m_s}")
         self.first_score = _finite(first_score, "first_score")
         self.moving_m_s = _finite(moving_m_s, "moving_m_s")
         self.alpha = _finite(alpha, "alpha")
@@ -716,7 +724,10 @@ class Tracker:
         if n and n_det:
             speed = np.where(lv.hits > 1, self.speed_allowance_m_s, self.new_track_speed_m_s)
             gate = self.gate_m + speed * dt_s
-            pred = lv.box[:, :2] + lv.vel * dt_s[:, None]  # each track's constant-velocity prediction at t_us
+            # each track's constant-velocity prediction at t_us; a track slower than still_m_s is predicted where
+            # it was (a parked car's velocity estimate is its boxes' jitter over 0.5 s)
+            moving_v = np.where((np.hypot(lv.vel[:, 0], lv.vel[:, 1]) >= self.still_m_s)[:, None], lv.vel, 0.0)
+            pred = lv.box[:, :2] + moving_v * dt_s[:, None]
             ti, di, dist = close_pairs(det_xy, gate, pred)
             # strong detections (score >= first_score) and strong tracks (last detection so) are paired first
             # (ByteTrack's two rounds): a weak box next to a car cannot take the car's track, nor a track born of a
@@ -798,7 +809,8 @@ class Tracker:
         params = {"gate_m": self.gate_m, "max_misses": self.max_misses, "min_hits": self.min_hits,
                   "alpha": self.alpha, "speed_allowance_m_s": self.speed_allowance_m_s,
                   "new_track_speed_m_s": self.new_track_speed_m_s, "max_gap_s": self.max_gap_s,
-                  "first_score": self.first_score, "moving_m_s": self.moving_m_s, "score_memory": self.score_memory}
+                  "first_score": self.first_score, "moving_m_s": self.moving_m_s, "score_memory": self.score_memory,
+                  "still_m_s": self.still_m_s}
         next_id, last_t_us, tracks = self._next_id, self._last_t_us, self._tracks
         return lambda: {"version": STATE_VERSION, "params": dict(params), "next_id": next_id,
                         "last_t_us": last_t_us, "tracks": tracks.to_dicts()}
@@ -820,7 +832,8 @@ class Tracker:
                      speed_allowance_m_s=p["speed_allowance_m_s"], new_track_speed_m_s=p["new_track_speed_m_s"],
                      max_gap_s=p["max_gap_s"], first_score=p.get("first_score", STRONG_SCORE),
                      moving_m_s=p.get("moving_m_s", MOVING_M_S),  # states saved before these parameters
-                     score_memory=p.get("score_memory", 0.0))  # ... resume as they were saved
+                     score_memory=p.get("score_memory", 0.0),  # ... resume as they were saved
+                     still_m_s=p.get("still_m_s", 0.0))
             tracks = [_Track.from_dict(t) for t in d["tracks"]]
             next_id = int(d["next_id"])
             last = d["last_t_us"]

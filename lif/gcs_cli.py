@@ -343,6 +343,8 @@ def register_score(subparsers: Any) -> argparse.ArgumentParser:
                    help="soft-NMS factor for an object within the radius of a better one (1 = off)")
     g.add_argument("--score-memory", type=float, default=None, metavar="M",
                    help="share of a track's previous score in its new one (0 = the detection's own)")
+    g.add_argument("--still-m-s", type=float, default=None, metavar="V",
+                   help="tracks slower than this are predicted where they were (0 = constant velocity always)")
     g.add_argument("--any-boxes-per-object", action="store_true",
                    help="let one object take several boxes of one UAV (the merge before issue 15's fix)")
     p.add_argument("--track-min-scores", default="", metavar="S,S",
@@ -355,14 +357,15 @@ def register_score(subparsers: Any) -> argparse.ArgumentParser:
 
 def _aggregator_factory(args: argparse.Namespace) -> Callable[[], Any]:
     """A fresh station aggregator per scene with ``lif gcs score``'s aggregation options (ValueError if bad)."""
-    from gcs.aggregate import DUPLICATE_FACTOR, SCORE_MEMORY, Aggregator, Tracker
+    from gcs.aggregate import DUPLICATE_FACTOR, SCORE_MEMORY, STILL_M_S, Aggregator, Tracker
 
     dup = DUPLICATE_FACTOR if args.duplicate_factor is None else args.duplicate_factor
     mem = SCORE_MEMORY if args.score_memory is None else args.score_memory
+    still = STILL_M_S if args.still_m_s is None else args.still_m_s
 
     def make() -> Aggregator:
-        return Aggregator(args.merge_radius, tracker=Tracker(score_memory=mem), duplicate_factor=dup,
-                          one_box_per_uav=not args.any_boxes_per_object)
+        return Aggregator(args.merge_radius, tracker=Tracker(score_memory=mem, still_m_s=still),
+                          duplicate_factor=dup, one_box_per_uav=not args.any_boxes_per_object)
 
     make()  # the options' errors before the swarm runs
     return make

@@ -458,3 +458,17 @@ def test_two_boxes_of_one_uav_stay_two_objects_and_the_weaker_is_softly_suppress
     assert [s for _, s, _ in merge_views([two], duplicate_factor=1.0)] == [0.9, 0.8]
     with pytest.raises(ValueError, match="duplicate_factor"):
         merge_views([two], duplicate_factor=1.5)
+
+
+@pytest.mark.parametrize("still_m_s, same_id", [(2.0, True), (0.0, False)])
+def test_a_slow_track_is_predicted_where_it_was(still_m_s, same_id):
+    """A parked car's boxes jitter: 0.5 m in 0.5 s is 1 m/s of 'velocity'. Below still_m_s the prediction stays at
+    the last box (0.5 m), so a detection 3.7 m away is inside the 4 m gate (3 m + 2 m/s x 0.5 s); predicted at
+    1.0 m it is 4.2 m away and starts a new track."""
+    tr = Tracker(still_m_s=still_m_s)
+    (a,) = tr.update(T0_US, [det(0.0, 0.0)])
+    tr.update(T0_US + FRAME_US, [det(0.5, 0.0)])
+    (c,) = tr.update(T0_US + 2 * FRAME_US, [det(-3.2, 0.0)])
+    assert (c.track_id == a.track_id) == same_id
+    with pytest.raises(ValueError, match="still_m_s"):
+        Tracker(still_m_s=-1.0)
