@@ -149,7 +149,9 @@ def generate_dataset(
             else:
                 jobs = [(out_dir, s, seed, n_frames, image_size, config, source, writer.png_compression)
                         for s in scene_list]
-                with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
+                # spawn, not fork: a fork of a process with threads (onnxruntime's, torch's, a station's) can
+                # copy a lock another thread held, and the child then waits on it for ever (seen in the suite)
+                with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
                     for recs in pool.imap(_write_scene, jobs):  # in scene order
                         for r in recs:
                             writer.add_written_frame(r)
