@@ -72,6 +72,8 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
     xcfg = ExchangeConfig()
     received, order, current = {}, np.arange(0), -1
     model.train()
+    supervised = cfg.stage2.gate_weight > 0  # only a gate-supervised run pays for the gate's parts
+    run = model.forward_parts if supervised else lambda *x: (*model(*x), {})
     t0 = time.perf_counter()
     bar = tqdm(range(start, steps), desc=f"stage 2 ({name})", unit="step", initial=start,
                total=steps, disable=not progress)
@@ -88,8 +90,6 @@ def train_stage2(cfg: TrainConfig, out_dir: Path, stage1_ckpt: Path, variant: st
         exs = [fusion_inputs(cache[keys[j]], received[keys[j]], grid, v.bobev_layout)
                for j in order[i * bs : (i + 1) * bs]]
         batch = {k: torch.from_numpy(np.stack([e[k] for e in exs])).to(device) for k in exs[0]}
-        supervised = cfg.stage2.gate_weight > 0
-        run = model.forward_parts if supervised else lambda *x: (*model(*x), {})
         heat, reg, parts = run(batch["bev_feat"], batch["vpe_map"], batch["bobev"])
         losses = detection_losses({"heatmap": heat, "reg": reg}, batch, cfg.stage2.neighbour_reg_weight)
         if supervised and parts:

@@ -51,9 +51,10 @@ STATE_VERSION = 1
 DISPLAY_MIN_SCORE = 0.45
 STRONG_SCORE = 0.3  # the tracker's first association round takes detections and tracks from this score up
 MOVING_M_S = 3.0  # a track this fast has a heading from its motion (velocity noise at 0.5 s keyframes: ~1 m/s)
+MERGE_RADIUS_M = 2.0  # merge_views: centre distance under which boxes of different UAVs are one object
 DUPLICATE_FACTOR = 0.5  # merge_views' soft-NMS: an object within the radius of a better one, its score times this
 STILL_M_S = 2.5  # Tracker: slower tracks are predicted where they were (parked cars' jitter; 1.5 / 2.5 / 4 on val4)
-SCORE_MEMORY = 0.3  # share of a track's previous score in its new one (Tracker; 0.3 measured best of 0 / 0.3 / 0.5)
+SCORE_MEMORY = 0.3  # share of a track's previous score in its new one (Tracker; 0 / 0.3 / 0.5 probed on val4)
 MergedBox = tuple[F64, float, tuple[int, ...]]  # (box_world (7,), score, seen_by sysids ascending)
 
 
@@ -380,7 +381,7 @@ class AggregatedFrame:
 
 # --- merging --------------------------------------------------------------------------------------------------
 
-def merge_views(frames: Sequence[UavFrame], radius_m: float = 2.0, min_score: float = 0.0,
+def merge_views(frames: Sequence[UavFrame], radius_m: float = MERGE_RADIUS_M, min_score: float = 0.0,
                 duplicate_factor: float = DUPLICATE_FACTOR, one_box_per_uav: bool = True) -> list[MergedBox]:
     """Merge the UAVs' boxes of one instant into objects: [(box_world (7,), score, seen_by)], best first.
 
@@ -854,7 +855,7 @@ class Tracker:
 class Aggregator:
     """One instant's UAV frames -> :class:`AggregatedFrame` (:func:`merge_views` then :meth:`Tracker.update`)."""
 
-    def __init__(self, radius_m: float = 2.0, min_score: float = 0.0, tracker: Tracker | None = None,
+    def __init__(self, radius_m: float = MERGE_RADIUS_M, min_score: float = 0.0, tracker: Tracker | None = None,
                  area: tuple[float, float, float, float] | None = None,
                  duplicate_factor: float = DUPLICATE_FACTOR, one_box_per_uav: bool = True) -> None:
         merge_views([], radius_m, min_score, duplicate_factor)  # validates the parameters

@@ -338,7 +338,7 @@ def register_score(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="first N keyframes of each scene only")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     g = p.add_argument_group("the station's aggregation (without --db; defaults: what lif gcs run does)")
-    g.add_argument("--merge-radius", type=float, default=2.0, metavar="M", help="merge radius, metres (2)")
+    g.add_argument("--merge-radius", type=float, default=None, metavar="M", help="merge radius, metres (2)")
     g.add_argument("--duplicate-factor", type=float, default=None, metavar="F",
                    help="soft-NMS factor for an object within the radius of a better one (1 = off)")
     g.add_argument("--score-memory", type=float, default=None, metavar="M",
@@ -357,14 +357,15 @@ def register_score(subparsers: Any) -> argparse.ArgumentParser:
 
 def _aggregator_factory(args: argparse.Namespace) -> Callable[[], Any]:
     """A fresh station aggregator per scene with ``lif gcs score``'s aggregation options (ValueError if bad)."""
-    from gcs.aggregate import DUPLICATE_FACTOR, SCORE_MEMORY, STILL_M_S, Aggregator, Tracker
+    from gcs.aggregate import DUPLICATE_FACTOR, MERGE_RADIUS_M, SCORE_MEMORY, STILL_M_S, Aggregator, Tracker
 
+    radius = MERGE_RADIUS_M if args.merge_radius is None else args.merge_radius
     dup = DUPLICATE_FACTOR if args.duplicate_factor is None else args.duplicate_factor
     mem = SCORE_MEMORY if args.score_memory is None else args.score_memory
     still = STILL_M_S if args.still_m_s is None else args.still_m_s
 
     def make() -> Aggregator:
-        return Aggregator(args.merge_radius, tracker=Tracker(score_memory=mem, still_m_s=still),
+        return Aggregator(radius, tracker=Tracker(score_memory=mem, still_m_s=still),
                           duplicate_factor=dup, one_box_per_uav=not args.any_boxes_per_object)
 
     make()  # the options' errors before the swarm runs
