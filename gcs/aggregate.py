@@ -30,6 +30,8 @@ leave tracks with kilometre-wide gates.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -45,7 +47,14 @@ from lifcore.merge import circle_nms, close_pairs, weighted_merge_flat
 
 F64 = NDArray[np.float64]
 
-STATE_VERSION = 1
+# 2: the track table as columns, each the base64 of its little-endian bytes (a 200-UAV tracker, ~4,000 tracks, was
+# 1.1 MB of JSON with a dict per track, 40-70 ms to write: longer than the station's idle time between instants);
+# 1: a dict per track, still read (snapshots stored before)
+STATE_VERSION = 2
+# the numeric columns of a version-2 state: name, little-endian dtype, values per track
+_STATE_COLUMNS = (("track_id", "<i8", 1), ("box_world", "<f8", BOX_DIM), ("score", "<f8", 1),
+                  ("velocity_xy_m_s", "<f8", 2), ("t_us", "<i8", 1), ("age_frames", "<i8", 1), ("hits", "<i8", 1),
+                  ("misses", "<i8", 1))
 # the live page draws (and trails) objects from this score up, and the tracks are scored on those (lif gcs score);
 # detection scoring keeps every score. 0.45: the best HOTA of 0.3 / 0.4 / 0.45 / 0.5 on val4 (README)
 DISPLAY_MIN_SCORE = 0.45
@@ -587,14 +596,46 @@ class _TrackTable:
         """These rows followed by ``other``'s."""
         return _TrackTable(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in _TABLE_FIELDS))
 
-    def to_dicts(self) -> list[dict[str, Any]]:
-        """What ``[_Track.to_dict() ...]`` gives for these rows (the same keys, order and Python values)."""
-        return [{"track_id": i, "box_world": b, "score": s, "seen_by": list(sb), "velocity_xy_m_s": v, "t_us": t,
-                 "age_frames": a, "hits": h, "misses": m}
-                for i, b, s, sb, v, t, a, h, m in zip(self.ids.tolist(), self.box.tolist(), self.score.tolist(),
-                                                      self.seen, self.vel.tolist(), self.t_us.tolist(),
-                                                      self.age.tolist(), self.hits.tolist(), self.misses.tolist(),
-                                                      strict=True)]
+    def to_columns(self) -> dict[str, Any]:
+        """The rows as a version-2 state holds them (:data:`STATE_VERSION`): ``n``, every numeric column of
+        :data:`_STATE_COLUMNS` as the base64 of its little-endian bytes (exact), ``seen_by`` as lists."""
+        arrays = (self.ids, self.box, self.score, self.vel, self.t_us, self.age, self.hits, self.misses)
+        out: dict[str, Any] = {"n": len(self)}
+        for (name, dtype, _), a in zip(_STATE_COLUMNS, arrays, strict=True):
+            out[name] = base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode("ascii")
+        out["seen_by"] = self.seen.tolist()
+        return out
+
+    @classmethod
+    def from_columns(cls, c: Mapping[str, Any]) -> _TrackTable:
+        """:meth:`to_columns` read back; ValueError naming what is malformed or inconsistent."""
+        n = c["n"]
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"tracker state: n must be a track count, got {n!r}")
+        cols = []
+        for name, dtype, width in _STATE_COLUMNS:
+            try:
+                raw = base64.b64decode(c[name], validate=True)
+            except (binascii.Error, TypeError, ValueError) as exc:
+                raise ValueError(f"tracker state: column {name} is not base64 ({exc})") from None
+            if len(raw) != 8 * width * n:
+                raise ValueError(f"tracker state: column {name} holds {len(raw)} bytes, {n} tracks need "
+                                 f"{8 * width * n}")
+            a = np.frombuffer(raw, dtype=dtype).astype(dtype[1:])  # native order, writable
+            cols.append(a.reshape(n, width) if width > 1 else a)
+        ids, box, score, vel, t_us, age, hits, misses = cols
+        seen = c["seen_by"]
+        if not isinstance(seen, list) or len(seen) != n:
+            raise ValueError(f"tracker state: seen_by must be a list of {n} lists of sysids")
+        seen_t = [tuple(_check_sysid(v, "track seen_by") for v in sb) for sb in seen]
+        if n:
+            as_boxes(box)  # finite, sizes > 0 (ValueError naming the box)
+        if not (np.isfinite(score).all() and np.isfinite(vel).all()):
+            raise ValueError("tracker state: track scores and velocities must be finite")
+        if n and (ids.min() < 1 or hits.min() < 1 or (age < hits).any() or misses.min() < 0 or t_us.min() < 0):
+            raise ValueError("tracker state: inconsistent track counters (ids >= 1, hits >= 1, age >= hits, "
+                             "misses >= 0, t_us >= 0)")
+        return cls(ids, box, score, _tuples(seen_t), vel, t_us, age, hits, misses)
 
 
 class Tracker:
@@ -814,7 +855,7 @@ class Tracker:
                   "still_m_s": self.still_m_s}
         next_id, last_t_us, tracks = self._next_id, self._last_t_us, self._tracks
         return lambda: {"version": STATE_VERSION, "params": dict(params), "next_id": next_id,
-                        "last_t_us": last_t_us, "tracks": tracks.to_dicts()}
+                        "last_t_us": last_t_us, "tracks": tracks.to_columns()}
 
     @classmethod
     def from_state(cls, d: Mapping[str, Any]) -> Tracker:
@@ -824,8 +865,9 @@ class Tracker:
         """
         if not isinstance(d, Mapping):
             raise ValueError(f"tracker state must be a dict, got {type(d).__name__}")
-        if d.get("version") != STATE_VERSION:
-            raise ValueError(f"tracker state version {d.get('version')!r} is not supported (expected "
+        version = d.get("version")
+        if version not in (1, STATE_VERSION):
+            raise ValueError(f"tracker state version {version!r} is not supported (expected 1 or "
                              f"{STATE_VERSION})")
         try:
             p = d["params"]
@@ -835,18 +877,21 @@ class Tracker:
                      moving_m_s=p.get("moving_m_s", MOVING_M_S),  # states saved before these parameters
                      score_memory=p.get("score_memory", 0.0),  # ... resume as they were saved
                      still_m_s=p.get("still_m_s", 0.0))
-            tracks = [_Track.from_dict(t) for t in d["tracks"]]
+            if version == 1:
+                table = _TrackTable.from_tracks([_Track.from_dict(t) for t in d["tracks"]])
+            else:
+                table = _TrackTable.from_columns(d["tracks"])
             next_id = int(d["next_id"])
             last = d["last_t_us"]
             last_t_us = None if last is None else _check_time_us(last, "last_t_us")
         except (KeyError, TypeError) as e:
             raise ValueError(f"malformed tracker state: {e!r}") from None
-        ids = [t.track_id for t in tracks]
+        ids = table.ids.tolist()
         if len(set(ids)) != len(ids) or any(i >= next_id for i in ids):
-            raise ValueError(f"tracker state: track ids {ids} must be distinct and below next_id={next_id}")
-        if tracks and (last_t_us is None or any(t.t_us > last_t_us for t in tracks)):
+            raise ValueError(f"tracker state: track ids {ids[:20]} must be distinct and below next_id={next_id}")
+        if len(table) and (last_t_us is None or int(table.t_us.max()) > last_t_us):
             raise ValueError("tracker state: a track is newer than last_t_us")
-        tr._tracks, tr._next_id, tr._last_t_us = _TrackTable.from_tracks(tracks), next_id, last_t_us
+        tr._tracks, tr._next_id, tr._last_t_us = table, next_id, last_t_us
         return tr
 
 

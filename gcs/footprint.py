@@ -17,13 +17,6 @@ from numpy.typing import NDArray
 
 BBox = tuple[float, float, float, float]  # x_min, y_min, x_max, y_max: world ENU metres
 
-# the SQL pre-filter of a store without PostGIS: a footprint lies within (l + w) / 2 of its centre on both axes
-# (half its diagonal is at most that), so this keeps every object that can meet the area (the bounds are
-# x_min, x_max, y_min, y_max, in that order) and the exact test below drops the rest
-BBOX_PREFILTER_SQL = ("x + (l + w) * 0.5 >= ? AND x - (l + w) * 0.5 <= ? AND "
-                      "y + (l + w) * 0.5 >= ? AND y - (l + w) * 0.5 <= ?")
-
-
 def check_bbox(bbox: Sequence[Any]) -> BBox:
     """``(x_min, y_min, x_max, y_max)`` as floats; ValueError naming what is wrong."""
     if len(bbox) != 4:
@@ -34,12 +27,6 @@ def check_bbox(bbox: Sequence[Any]) -> BBox:
     if x0 > x1 or y0 > y1:
         raise ValueError(f"area x_min,y_min,x_max,y_max = {x0},{y0},{x1},{y1}: a minimum exceeds its maximum")
     return x0, y0, x1, y1
-
-
-def bbox_prefilter_params(bbox: BBox) -> tuple[float, float, float, float]:
-    """The parameters of :data:`BBOX_PREFILTER_SQL`, in its order."""
-    x0, y0, x1, y1 = bbox
-    return x0, x1, y0, y1
 
 
 def footprint_enu(boxes: Any) -> NDArray[np.float64]:

@@ -13,9 +13,14 @@ Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from
   ``null`` (v5) for a frame between snapshots. A restart resumes from the newest snapshot and replays the frames
   after it from their stored messages (:meth:`Store.last_snapshot`; the ground station snapshots every few
   instants: the whole tracker is ~1 MB of JSON at 200 UAVs, too much to write with every instant).
-- ``objects``: the frame's aggregated objects in the world frame (local ENU metres around the geodetic origin;
-  box centre x, y, z, size l, w, h with l along the heading, yaw radians counter-clockwise from +x (east)),
-  ``seen_by`` (JSON list of sysids), velocity ``vx``, ``vy`` m/s (v2; 0 for v1 rows).
+- ``object_blocks`` (v6; v1-v5 had ``objects``, one row per object, moved into blocks by v6): the frame's
+  aggregated objects in ONE row, sorted by track id: ``n`` objects, ``max_track_id``, and one array per field --
+  ``track_id`` (little-endian int64 BLOB), box centre ``x``, ``y``, ``z``, size ``l``, ``w``, ``h`` with l along
+  the heading, ``yaw`` radians counter-clockwise from +x (east), ``score``, velocity ``vx``, ``vy`` m/s (each a
+  little-endian float64 BLOB), in the world frame (local ENU metres around the geodetic origin); ``seen_by`` the
+  JSON list of each object's list of sysids. PostgreSQL keeps the same columns as ``bigint[]`` /
+  ``double precision[]`` / ``jsonb`` (``unnest`` gives the rows in SQL). Why: an instant of 200 UAVs holds ~4,000
+  objects, whose rows were most of the station's store time; a frame without objects may have no block.
 - ``uav_status``: LIF_NODE_STATUS reports, the NodeStatus fields as a JSON object (``frame_id`` from v2).
 - ``handover`` (v4): a sharded station's tracks near a neighbour's core at each frame (``track_id`` the swarm-wide
   id, centre ``x``, ``y`` m and velocity ``vx``, ``vy`` m/s world ENU, ``owned`` 1 when the centre is in this
@@ -55,14 +60,13 @@ import threading
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from itertools import repeat
 from numbers import Integral, Real
 from pathlib import Path
 from typing import Any, Self
 
 import numpy as np
 
-from gcs.footprint import BBOX_PREFILTER_SQL, BBox, bbox_prefilter_params, check_bbox, intersects_bbox
+from gcs.footprint import BBox, check_bbox, intersects_bbox
 from lifcore.clock import now_us
 from lifcore.errors import LifError
 
@@ -74,6 +78,7 @@ __all__ = [
     "GcsStore",
     "HandoverRow",
     "MessageRow",
+    "ObjectBlock",
     "ObjectColumns",
     "ObjectRow",
     "SchemaVersionError",
@@ -179,8 +184,35 @@ DROP INDEX messages_sender;
 DROP INDEX uav_status_sysid;
 """
 
+# v6: one row per instant for its objects: the columns as arrays (little-endian int64 / float64 BLOBs; seen_by one
+# JSON list of lists) instead of one row per object. At 200 UAVs an instant holds ~4,000 objects, and their rows
+# (~2.7 us each in SQLite's insert path) were two thirds of the station's store time per instant; one row of
+# 13 BLOBs costs a sixth of it. The rows of v1-v5 frames move into blocks (sorted by track id, as they were read)
+# with the aggregates of :func:`register_migration_functions`.
+_V6 = """
+CREATE TABLE object_blocks (
+    frame_id INTEGER PRIMARY KEY REFERENCES frames (id) ON DELETE CASCADE,
+    n INTEGER NOT NULL CHECK (n >= 0),
+    max_track_id INTEGER,
+    track_id BLOB NOT NULL,
+    x BLOB NOT NULL, y BLOB NOT NULL, z BLOB NOT NULL,
+    l BLOB NOT NULL, w BLOB NOT NULL, h BLOB NOT NULL,
+    yaw BLOB NOT NULL,
+    score BLOB NOT NULL,
+    seen_by TEXT NOT NULL,
+    vx BLOB NOT NULL, vy BLOB NOT NULL
+);
+INSERT INTO object_blocks (frame_id, n, max_track_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy)
+SELECT frame_id, count(*), max(track_id), lif_i64_block(track_id, track_id), lif_f64_block(track_id, x),
+       lif_f64_block(track_id, y), lif_f64_block(track_id, z), lif_f64_block(track_id, l), lif_f64_block(track_id, w),
+       lif_f64_block(track_id, h), lif_f64_block(track_id, yaw), lif_f64_block(track_id, score),
+       lif_json_block(track_id, seen_by), lif_f64_block(track_id, vx), lif_f64_block(track_id, vy)
+FROM objects GROUP BY frame_id;
+DROP TABLE objects;
+"""
+
 # Ordered: MIGRATIONS[i] upgrades a db at version i to version i + 1 (version 0 = empty file). Append only.
-MIGRATIONS: list[str] = [_V1, _V2, _V3, _V4, _V5]
+MIGRATIONS: list[str] = [_V1, _V2, _V3, _V4, _V5, _V6]
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -350,16 +382,18 @@ OBJECT_FIELDS = ("track_id", "x", "y", "z", "l", "w", "h", "yaw", "score", "seen
 
 
 class ObjectColumns:
-    """The aggregated objects of one frame as checked columns: ``columns`` holds one list per field of
-    :class:`ObjectRow` (:data:`OBJECT_FIELDS`, the objects table's column order), row k of every list being
-    object k. What :meth:`Store.commit_frame` writes -- ~4,000 objects per instant at 200 UAVs, written straight
-    from the columns (SQLite ``executemany`` over their zip, PostgreSQL ``COPY``) without an object per row."""
+    """The aggregated objects of one frame as checked columns: ``track_ids`` (N,) int64, ``boxes_world`` (N, 7)
+    float64 ``[x, y, z, l, w, h, yaw]``, ``scores`` (N,), ``seen_by`` (N tuples of sysids), ``velocities_xy_m_s``
+    (N, 2) m/s -- row k of each is object k. What :meth:`Store.commit_frame` writes: ~4,000 objects per instant at
+    200 UAVs go into one block row of arrays (:class:`ObjectBlock`) without an object per row."""
 
-    __slots__ = ("columns",)
+    __slots__ = ("boxes_world", "scores", "seen_by", "track_ids", "velocities_xy_m_s")
 
-    def __init__(self, columns: tuple[list[Any], ...]) -> None:
-        # the checked lists of :meth:`of_arrays` / :meth:`of_rows` (use those)
-        self.columns = columns
+    def __init__(self, track_ids: np.ndarray, boxes_world: np.ndarray, scores: np.ndarray,
+                 seen_by: list[tuple[int, ...]], velocities_xy_m_s: np.ndarray) -> None:
+        # the checked arrays of :meth:`of_arrays` / :meth:`of_rows` (use those)
+        self.track_ids, self.boxes_world, self.scores = track_ids, boxes_world, scores
+        self.seen_by, self.velocities_xy_m_s = seen_by, velocities_xy_m_s
 
     @classmethod
     def of_arrays(cls, track_ids: Sequence[int], boxes_world: Any, scores: Any, seen_by: Sequence[tuple[int, ...]],
@@ -371,23 +405,30 @@ class ObjectColumns:
         b = np.asarray(boxes_world, dtype=np.float64).reshape(-1, 7)
         s = np.asarray(scores, dtype=np.float64).reshape(-1)
         v = np.asarray(velocity_xy_m_s, dtype=np.float64).reshape(-1, 2)
-        int_array = isinstance(track_ids, np.ndarray) and track_ids.dtype.kind in "iu"  # plain ints via tolist
-        ids = track_ids.tolist() if isinstance(track_ids, np.ndarray) else list(track_ids)
         seen = list(seen_by)
+        int_array = isinstance(track_ids, np.ndarray) and track_ids.dtype.kind in "iu"
+        ids_list = None if int_array else list(track_ids)
+        n_ids = len(track_ids) if int_array else len(ids_list)  # type: ignore[arg-type]
         n = len(b)
-        if not (len(ids) == len(s) == len(v) == len(seen) == n):
-            raise StoreError(f"object arrays of different lengths: {len(ids)} ids, {n} boxes, {len(s)} scores, "
+        if not (n_ids == len(s) == len(v) == len(seen) == n):
+            raise StoreError(f"object arrays of different lengths: {n_ids} ids, {n} boxes, {len(s)} scores, "
                              f"{len(seen)} seen_by, {len(v)} velocities")
-        ok = (bool(np.isfinite(b).all() and np.isfinite(s).all() and np.isfinite(v).all())
-              and bool((b[:, 3:6] >= 0.0).all()) and (int_array or all(type(i) is int for i in ids))
-              and (not ids or (-_INT64_MAX <= min(ids) and max(ids) <= _INT64_MAX))
+        ids: np.ndarray | None = None
+        if int_array:
+            t = np.asarray(track_ids)
+            if not n or (int(t.min()) >= -_INT64_MAX and int(t.max()) <= _INT64_MAX):
+                ids = t.astype(np.int64, copy=False)
+        elif all(type(i) is int for i in ids_list) and (  # type: ignore[union-attr]
+                not ids_list or (-_INT64_MAX <= min(ids_list) and max(ids_list) <= _INT64_MAX)):
+            ids = np.array(ids_list, dtype=np.int64).reshape(-1)
+        ok = (ids is not None and bool(np.isfinite(b).all() and np.isfinite(s).all() and np.isfinite(v).all())
+              and bool((b[:, 3:6] >= 0.0).all())
               and all(type(t) is tuple and all(type(i) is int and 0 <= i <= 255 for i in t) for t in set(seen)))
         if not ok:
+            raw_ids = track_ids.tolist() if int_array else ids_list  # type: ignore[union-attr]
             return cls.of_rows([ObjectRow(i, *bx, sc, tuple(sb), *vel) for i, bx, sc, sb, vel in
-                                zip(ids, b.tolist(), s.tolist(), seen, v.tolist(), strict=True)])
-        x, y, z, l, w, h, yaw = b.T.tolist()
-        vx, vy = v.T.tolist()
-        return cls((ids, x, y, z, l, w, h, yaw, s.tolist(), seen, vx, vy))
+                                zip(raw_ids, b.tolist(), s.tolist(), seen, v.tolist(), strict=True)])
+        return cls(ids, b, s, seen, v)  # type: ignore[arg-type]
 
     @classmethod
     def of_rows(cls, rows: Sequence[ObjectRow]) -> ObjectColumns:
@@ -395,24 +436,136 @@ class ObjectColumns:
         for r in rows:
             if not isinstance(r, ObjectRow):
                 raise StoreError(f"objects must hold ObjectRow, got {type(r).__name__}")
-        if not rows:
-            return cls(tuple([] for _ in OBJECT_FIELDS))
-        return cls(tuple(list(c) for c in zip(*((r.track_id, r.x, r.y, r.z, r.l, r.w, r.h, r.yaw, r.score, r.seen_by,
-                                                   r.vx, r.vy) for r in rows), strict=True)))
+        return cls(np.array([r.track_id for r in rows], dtype=np.int64).reshape(-1),
+                   np.array([(r.x, r.y, r.z, r.l, r.w, r.h, r.yaw) for r in rows], dtype=np.float64).reshape(-1, 7),
+                   np.array([r.score for r in rows], dtype=np.float64).reshape(-1), [r.seen_by for r in rows],
+                   np.array([(r.vx, r.vy) for r in rows], dtype=np.float64).reshape(-1, 2))
 
     def __len__(self) -> int:
-        return len(self.columns[0])
+        return len(self.track_ids)
 
     def rows(self) -> list[ObjectRow]:
         """One :class:`ObjectRow` per object (the values are checked: no check again)."""
         new = object.__new__
         out = []
-        for values in zip(*self.columns, strict=True):
+        x, y, z, l, w, h, yaw = self.boxes_world.T.tolist()
+        vx, vy = self.velocities_xy_m_s.T.tolist()
+        for values in zip(self.track_ids.tolist(), x, y, z, l, w, h, yaw, self.scores.tolist(), self.seen_by, vx, vy,
+                          strict=True):
             r = new(ObjectRow)
             # what the frozen dataclass's __init__ stores for these (checked, plain) values, in one step
             r.__dict__.update(zip(OBJECT_FIELDS, values, strict=True))
             out.append(r)
         return out
+
+
+@dataclass(frozen=True)
+class ObjectBlock:
+    """One frame's objects as both stores keep them (the ``object_blocks`` row): sorted by track id, one array per
+    field of :data:`OBJECT_FIELDS` (``boxes_world`` holds x .. yaw as its columns), ``seen_by_json`` the JSON list
+    of every object's list of sysids."""
+
+    track_ids: np.ndarray  # (N,) int64
+    boxes_world: np.ndarray  # (N, 7) float64
+    scores: np.ndarray  # (N,) float64
+    seen_by_json: str
+    velocities_xy_m_s: np.ndarray  # (N, 2) float64
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+    @property
+    def max_track_id(self) -> int | None:
+        return int(self.track_ids[-1]) if len(self.track_ids) else None
+
+    def float_columns(self) -> list[np.ndarray]:
+        """x, y, z, l, w, h, yaw, score, vx, vy: the block's float arrays in the table's order (less seen_by)."""
+        b, v = self.boxes_world, self.velocities_xy_m_s
+        return [*(b[:, k] for k in range(7)), self.scores, v[:, 0], v[:, 1]]
+
+    def sqlite_values(self) -> tuple[Any, ...]:
+        """(n, max_track_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy) as SQLite stores them:
+        little-endian int64 / float64 BLOBs (the bytes do not depend on the machine), seen_by as its JSON."""
+        f = [np.ascontiguousarray(c, dtype="<f8").tobytes() for c in self.float_columns()]
+        return (len(self), self.max_track_id, self.track_ids.astype("<i8").tobytes(), *f[:8], self.seen_by_json,
+                f[8], f[9])
+
+
+def object_block(cols: ObjectColumns, t_us: int) -> ObjectBlock:
+    """The block of checked columns: sorted by track id (StoreError on a repeated id)."""
+    ids, seen = cols.track_ids, cols.seen_by
+    b, s, v = cols.boxes_world, cols.scores, cols.velocities_xy_m_s
+    if len(ids) > 1 and not bool((ids[1:] > ids[:-1]).all()):  # the station's come sorted: no copy then
+        order = np.argsort(ids, kind="stable")
+        ids, b, s, v = ids[order], b[order], s[order], v[order]
+        seen = [seen[k] for k in order.tolist()]
+        dup = ids[1:][ids[1:] == ids[:-1]]
+        if len(dup):
+            raise StoreError(f"frame at t_us={t_us} has duplicate track ids {sorted(set(dup.tolist()))[:10]}")
+    # each distinct seen_by once per frame, as json.dumps writes a list of ints
+    text = {sb: "[" + ", ".join(map(str, sb)) + "]" for sb in set(seen)}
+    return ObjectBlock(ids, b, s, "[" + ", ".join(map(text.__getitem__, seen)) + "]", v)
+
+
+def block_rows(track_ids: Sequence[int], floats: Sequence[Sequence[float]], seen_by: Sequence[Sequence[int]]
+               ) -> list[ObjectRow]:
+    """The :class:`ObjectRow` values of a stored block: track ids, the float columns in the order of
+    :meth:`ObjectBlock.float_columns` (x .. yaw, score, vx, vy), seen_by lists (StoreError on a malformed block)."""
+    if len(floats) != 10 or any(len(c) != len(track_ids) for c in (*floats, seen_by)):
+        raise StoreError(f"a stored object block's columns differ in length: {len(track_ids)} track ids, "
+                         f"{[len(c) for c in floats]} floats, {len(seen_by)} seen_by")
+    x, y, z, l, w, h, yaw, score, vx, vy = floats
+    return [ObjectRow(*vals[:9], tuple(vals[9]), vals[10], vals[11]) for vals in
+            zip(track_ids, x, y, z, l, w, h, yaw, score, seen_by, vx, vy, strict=True)]
+
+
+def _sqlite_block_rows(row: tuple[Any, ...]) -> list[ObjectRow]:
+    """Rows of an SQLite ``object_blocks`` row ``(n, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy)``."""
+    n, ids_blob, *f8, seen, vx, vy = row
+    try:
+        ids = np.frombuffer(ids_blob, dtype="<i8").tolist()
+        floats = [np.frombuffer(c, dtype="<f8").tolist() for c in (*f8, vx, vy)]
+        seen_by = json.loads(seen)
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"a stored object block is unreadable: {exc}") from exc
+    if len(ids) != n:
+        raise StoreError(f"a stored object block says {n} objects and holds {len(ids)} track ids")
+    return block_rows(ids, floats, seen_by)
+
+
+class _SortedBlock:
+    """SQLite aggregate (the v6 migration): a frame's values of one object column, by track id, as the block's
+    BLOB (``fmt`` a little-endian numpy type) or, for ``fmt`` None, the JSON list of the column's JSON values."""
+
+    fmt: str | None = None
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, Any]] = []
+
+    def step(self, key: int, value: Any) -> None:
+        self.items.append((key, value))
+
+    def finalize(self) -> Any:
+        values = [v for _, v in sorted(self.items, key=lambda kv: kv[0])]
+        if self.fmt is None:
+            return "[" + ", ".join(values) + "]"
+        return np.array(values, dtype=self.fmt).tobytes()
+
+
+class _I64Block(_SortedBlock):
+    fmt = "<i8"
+
+
+class _F64Block(_SortedBlock):
+    fmt = "<f8"
+
+
+def register_migration_functions(conn: sqlite3.Connection) -> None:
+    """The SQL functions :data:`MIGRATIONS` use (v6 moves object rows into blocks): ``lif_i64_block``,
+    ``lif_f64_block``, ``lif_json_block`` (track_id, value) aggregates."""
+    conn.create_aggregate("lif_i64_block", 2, _I64Block)
+    conn.create_aggregate("lif_f64_block", 2, _F64Block)
+    conn.create_aggregate("lif_json_block", 2, _SortedBlock)
 
 
 @dataclass(frozen=True)
@@ -544,7 +697,7 @@ class PreparedFrame:
     t_us: int
     uavs_json: str
     state_json: str
-    objects: tuple[list[Any], ...]  # columns in OBJECT_FIELDS order, seen_by as JSON text
+    objects: ObjectBlock
     messages: list[tuple[Any, ...]]
     statuses: list[tuple[Any, ...]]
     streams: list[tuple[int, int, int, int]]
@@ -565,15 +718,8 @@ def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[O
         for r in rows:
             if not isinstance(r, cls):
                 raise StoreError(f"{kind} must hold {cls.__name__}, got {type(r).__name__}")
-    cols = objects.columns if isinstance(objects, ObjectColumns) else ObjectColumns.of_rows(objects).columns
-    tracks = cols[0]
-    if len(set(tracks)) != len(tracks):
-        dup = sorted({k for k in tracks if tracks.count(k) > 1})
-        raise StoreError(f"frame at t_us={t} has duplicate track ids {dup[:10]}")
+    block = object_block(objects if isinstance(objects, ObjectColumns) else ObjectColumns.of_rows(objects), t)
     status_rows = [(s.t_rx_us, s.sysid, _to_json(s.fields, f"status fields of sysid {s.sysid}")) for s in statuses]
-    # each distinct seen_by once per frame, as json.dumps writes a list of ints
-    seen_json = {sb: "[" + ", ".join(map(str, sb)) + "]" for sb in set(cols[9])}
-    obj_cols = (*cols[:9], list(map(seen_json.__getitem__, cols[9])), *cols[10:])
     msg_rows = [(m.t_rx_us, m.sender_sysid, m.msg_type, m.t_capture_us, m.frame_seq, m.part_index, m.part_count,
                  m.n_records, m.wire_bytes, m.raw) for m in messages]
     hand_rows = []
@@ -582,16 +728,11 @@ def prepare_frame(messages: Sequence[MessageRow], t_us: int, objects: Sequence[O
             raise StoreError(f"handover must hold HandoverRow, got {type(h).__name__}")
         tid, *rest = h.row()
         hand_rows.append((tid, t, *rest))
-    return PreparedFrame(t, json.dumps(uav_list), state_json, obj_cols, msg_rows, status_rows, stream_rows,
+    return PreparedFrame(t, json.dumps(uav_list), state_json, block, msg_rows, status_rows, stream_rows,
                          hand_rows)
 
 
-_OBJECT_COLUMNS = "track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"
-
-
-def _object_rows(rows: list[tuple[Any, ...]]) -> list[ObjectRow]:
-    return [ObjectRow(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], tuple(json.loads(r[9])), r[10], r[11])
-            for r in rows]
+BLOCK_COLUMNS = "n, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"  # object_blocks, read back
 
 
 class Store:
@@ -742,16 +883,17 @@ class Store:
         (:mod:`gcs.footprint`; ValueError for a malformed one)."""
         fid = _int(frame_id, "frame_id")
         if bbox is None:
-            return _object_rows(self._query(f"SELECT {_OBJECT_COLUMNS} FROM objects WHERE frame_id = ? "
-                                            "ORDER BY track_id", (fid,)))
+            return self._block_of(fid)
         return self._objects_in(fid, check_bbox(bbox))
 
+    def _block_of(self, frame_id: int) -> list[ObjectRow]:
+        """The objects of a frame's block (none for a frame without one), by track id."""
+        raise NotImplementedError
+
     def _objects_in(self, frame_id: int, bbox: BBox) -> list[ObjectRow]:
-        """Objects of a frame meeting ``bbox``: a coarse SQL filter on the columns, then the exact footprint test
-        (a store with a geometry column answers all of it in SQL instead)."""
-        objs = _object_rows(self._query(f"SELECT {_OBJECT_COLUMNS} FROM objects WHERE frame_id = ? AND "
-                                        f"{BBOX_PREFILTER_SQL} ORDER BY track_id",
-                                        (frame_id, *bbox_prefilter_params(bbox))))
+        """Objects of a frame meeting ``bbox``: the block's objects through the exact footprint test (a store that
+        can compute footprints in SQL answers in SQL instead)."""
+        objs = self._block_of(frame_id)
         return [o for o, hit in zip(objs, intersects_bbox(objs, bbox).tolist(), strict=True) if hit]
 
     def messages_of(self, frame_id: int) -> list[MessageRow]:
@@ -786,7 +928,7 @@ class Store:
 
     def counts(self) -> dict[str, int]:
         """Row counts: {"frames", "objects", "messages", "uav_status"}."""
-        rows = self._query("SELECT (SELECT COUNT(*) FROM frames), (SELECT COUNT(*) FROM objects), "
+        rows = self._query("SELECT (SELECT COUNT(*) FROM frames), (SELECT COALESCE(SUM(n), 0) FROM object_blocks), "
                            "(SELECT COUNT(*) FROM messages), (SELECT COUNT(*) FROM uav_status)")
         f, o, m, s = (int(v) for v in rows[0])
         return {"frames": f, "objects": o, "messages": m, "uav_status": s}
@@ -849,6 +991,7 @@ class GcsStore(Store):
 
     def _migrate(self, conn: sqlite3.Connection) -> int:
         """Bring the file to :data:`SCHEMA_VERSION` in one transaction; returns the version it is at now."""
+        register_migration_functions(conn)
         conn.execute("BEGIN IMMEDIATE")
         try:
             names = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -890,14 +1033,12 @@ class GcsStore(Store):
         with self._lock:
             conn = self._connection()
             with _write_transaction(conn, f"frame at t_us={f.t_us} not stored"):
-                n_objects = len(f.objects[0])
                 cur = conn.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (?, ?, ?, ?)",
-                                   (f.t_us, n_objects, f.uavs_json, f.state_json))
+                                   (f.t_us, len(f.objects), f.uavs_json, f.state_json))
                 frame_id = int(cur.lastrowid or 0)
-                conn.executemany(
-                    "INSERT INTO objects (frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    zip(repeat(frame_id, n_objects), *f.objects, strict=True))  # straight from the columns
+                conn.execute("INSERT INTO object_blocks (frame_id, n, max_track_id, track_id, x, y, z, l, w, h, yaw, "
+                             "score, seen_by, vx, vy) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             (frame_id, *f.objects.sqlite_values()))
                 conn.executemany(
                     "INSERT INTO messages (frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, "
                     "part_index, part_count, n_records, wire_bytes, raw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -918,7 +1059,7 @@ class GcsStore(Store):
         n = _int(n, "n")
         with self._lock:
             if self._next_track_id is None:
-                top = self._query("SELECT max(m) FROM (SELECT max(track_id) AS m FROM objects UNION ALL "
+                top = self._query("SELECT max(m) FROM (SELECT max(max_track_id) AS m FROM object_blocks UNION ALL "
                                   "SELECT max(track_id) FROM handover)")[0][0]
                 snap = self.last_snapshot()
                 state_next = int(snap[2].get("next_id", 1)) if snap and isinstance(snap[2], dict) else 1
@@ -939,6 +1080,10 @@ class GcsStore(Store):
                 self._connection().execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: checkpoint failed: {exc}") from exc
+
+    def _block_of(self, frame_id: int) -> list[ObjectRow]:
+        rows = self._query(f"SELECT {BLOCK_COLUMNS} FROM object_blocks WHERE frame_id = ?", (frame_id,))
+        return _sqlite_block_rows(rows[0]) if rows else []
 
     def _write_snapshot(self, frame_id: int, state_json: str) -> None:
         with self._lock:

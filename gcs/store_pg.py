@@ -15,11 +15,13 @@ Schema versions: ``gcs/postgres/00N_store_vN.sql`` is ``PG_MIGRATIONS[N-1]``, th
 and indices). Opening a store applies the missing ones in ONE transaction, under an advisory lock (two stations
 or an exporter opening the same schema at once migrate it once), and refuses a schema newer than this code.
 
-Footprints: where the server has PostGIS, ``objects`` gets ``footprint geometry(Polygon, 0)``, a STORED column
-that PostgreSQL computes from x, y, l, w, yaw (world ENU metres, SRID 0 = the swarm's local frame), with a GiST
-index, so an area query (:meth:`gcs.store.Store.objects_of` with ``bbox``, ``lif gcs export --bbox``) is one SQL
-``ST_Intersects``. It is not a schema version: the writers insert the same rows either way, and a store without
-PostGIS answers the same query with a column filter plus :func:`gcs.footprint.intersects_bbox`.
+Objects: one ``object_blocks`` row per frame, its columns arrays (v6; :mod:`gcs.store`). Footprints: where the
+server has PostGIS, an area query (:meth:`gcs.store.Store.objects_of` with ``bbox``, ``lif gcs export --bbox``)
+is one SQL statement: the frame's block unnested, each object's footprint made from x, y, l, w, yaw (world ENU
+metres, SRID 0 = the swarm's local frame) and tested with ``ST_Intersects``. Before v6 the store kept a STORED
+footprint column with a GiST index per object row: the server computed and indexed ~4,000 polygons per instant
+at 200 UAVs for queries that the frame id already narrows to one instant. A store without PostGIS answers the
+same query with :func:`gcs.footprint.intersects_bbox`.
 
 Durability: every frame is one transaction; COMMIT returns after the server has flushed its WAL (PostgreSQL's
 default ``synchronous_commit = on``; do not turn it off for a station), so a committed frame survives a kill -9
@@ -30,7 +32,9 @@ Frame ids come from an identity sequence: they increase, and an aborted transact
 from __future__ import annotations
 
 import functools
+import json
 import re
+import struct
 import threading
 import urllib.parse
 import zlib
@@ -42,14 +46,15 @@ import numpy as np
 
 from gcs.footprint import BBox
 from gcs.store import (
-    _OBJECT_COLUMNS,
+    BLOCK_COLUMNS,
     SCHEMA_VERSION,
+    ObjectBlock,
     ObjectRow,
     PreparedFrame,
     SchemaVersionError,
     Store,
     StoreError,
-    _object_rows,
+    block_rows,
 )
 
 if TYPE_CHECKING:
@@ -72,57 +77,73 @@ def _migration_files() -> list[Path]:
 # inserting its own into schema_version)
 PG_MIGRATIONS: list[str] = [p.read_text(encoding="utf-8") for p in _migration_files()]
 
-# the footprint: the box's l x w rectangle turned by yaw (CCW) about its centre, then moved there -- the corners of
-# gcs.footprint.footprint_enu
-_FOOTPRINT_DDL = """
-ALTER TABLE objects ADD COLUMN footprint geometry(Polygon, 0) GENERATED ALWAYS AS
-    (ST_Translate(ST_Rotate(ST_MakeEnvelope(-0.5 * l, -0.5 * w, 0.5 * l, 0.5 * w, 0), yaw), x, y)) STORED;
-CREATE INDEX objects_footprint ON objects USING gist (footprint);
-"""
-
-_OBJECT_COPY = "frame_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"
+_BLOCK_COPY = "frame_id, n, max_track_id, track_id, x, y, z, l, w, h, yaw, score, seen_by, vx, vy"
 _MESSAGE_COPY = ("frame_id, t_rx_us, sender_sysid, msg_type, t_capture_us, frame_seq, part_index, part_count, "
                  "n_records, wire_bytes, raw")
 _STATUS_COPY = "frame_id, t_rx_us, sysid, status"
 _HANDOVER_COPY = "frame_id, track_id, t_us, x, y, vx, vy, owned"
 _COPY_SIGNATURE = b"PGCOPY\n\xff\r\n\x00" + bytes(8)  # binary COPY: signature, flags, header extension length
 _COPY_TRAILER = b"\xff\xff"
-_OBJECT_FLOATS = ("x", "y", "z", "l", "w", "h", "yaw", "score")
+_INT8_OID, _FLOAT8_OID = 20, 701
 
 
-def objects_copy_binary(frame_id: int, columns: tuple[list[Any], ...]) -> bytes:
-    """The objects of one frame -- ``columns`` of :class:`gcs.store.PreparedFrame` (OBJECT_FIELDS order, seen_by as
-    JSON text) -- as one PostgreSQL binary COPY stream for the columns ``_OBJECT_COPY``: every row one record of
-    a numpy structured array (big-endian int8 / float8, exactly the values given), no Python per row. seen_by
-    (JSONB: version byte 1, then the text) is padded with spaces to the frame's longest, so that every record has
-    the same size; JSON ignores the spaces and JSONB stores the parsed value, so what is read back is unchanged."""
-    seen = columns[9]
-    texts = {t: t.encode() for t in set(seen)}
-    width = max(map(len, texts.values()), default=1)
-    fields: list[tuple[str, str]] = [("n", ">i2"), ("n_frame", ">i4"), ("frame_id", ">i8"), ("n_track", ">i4"),
-                                     ("track_id", ">i8")]
-    for name in (*_OBJECT_FLOATS, "seen_by", "vx", "vy"):
-        fields += [(f"n_{name}", ">i4")] + ([("v_seen", "u1"), ("seen_by", f"S{width}")] if name == "seen_by"
-                                           else [(name, ">f8")])
-    rec = np.zeros(len(seen), dtype=np.dtype(fields))
-    rec["n"] = 13  # fields per row
-    for name in ("frame", "track", *_OBJECT_FLOATS, "vx", "vy"):
-        rec[f"n_{name}"] = 8
-    rec["frame_id"] = frame_id
-    rec["track_id"] = columns[0]
-    for name, col in zip(_OBJECT_FLOATS, columns[1:9], strict=True):
-        rec[name] = col
-    rec["vx"], rec["vy"] = columns[10], columns[11]
-    rec["n_seen_by"] = 1 + width
-    rec["v_seen"] = 1
-    padded = {t: b.ljust(width) for t, b in texts.items()}
-    rec["seen_by"] = list(map(padded.__getitem__, seen))
-    return _COPY_SIGNATURE + rec.tobytes() + _COPY_TRAILER
+def _field(data: bytes) -> bytes:
+    return struct.pack(">i", len(data)) + data
 
-# a mark only grows (GREATEST: PostgreSQL's two-argument MAX of the SQLite store's upsert)
-_UPSERT_STREAM = ("INSERT INTO signing_streams (link_id, sysid, compid, timestamp_10us) VALUES (%s, %s, %s, %s) "
-                  "ON CONFLICT (link_id, sysid, compid) DO UPDATE SET "
-                  "timestamp_10us = GREATEST(signing_streams.timestamp_10us, excluded.timestamp_10us)")
+
+def _array_field(values: np.ndarray, oid: int, fmt: str) -> bytes:
+    """One binary-COPY field holding a one-dimensional array without NULLs: dimensions, then per element its
+    length and big-endian value, the elements made in numpy."""
+    n = len(values)
+    head = struct.pack(">iiiii", 1, 0, oid, n, 1) if n else struct.pack(">iii", 0, 0, oid)
+    rec = np.empty(n, dtype=[("len", ">i4"), ("v", fmt)])
+    rec["len"] = 8
+    rec["v"] = values
+    return _field(head + rec.tobytes())
+
+
+def block_copy_binary(frame_id: int, block: ObjectBlock) -> bytes:
+    """The ``object_blocks`` row of one frame as a PostgreSQL binary COPY stream for the columns ``_BLOCK_COPY``:
+    exactly the values given (int8 / float8 arrays, seen_by as JSONB: version byte 1, then the text)."""
+    top = block.max_track_id
+    floats = [_array_field(c, _FLOAT8_OID, ">f8") for c in block.float_columns()]
+    return b"".join((_COPY_SIGNATURE, struct.pack(">h", 15), _field(struct.pack(">q", frame_id)),
+                     _field(struct.pack(">q", len(block))),
+                     struct.pack(">i", -1) if top is None else _field(struct.pack(">q", top)),
+                     _array_field(block.track_ids, _INT8_OID, ">i8"), *floats[:8],
+                     _field(b"\x01" + block.seen_by_json.encode()), *floats[8:], _COPY_TRAILER))
+
+
+# an area query in SQL: a frame's block unnested, each object's footprint (the box's l x w rectangle turned by yaw,
+# CCW, about its centre, then moved there -- the corners of gcs.footprint.footprint_enu) tested by PostGIS
+_OBJECTS_IN_SQL = """
+SELECT o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score, (b.seen_by -> (o.k::int - 1))::text, o.vx, o.vy
+FROM object_blocks b
+CROSS JOIN LATERAL unnest(b.track_id, b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, b.score, b.vx, b.vy)
+    WITH ORDINALITY AS o (track_id, x, y, z, l, w, h, yaw, score, vx, vy, k)
+WHERE b.frame_id = ? AND ST_Intersects(
+    ST_Translate(ST_Rotate(ST_MakeEnvelope(-0.5 * o.l, -0.5 * o.w, 0.5 * o.l, 0.5 * o.w, 0), o.yaw), o.x, o.y),
+    ST_MakeEnvelope(?, ?, ?, ?, 0))
+ORDER BY o.k
+"""
+
+# a mark only grows (GREATEST: PostgreSQL's two-argument MAX of the SQLite store's upsert); every stream of a
+# frame in ONE statement over arrays (200 UAVs: 200 marks per instant, which as many statements made the server's
+# slowest part of the commit)
+_UPSERT_STREAMS = ("INSERT INTO signing_streams (link_id, sysid, compid, timestamp_10us) "
+                   "SELECT * FROM unnest(%s::bigint[], %s::bigint[], %s::bigint[], %s::bigint[]) "
+                   "ON CONFLICT (link_id, sysid, compid) DO UPDATE SET "
+                   "timestamp_10us = GREATEST(signing_streams.timestamp_10us, excluded.timestamp_10us)")
+
+
+def _upsert_streams(cur: Any, rows: list[tuple[int, int, int, int]]) -> None:
+    """Every mark of ``rows`` (link_id, sysid, compid, timestamp_10us) in one statement; each key once (a key
+    twice in one INSERT ... ON CONFLICT is an error: the larger of its marks goes)."""
+    best: dict[tuple[int, int, int], int] = {}
+    for link_id, sysid, compid, ts in rows:
+        key = (link_id, sysid, compid)
+        best[key] = max(ts, best.get(key, ts))
+    cur.execute(_UPSERT_STREAMS, [list(c) for c in zip(*((*k, ts) for k, ts in best.items()), strict=True)])
 
 
 def parse_url(url: str) -> tuple[str, str, str]:
@@ -174,9 +195,9 @@ def _lock_key(schema: str) -> int:
 class PgStore(Store):
     """A ground-station store in one PostgreSQL schema (module docstring: URL, versions, footprints, durability).
 
-    ``create=False`` refuses a schema that holds no store yet (readers such as the exporter) and adds no
-    footprint column. ``postgis``: None = use PostGIS where the server has it (creating the extension if this
-    role may), True = require it, False = do not add the footprint column (area queries filter in Python).
+    ``create=False`` refuses a schema that holds no store yet (readers such as the exporter) and creates no
+    extension. ``postgis``: None = use PostGIS where the server has it (creating the extension if this role may),
+    True = require it, False = do not use it (area queries filter in Python).
     Like :class:`gcs.store.GcsStore`, one connection guarded by a lock, shared by the station's threads.
     """
 
@@ -211,7 +232,7 @@ class PgStore(Store):
             conn.adapters.register_loader("jsonb", TextLoader)
             conn.adapters.register_loader("json", TextLoader)
             self.schema_version = self._migrate(conn, create)
-            self.postgis = self._footprints(conn, postgis, create)
+            self.postgis = self._find_postgis(conn, postgis, create)
         except psycopg.Error as exc:
             conn.close()
             raise StoreError(f"{self.path} (schema {self.schema}): {str(exc).strip()}") from exc
@@ -279,8 +300,8 @@ class PgStore(Store):
                                  "coalesce(pg_sequence_last_value(%s::regclass), 0) + 1")
                          .format(sql.Identifier(self.schema, table)), (seq[0], seq[0]))
 
-    def _footprints(self, conn: psycopg.Connection[Any], want: bool | None, create: bool) -> bool:
-        """Whether area queries can use the PostGIS footprint column (adding it, and the extension, if allowed)."""
+    def _find_postgis(self, conn: psycopg.Connection[Any], want: bool | None, create: bool) -> bool:
+        """Whether area queries can ask PostGIS (creating the extension, if allowed and missing)."""
         if want is False:
             return False
         with conn.transaction():
@@ -301,12 +322,6 @@ class PgStore(Store):
                                      "this role may use (Debian: apt-get install postgresql-15-postgis-3)")
                 return False
             self._set_search_path(conn, [ext[0].strip('"')])
-            has = conn.execute("SELECT 1 FROM information_schema.columns WHERE table_schema = %s AND "
-                               "table_name = 'objects' AND column_name = 'footprint'", (self.schema,)).fetchone()
-            if has is None:
-                if not create:
-                    return False
-                conn.execute(_FOOTPRINT_DDL)
         return True
 
     # -- writing --
@@ -322,15 +337,14 @@ class PgStore(Store):
             try:
                 with conn.transaction(), conn.cursor() as cur:
                     cur.execute("INSERT INTO frames (t_us, n_objects, uavs, tracker_state) VALUES (%s, %s, %s, %s) "
-                                "RETURNING id", (f.t_us, len(f.objects[0]), f.uavs_json, f.state_json))
+                                "RETURNING id", (f.t_us, len(f.objects), f.uavs_json, f.state_json))
                     row = cur.fetchone()
                     frame_id = int(row[0]) if row else 0
                     # COPY: one message per table for all of its rows (an INSERT per row costs the server a
-                    # statement each, ~5x the time of the whole COPY on the dev machine); the objects (thousands per
-                    # instant) as one binary COPY stream made from their columns in numpy
-                    if len(f.objects[0]):
-                        with cur.copy(f"COPY objects ({_OBJECT_COPY}) FROM STDIN (FORMAT BINARY)") as copy:
-                            copy.write(objects_copy_binary(frame_id, f.objects))
+                    # statement each, ~5x the time of the whole COPY on the dev machine); the objects' block (arrays
+                    # of thousands of values) as one binary COPY row made in numpy
+                    with cur.copy(f"COPY object_blocks ({_BLOCK_COPY}) FROM STDIN (FORMAT BINARY)") as copy:
+                        copy.write(block_copy_binary(frame_id, f.objects))
                     for table, columns, rows in (("messages", _MESSAGE_COPY, f.messages),
                                                  ("uav_status", _STATUS_COPY, f.statuses),
                                                  ("handover", _HANDOVER_COPY, f.handover)):
@@ -339,7 +353,7 @@ class PgStore(Store):
                                 for r in rows:
                                     copy.write_row((frame_id, *r))
                     if f.streams:
-                        cur.executemany(_UPSERT_STREAM, f.streams)
+                        _upsert_streams(cur, f.streams)
             except self._error as exc:
                 raise StoreError(f"frame at t_us={f.t_us} not stored: {str(exc).strip()}") from exc
         return frame_id
@@ -391,7 +405,7 @@ class PgStore(Store):
             conn = self._connection()
             try:
                 with conn.transaction(), conn.cursor() as cur:
-                    cur.executemany(_UPSERT_STREAM, rows)
+                    _upsert_streams(cur, rows)
             except self._error as exc:
                 raise StoreError(f"{self.path}: signing marks not stored: {str(exc).strip()}") from exc
 
@@ -404,12 +418,45 @@ class PgStore(Store):
             except self._error as exc:
                 raise StoreError(f"{self.path}: read failed: {str(exc).strip()}") from exc
 
+    def _block_of(self, frame_id: int) -> list[ObjectRow]:
+        rows = self._query(f"SELECT {BLOCK_COLUMNS} FROM object_blocks WHERE frame_id = ?", (frame_id,))
+        if not rows:
+            return []
+        n, ids, *floats, seen, vx, vy = rows[0]
+        if len(ids) != n:
+            raise StoreError(f"{self.path}: the object block of frame {frame_id} says {n} objects and holds "
+                             f"{len(ids)} track ids")
+        return block_rows(ids, [*floats, vx, vy], json.loads(seen))
+
     def _objects_in(self, frame_id: int, bbox: BBox) -> list[ObjectRow]:
         if not self.postgis:
             return super()._objects_in(frame_id, bbox)
-        return _object_rows(self._query(f"SELECT {_OBJECT_COLUMNS} FROM objects WHERE frame_id = ? AND "
-                                        "ST_Intersects(footprint, ST_MakeEnvelope(?, ?, ?, ?, 0)) ORDER BY track_id",
-                                        (frame_id, *bbox)))
+        return [ObjectRow(*r[:9], tuple(json.loads(r[9])), r[10], r[11])
+                for r in self._query(_OBJECTS_IN_SQL, (frame_id, *bbox))]
+
+    def copy_object_blocks(self, source: Store) -> int:
+        """Copy every object block of ``source`` (an SQLite store moved here: deploy/scale/SCALE.md, after its
+        frames were copied with their ids) into this schema, one transaction; returns the objects copied.
+        StoreError, nothing copied, where a block's frame is missing here or already has a block."""
+        from gcs.store import ObjectColumns, object_block
+
+        with self._lock:
+            conn = self._connection()
+            n = 0
+            try:
+                with conn.transaction(), conn.cursor() as cur:
+                    for frame in source.iter_frames():
+                        objs = source.objects_of(frame.id)
+                        if not objs:
+                            continue
+                        block = object_block(ObjectColumns.of_rows(objs), frame.t_us)
+                        with cur.copy(f"COPY object_blocks ({_BLOCK_COPY}) FROM STDIN (FORMAT BINARY)") as copy:
+                            copy.write(block_copy_binary(frame.id, block))
+                        n += len(block)
+            except self._error as exc:
+                raise StoreError(f"{self.path}: object blocks of {source.path} not copied: {str(exc).strip()}"
+                                 ) from exc
+        return n
 
     # -- lifetime --
 

@@ -64,7 +64,8 @@ of N UAVs (the same signed datagrams, one batch per instant, committed at once) 
 instant of each stage: receive (verify, decode, slots), join (parts into UAV frames), merge, track, rows (the
 object columns), store (``commit_frame``), trails (the live state). The per-instant path is columnar: an
 :class:`~gcs.aggregate.AggregatedFrame` holds the instant's objects as arrays, the store writes them straight from
-those (SQLite ``executemany`` over the columns' zip, PostgreSQL one binary COPY made in numpy), and an
+those as one row of arrays per instant (``object_blocks``: SQLite little-endian BLOBs, PostgreSQL arrays in one
+binary COPY made in numpy), and an
 :class:`~gcs.aggregate.AggObject` per object is made only where a caller iterates objects. The tracker snapshot
 (~30 ms of JSON) is written every :data:`~gcs.station.SNAPSHOT_EVERY` instants when no instant waits. A message
 waits for its instant's last UAV and then for that commit.
@@ -73,6 +74,7 @@ waits for its instant's last UAV and then for that commit.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import resource
@@ -736,7 +738,9 @@ def instant_costs(n_uavs: int, db: str, instants: int = DEFAULT_INSTANTS, boxes:
     parts into UAV frames; ``merge``; ``track``; ``shard``: a waiting snapshot, shard handover (none here);
     ``rows``: the object columns; ``store``: ``commit_frame`` (SQLite / psycopg in this process; the PostgreSQL
     server's own work is another process); ``trails``: last frame, history, trails), their sum, and the median
-    wall ms of the whole commit (it waits for the disk's fsync / the server)."""
+    wall ms of the whole commit (it waits for the disk's fsync / the server). The station's upkeep (the WAL
+    checkpoint, the garbage collector) runs after each instant, outside the measurement, as ``lif gcs run``
+    runs it when no instant waits."""
     from gcs.station import GCS_COMPID, GCS_SYSID, GroundStation
     from gcs.stores import open_store
     from lifcore.mavlink.secure_link import SecureLink
@@ -744,9 +748,12 @@ def instant_costs(n_uavs: int, db: str, instants: int = DEFAULT_INSTANTS, boxes:
 
     feed = instant_datagrams(n_uavs, instants, boxes)
     store = open_store(db)
+    collecting = gc.isenabled()
     try:
+        # as lif gcs run has it (idle_upkeep): the WAL checkpoint and the garbage collector run between instants,
+        # not inside a commit; its upkeep runs after each instant, outside the measurement
         st = GroundStation(SecureLink(CaptureTransport(), _BENCH_KEY, 250, GCS_SYSID, GCS_COMPID), store,
-                           clock_us=lambda: _T0_US + 10**9)
+                           clock_us=lambda: _T0_US + 10**9, idle_upkeep=True)
         per: list[dict[str, float]] = []
         objects = 0
         for batch in feed:
@@ -761,10 +768,13 @@ def instant_costs(n_uavs: int, db: str, instants: int = DEFAULT_INSTANTS, boxes:
                                    f"(station: {st.last_error or dict(st.counters)})")
             objects = len(done[0])
             per.append({"receive": receive_ms, **st.stage_ms, "wall": wall_ms})
+            st.upkeep()
             if progress is not None:
                 progress()
     finally:
         store.close()
+        if collecting:  # the station turned the process's automatic collection off
+            gc.enable()
     kept = per[INSTANT_WARMUP:] or per
     med = {k: float(np.median([r.get(k, 0.0) for r in kept])) for k in (*INSTANT_STAGES, "wall")}
     return {"uavs": n_uavs, "boxes_per_instant": n_uavs * boxes, "objects_per_instant": objects,

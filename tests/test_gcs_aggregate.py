@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 
 import numpy as np
@@ -261,11 +262,48 @@ def test_from_state_rejects_bad_dicts():
     st_ = tr.state()
     with pytest.raises(ValueError, match="next_id"):
         Tracker.from_state({**st_, "next_id": 1})
-    bad_track = {**st_["tracks"][0], "box_world": [0, 0, 0, -1, 1, 1, 0]}
+    cols = st_["tracks"]
+    bad_box = np.array([[0, 0, 0, -1, 1, 1, 0]], dtype="<f8")
     with pytest.raises(ValueError, match="positive"):
-        Tracker.from_state({**st_, "tracks": [bad_track]})
+        Tracker.from_state({**st_, "tracks": {**cols, "box_world": base64.b64encode(bad_box.tobytes()).decode()}})
+    with pytest.raises(ValueError, match="not base64"):
+        Tracker.from_state({**st_, "tracks": {**cols, "score": "*not base64*"}})
+    with pytest.raises(ValueError, match="holds 8 bytes, 2 tracks need 16"):
+        Tracker.from_state({**st_, "tracks": {**cols, "n": 2}})
+    with pytest.raises(ValueError, match="seen_by"):
+        Tracker.from_state({**st_, "tracks": {**cols, "seen_by": [[300]]}})
+    with pytest.raises(ValueError, match="counters"):
+        zero = base64.b64encode(np.zeros(1, dtype="<i8").tobytes()).decode()
+        Tracker.from_state({**st_, "tracks": {**cols, "hits": zero}})
+    v1 = {**st_, "version": 1, "tracks": [_v1_track(tr, 0)]}
+    Tracker.from_state(v1)
+    with pytest.raises(ValueError, match="positive"):  # a stored version-1 state is checked as it was
+        Tracker.from_state({**v1, "tracks": [{**v1["tracks"][0], "box_world": [0, 0, 0, -1, 1, 1, 0]}]})
     with pytest.raises(ValueError):
         Tracker.from_state("not a dict")  # type: ignore[arg-type]
+
+
+def _v1_track(tr: Tracker, k: int) -> dict:
+    """Track k of ``tr`` as a version-1 state held it (a dict per track: snapshots stored before version 2)."""
+    t = tr._tracks
+    return {"track_id": int(t.ids[k]), "box_world": t.box[k].tolist(), "score": float(t.score[k]),
+            "seen_by": list(t.seen[k]), "velocity_xy_m_s": t.vel[k].tolist(), "t_us": int(t.t_us[k]),
+            "age_frames": int(t.age[k]), "hits": int(t.hits[k]), "misses": int(t.misses[k])}
+
+
+def test_a_version_1_state_resumes_as_its_version_2_state_does():
+    rng = np.random.default_rng(5)
+    tr = Tracker(gate_m=2.5, max_misses=1)
+    for k in range(5):
+        tr.update(T0_US + k * FRAME_US, [det(3.0 * k + rng.normal(0, 0.2), 0.0), det(40.0, rng.normal(0, 0.2))])
+    st_ = json.loads(json.dumps(tr.state()))
+    assert st_["version"] == 2 and st_["tracks"]["n"] == tr.n_live
+    v1 = {**st_, "version": 1, "tracks": [_v1_track(tr, k) for k in range(tr.n_live)]}
+    a, b = Tracker.from_state(json.loads(json.dumps(v1))), Tracker.from_state(st_)
+    assert a.state() == b.state() == tr.state()
+    nxt = [det(15.1, 0.1), det(40.0, 0.3), det(-50, -50)]
+    assert [o.to_dict() for o in a.update(T0_US + 5 * FRAME_US, nxt)] == \
+        [o.to_dict() for o in b.update(T0_US + 5 * FRAME_US, nxt)]
 
 
 def test_aggregated_frame_dict_round_trip():

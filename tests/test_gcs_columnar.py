@@ -157,7 +157,7 @@ def test_round_cm_is_pythons_round_to_two_places(v: float):
 
 
 def test_object_columns_store_exact_values_on_both_stores(store_db):
-    # the binary COPY (PostgreSQL) and the columns' executemany (SQLite) keep every value as given: zeros, subnormal
+    # the block's arrays (PostgreSQL's binary COPY, SQLite's BLOBs) keep every value as given: zeros, subnormal
     # and huge floats, seen_by of every length (none included: padding to the longest), ids at the int64 ends
     rows = [ObjectRow(1, -0.0, 5e-324, 1e300, 0.0, 4.5, 1.9, -math.pi, 0.0, (), -0.0, 1e-310),
             ObjectRow(2**63 - 1, 123456.789, -9876.54321, 0.8, 4.5, 1.9, 1.6, 3.0, 1.0, tuple(range(1, 60)), 2.5, -1.0),
@@ -167,5 +167,6 @@ def test_object_columns_store_exact_values_on_both_stores(store_db):
     with open_store(store_db) as store:
         fid = store.commit_frame([], T0, cols, [1], None)
         back = store.objects_of(fid)
-        assert sorted(back, key=lambda r: r.track_id) == sorted(rows, key=lambda r: r.track_id)
+        assert back == sorted(rows, key=lambda r: r.track_id)  # a block is stored by track id
+        assert store.objects_of(fid, (-1e7, -1e7, 1e7, 1e7)) == back  # the area query's own path
         assert store.objects_of(store.commit_frame([], T0 + 1, ObjectColumns.of_rows([]), [1], None)) == []

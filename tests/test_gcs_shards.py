@@ -68,7 +68,7 @@ def test_tracker_takes_ids_from_its_source_and_relabels_without_duplicates():
     objs = tr.update(T0 + STEP_US, det)
     assert sorted(o.track_id for o in objs) == [7, 101]
     again = Tracker.from_state(json.loads(json.dumps(tr.state())))  # a relabelled state resumes
-    assert sorted(t["track_id"] for t in again.state()["tracks"]) == [7, 101]
+    assert sorted(again.track_ids()) == [7, 101]
 
 
 def test_a_neighbours_track_is_matched_where_its_velocity_puts_it():

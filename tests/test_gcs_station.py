@@ -305,7 +305,9 @@ def test_resume_refuses_a_store_its_replay_does_not_reproduce(tmp_path):
     _feed(station, _instants(3))
     station.store.close()
     with GcsStore(db) as s:  # as if another aggregator had written it: a track id that replay cannot give
-        s._conn.execute("UPDATE objects SET track_id = track_id + 1000 WHERE frame_id = 2")
+        blob = s._conn.execute("SELECT track_id FROM object_blocks WHERE frame_id = 2").fetchone()[0]
+        moved = (np.frombuffer(blob, dtype="<i8") + 1000).astype("<i8").tobytes()
+        s._conn.execute("UPDATE object_blocks SET track_id = ? WHERE frame_id = 2", (moved,))
     with pytest.raises(ResumeError, match="replaying frame 2"):
         _gcs(db, 100)
 

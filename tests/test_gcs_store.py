@@ -221,8 +221,9 @@ CREATE TABLE uav_status (id INTEGER PRIMARY KEY, t_rx_us INTEGER NOT NULL,
 CREATE INDEX uav_status_sysid ON uav_status (sysid, t_rx_us);
 INSERT INTO schema_version VALUES (1, 1700000000000000);
 INSERT INTO frames VALUES (1, 1700000000000000, 2, '[1,2]', '{"next_track": 8}');
-INSERT INTO objects VALUES (1, 3, 10.0, 20.0, 0.8, 4.5, 1.9, 1.6, 0.5, 0.7, '[1]');
+-- out of track order: v6's blocks sort them
 INSERT INTO objects VALUES (1, 7, -5.0, 2.0, 0.8, 4.4, 1.8, 1.5, -1.0, 0.6, '[1,2]');
+INSERT INTO objects VALUES (1, 3, 10.0, 20.0, 0.8, 4.5, 1.9, 1.6, 0.5, 0.7, '[1]');
 INSERT INTO messages VALUES (1, 1700000000000000, 1, 'fused_boxes', 1699999999990000, 4, 0, 1, 2, 5, X'FD01020304');
 INSERT INTO uav_status VALUES (1, 1700000000000000, 2, '{"uptime_ms": 10}');
 """
@@ -234,13 +235,30 @@ def _make_v1(path: Path) -> None:
     c.close()
 
 
+def test_a_damaged_object_block_is_named_not_misread(tmp_path):
+    db = tmp_path / "g.db"
+    with GcsStore(db) as s:
+        fid = s.commit_frame([_msg()], T0_US, [_obj(3), _obj(7)], [1], None)
+    c = sqlite3.connect(db)
+    c.execute("UPDATE object_blocks SET x = substr(x, 1, 12) WHERE frame_id = ?", (fid,))  # a torn BLOB
+    c.commit()
+    c.close()
+    with GcsStore(db) as s:
+        with pytest.raises(StoreError, match="object block"):
+            s.objects_of(fid)
+        assert s.messages_of(fid) == [_msg()]  # the rest of the frame reads as it was
+
+
 def test_migration_from_a_v1_file(tmp_path):
     db = tmp_path / "v1.db"
     _make_v1(db)
     with GcsStore(db) as s:
-        assert s.schema_version == SCHEMA_VERSION == 5
+        assert s.schema_version == SCHEMA_VERSION == 6
         assert s._conn is not None
-        assert [r[0] for r in s._conn.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4, 5]
+        assert [r[0] for r in s._conn.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4, 5,
+                                                                                                      6]
+        tables = {r[0] for r in s._conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        assert "objects" not in tables and "object_blocks" in tables  # v6: the rows moved into a block
         indices = {r[0] for r in s._conn.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
         assert not indices & {"objects_track", "messages_sender", "uav_status_sysid"}  # v5: the write path
         assert s.last_snapshot() == (1, T0_US, {"next_track": 8})  # every frame before v5 is a snapshot
@@ -252,7 +270,7 @@ def test_migration_from_a_v1_file(tmp_path):
         fid = s.commit_frame([_msg()], T0_US + 1, [_obj(3)], [1], {"next_track": 8})
         assert fid == 2 and s.messages_of(fid) == [_msg()] and s.objects_of(fid)[0].vy == -0.25
     with GcsStore(db) as s:  # reopening a current file applies nothing
-        assert s._conn is not None and s._conn.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 5
+        assert s._conn is not None and s._conn.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 6
 
 
 def test_a_failing_migration_changes_nothing(tmp_path, monkeypatch):
@@ -393,11 +411,11 @@ def _check_db(db: str, content, reported: dict[int, int]) -> list[int]:
             c.close()
     ks = []
     with open_store(db) as s:
-        for table in ("objects", "messages", "uav_status"):
+        for table in ("object_blocks", "messages", "uav_status"):
             assert s._query(f"SELECT COUNT(*) FROM {table} WHERE frame_id IS NULL "
                             "OR frame_id NOT IN (SELECT id FROM frames)")[0][0] == 0, table
         assert s._query("SELECT COUNT(*) FROM frames f WHERE n_objects != "
-                        "(SELECT COUNT(*) FROM objects o WHERE o.frame_id = f.id)")[0][0] == 0
+                        "(SELECT COALESCE(SUM(n), 0) FROM object_blocks o WHERE o.frame_id = f.id)")[0][0] == 0
         frames = {f.id: f for f in s.frames()}
         for fid, k in reported.items():
             assert fid in frames, f"frame {fid} (k={k}) was reported committed but is gone"

@@ -85,14 +85,34 @@ def test_same_frames_read_back_the_same_as_from_sqlite(pg_url, tmp_path):
         pg.counts()
 
 
+def test_an_sqlite_store_moves_into_a_schema_with_its_objects(pg_url, tmp_path):
+    # deploy/scale/SCALE.md's move: the frames with their ids (psql \copy there; SQL here), then the blocks
+    with GcsStore(tmp_path / "g.db") as lite, PgStore(pg_url) as pg:
+        for k in range(3):
+            lite.commit_frame(*_frame(k)[:5])
+        lite.commit_frame([], T0_US + 900_000, [], [1], None)  # an empty instant: no objects to move
+        conn = _raw(pg_url)
+        for f in lite.frames():
+            conn.execute("INSERT INTO frames (id, t_us, n_objects, uavs, tracker_state) VALUES (%s, %s, %s, %s, %s)",
+                         (f.id, f.t_us, f.n_objects, json.dumps(list(f.uavs)), json.dumps(f.tracker_state)))
+        conn.close()
+        assert pg.copy_object_blocks(lite) == 15
+        assert [pg.objects_of(f.id) for f in pg.frames()] == [lite.objects_of(f.id) for f in lite.frames()]
+        assert pg.objects_of(4) == [] and pg.counts()["objects"] == 15
+        with pytest.raises(StoreError, match="not copied"):  # twice: the blocks are there, nothing more goes in
+            pg.copy_object_blocks(lite)
+        assert pg.counts()["objects"] == 15
+
+
 def test_tables_and_types_on_the_server_are_the_documented_ones(pg_url):
     with PgStore(pg_url) as s:
         cols = dict(((t, c), d) for t, c, d in s._query(
             "SELECT table_name, column_name, data_type FROM information_schema.columns WHERE table_schema = ?",
             (s.schema,)))
     assert cols[("frames", "tracker_state")] == "jsonb" and cols[("messages", "raw")] == "bytea"
-    assert cols[("objects", "x")] == "double precision" and cols[("frames", "t_us")] == "bigint"
-    assert {t for t, _ in cols} == {"schema_version", "frames", "objects", "messages", "uav_status",
+    assert cols[("object_blocks", "x")] == "ARRAY" and cols[("object_blocks", "seen_by")] == "jsonb"
+    assert cols[("frames", "t_us")] == "bigint" and cols[("object_blocks", "n")] == "bigint"
+    assert {t for t, _ in cols} == {"schema_version", "frames", "object_blocks", "messages", "uav_status",
                                     "signing_streams", "handover"}
 
 
@@ -117,17 +137,23 @@ def test_a_bad_frame_stores_nothing_and_the_store_goes_on(pg_url):
 def test_migration_from_a_v1_schema_and_refusals(pg_url, pg_server):
     conn = _raw(pg_url)
     conn.execute(PG_MIGRATIONS[0])
-    conn.execute("INSERT INTO frames VALUES (1, %s, 1, '[1]', '{\"next_track\": 8}')", (T0_US,))
+    conn.execute("INSERT INTO frames VALUES (1, %s, 2, '[1]', '{\"next_track\": 8}')", (T0_US,))
+    conn.execute("INSERT INTO frames VALUES (2, %s, 0, '[]', '{\"next_track\": 8}')", (T0_US + 1,))
+    # out of track order: v6's blocks sort them
+    conn.execute("INSERT INTO objects VALUES (1, 7, -5.0, 2.0, 0.8, 4.4, 1.8, 1.5, -1.0, 0.6, '[1, 2]')")
     conn.execute("INSERT INTO objects VALUES (1, 3, 10.0, 20.0, 0.8, 4.5, 1.9, 1.6, 0.5, 0.7, '[1]')")
     with pytest.raises(Exception, match="already has a schema_version"):  # a version file guards itself
         conn.execute(PG_MIGRATIONS[0])
     with PgStore(pg_url) as s:
-        assert s.schema_version == 5
-        assert [r[0] for r in s._query("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4, 5]
-        assert s.last_frame() == (1, T0_US, {"next_track": 8}) and s.objects_of(1)[0].vx == 0.0
-        assert s.commit_frame(*_frame(1)) == 2  # the identity goes on after the copied ids
+        assert s.schema_version == 6
+        assert [r[0] for r in s._query("SELECT version FROM schema_version ORDER BY version")] == [1, 2, 3, 4, 5, 6]
+        assert s.last_frame() == (2, T0_US + 1, {"next_track": 8}) and s.objects_of(2) == []
+        assert s.objects_of(1) == [ObjectRow(3, 10.0, 20.0, 0.8, 4.5, 1.9, 1.6, 0.5, 0.7, (1,)),
+                                   ObjectRow(7, -5.0, 2.0, 0.8, 4.4, 1.8, 1.5, -1.0, 0.6, (1, 2))]
+        assert s.counts()["objects"] == 2 and s.allocate_track_ids(1)[0] >= 1
+        assert s.commit_frame(*_frame(1)) == 3  # the identity goes on after the copied ids
     with PgStore(pg_url) as s:  # reopening a current schema applies nothing
-        assert s._query("SELECT COUNT(*) FROM schema_version")[0][0] == 5
+        assert s._query("SELECT COUNT(*) FROM schema_version")[0][0] == 6
     conn.execute("INSERT INTO schema_version VALUES (%s, 0)", (SCHEMA_VERSION + 1,))
     with pytest.raises(SchemaVersionError, match=f"schema version {SCHEMA_VERSION + 1}, newer"):
         PgStore(pg_url)
@@ -198,6 +224,31 @@ def _random_objects(rng: np.random.Generator, n: int) -> list[ObjectRow]:
                       float(yaw[i]), 0.5, (1,)) for i in range(n)]
 
 
+def test_the_swarm_wide_view_holds_each_object_once(pg_server):
+    # deploy/scale/postgres/100_global.sql over two shards' stores (its schema names, dropped after): each instant's
+    # blocks unnested, an object from the shard whose core holds its centre only (a: x < 0, b: x >= 0)
+    import psycopg
+
+    text = (REPO / "deploy" / "scale" / "postgres" / "100_global.sql").read_text(encoding="utf-8")
+    conninfo, _, _ = parse_url(pg_server.url())
+    conn = psycopg.connect(conninfo, autocommit=True)
+    try:
+        for shard, xs in (("a", (-5.0, 3.0)), ("b", (-2.0, 7.0, 12.5))):
+            with PgStore(pg_server.url(schema=f"lif_shard_{shard}")) as s:
+                s.commit_frame([], T0_US, [ObjectRow(10 * (shard == "b") + i + 1, x, 1.0, 0.8, 4.5, 1.9, 1.6, 0.1,
+                                                     0.9, (1, 2 + i), 0.5, 0.0) for i, x in enumerate(xs)], [1], None)
+                s.commit_frame([], T0_US + 100_000, [], [1], None)  # an instant without objects adds no row
+        for _ in range(2):  # rerunning it is safe
+            conn.execute(text)
+        rows = conn.execute("SELECT shard, t_us, frame_id, track_id, x, seen_by::text FROM lif_global.owned_objects "
+                            "ORDER BY shard, track_id").fetchall()
+        assert rows == [("a", T0_US, 1, 1, -5.0, "[1, 2]"), ("b", T0_US, 1, 12, 7.0, "[1, 3]"),
+                        ("b", T0_US, 1, 13, 12.5, "[1, 4]")]
+    finally:
+        conn.execute("DROP SCHEMA IF EXISTS lif_global, lif_shard_a, lif_shard_b CASCADE")
+        conn.close()
+
+
 def test_area_queries_agree_on_every_store(pg_url, pg_server, tmp_path):
     rng = np.random.default_rng(7)
     objs = _random_objects(rng, 400)
@@ -216,10 +267,6 @@ def test_area_queries_agree_on_every_store(pg_url, pg_server, tmp_path):
             assert pg.objects_of(fid, b) == plain.objects_of(fid, b) == lite.objects_of(fid, b) == want, b
             n_hits.append(len(want))
         assert n_hits[-2:] == [400, 0] and 0 < min(n_hits[:-2]) and max(n_hits[:-2]) < 400
-        if pg.postgis:  # the geometry column is the footprint of gcs.footprint, corner for corner (ring in reverse)
-            rings = pg._query("SELECT ST_AsText(footprint) FROM objects WHERE frame_id = ? ORDER BY track_id", (fid,))
-            first = [[float(v) for v in p.split()] for p in rings[0][0][len("POLYGON(("):-2].split(",")]
-            assert np.allclose(first[:4], footprint_enu(objs[:1])[0][[3, 2, 1, 0]], atol=1e-9)
     with pytest.raises(ValueError, match="minimum exceeds"):
         check_bbox((1.0, 0.0, 0.0, 1.0))
 

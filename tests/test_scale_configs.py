@@ -31,7 +31,7 @@ import pytest
 
 from edge.config import load_config
 from gcs.station import GCS_SYSID
-from gcs.store import MIGRATIONS, SCHEMA_VERSION
+from gcs.store import MIGRATIONS, SCHEMA_VERSION, register_migration_functions
 from lifcore.bev_grid import BevGrid
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -258,7 +258,12 @@ def test_systemd_env_files_name_the_shards_ports() -> None:
 
 # SQLite declared type -> PostgreSQL type; the JSON text columns become jsonb; the rowid ids become identities.
 TYPE_MAP = {"INTEGER": "BIGINT", "REAL": "DOUBLE PRECISION", "TEXT": "TEXT", "BLOB": "BYTEA"}
-JSON_COLUMNS = {("frames", "uavs"), ("frames", "tracker_state"), ("objects", "seen_by"), ("uav_status", "status")}
+JSON_COLUMNS = {("frames", "uavs"), ("frames", "tracker_state"), ("object_blocks", "seen_by"),
+                ("uav_status", "status")}
+# the object blocks' arrays: little-endian BLOBs in SQLite, arrays in PostgreSQL (unnest in SQL)
+ARRAY_COLUMNS = {("object_blocks", "track_id"): "BIGINT[]",
+                 **{("object_blocks", c): "DOUBLE PRECISION[]"
+                    for c in ("x", "y", "z", "l", "w", "h", "yaw", "score", "vx", "vy")}}
 IDENTITY_COLUMNS = {("frames", "id"), ("messages", "id"), ("uav_status", "id")}
 
 
@@ -283,7 +288,7 @@ def _split_top(text: str) -> list[str]:
 def _column(defn: str) -> tuple[str, dict]:
     name, rest = defn.split(None, 1)
     upper = " ".join(rest.upper().split())
-    type_ = re.match(r"(DOUBLE PRECISION|[A-Z]+)", upper).group(1)
+    type_ = re.match(r"(DOUBLE PRECISION|[A-Z]+)(\[\])?", upper).group(0)
     default = re.search(r"(?<!BY )DEFAULT\s+(-?[\d.]+)", upper)
     ref = re.search(r"REFERENCES\s+(\w+)\s*\((\w+)\)(?:\s+ON DELETE\s+(SET NULL|CASCADE))?", upper)
     check = re.search(r"CHECK\s*(\(.*\))", upper)
@@ -319,8 +324,13 @@ def parse_schema(scripts: list[str]) -> dict:
                 indices[m.group(1)] = (m.group(2), tuple(c.strip() for c in m.group(3).split(",")))
             elif m := re.match(r"DROP INDEX (\w+)$", stmt):
                 del indices[m.group(1)]  # KeyError: a migration drops an index no earlier one made
+            elif m := re.match(r"DROP TABLE (\w+)( CASCADE)?$", stmt):
+                del tables[m.group(1)]  # KeyError: a migration drops a table no earlier one made
+                indices = {k: v for k, v in indices.items() if v[0] != m.group(1)}
             else:
-                assert re.fullmatch(r"|INSERT INTO schema_version .*", stmt, flags=re.S), stmt
+                # the version row, and rows a migration moves from one table to another
+                assert re.fullmatch(r"|INSERT INTO schema_version .*|INSERT INTO \w+ \(.*\)\s+SELECT .*", stmt,
+                                    flags=re.S), stmt
     return {"tables": tables, "indices": indices}
 
 
@@ -341,6 +351,7 @@ def test_schema_parser_reads_sqlite_as_sqlite_does() -> None:
     """The parser used for both sides agrees with SQLite's own view of gcs/store.py's schema."""
     lite = sqlite_schema()
     db = sqlite3.connect(":memory:")
+    register_migration_functions(db)
     for script in MIGRATIONS:
         db.executescript(script)
     tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -368,7 +379,8 @@ def test_postgres_store_mirrors_sqlite_store() -> None:
         assert pg["pk"] == lite["pk"], table
         for name, lc in lite["columns"].items():
             pc = pg["columns"][name]
-            want = "JSONB" if (table, name) in JSON_COLUMNS else TYPE_MAP[lc["type"]]
+            want = ("JSONB" if (table, name) in JSON_COLUMNS
+                    else ARRAY_COLUMNS.get((table, name)) or TYPE_MAP[lc["type"]])
             assert pc["type"] == want, f"{table}.{name}: {pc['type']}, expected {want}"
             assert pc["identity"] == ((table, name) in IDENTITY_COLUMNS), f"{table}.{name}"
             for key in ("not_null", "default", "ref", "check"):
@@ -400,8 +412,8 @@ def test_postgres_shard_table_is_the_layout() -> None:
     assert {r[0]: (r[1], *map(float, r[2:])) for r in rows} == {
         n: (s["pg_schema"], *s["core_x_m"], *s["core_y_m"]) for n, s in SHARDS.items()}
     for shard in SHARDS.values():  # one SELECT per shard schema in the ownership view
-        assert f"FROM {shard['pg_schema']}.objects o" in text
-        assert f"JOIN {shard['pg_schema']}.frames f ON f.id = o.frame_id" in text
+        assert f"FROM {shard['pg_schema']}.object_blocks b" in text
+        assert f"JOIN {shard['pg_schema']}.frames f ON f.id = b.frame_id" in text
         assert f"JOIN lif_global.shards s ON s.name = '{shard['name']}'" in text
     assert text.count("UNION ALL") == len(SHARDS) - 1
 

@@ -26,21 +26,26 @@ INSERT INTO lif_global.shards (name, pg_schema, core_x_min_m, core_x_max_m, core
     ('a', 'lif_shard_a', -1102.4, 0.0, -602.4, 602.4),
     ('b', 'lif_shard_b', 0.0, 1102.4, -602.4, 602.4);
 
--- One SELECT per shard schema (a view cannot take the schema name from a table).
+-- One SELECT per shard schema (a view cannot take the schema name from a table); each instant's objects are
+-- one row of arrays in a shard's object_blocks (store version 6), unnested here into one row per object.
 -- t_us: the shard's instant (Unix microseconds); two shards' instants for the same capture differ by at
 -- most the capture-time tolerance (100 ms), because each shard opens an instant at the first UAV frame it hears.
 CREATE VIEW lif_global.owned_objects AS
-SELECT s.name AS shard, f.t_us, o.frame_id, o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
-       o.seen_by, o.vx, o.vy
-FROM lif_shard_a.objects o
-JOIN lif_shard_a.frames f ON f.id = o.frame_id
+SELECT s.name AS shard, f.t_us, b.frame_id, o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
+       b.seen_by -> (o.k::int - 1) AS seen_by, o.vx, o.vy
+FROM lif_shard_a.object_blocks b
+CROSS JOIN LATERAL unnest(b.track_id, b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, b.score, b.vx, b.vy)
+    WITH ORDINALITY AS o (track_id, x, y, z, l, w, h, yaw, score, vx, vy, k)
+JOIN lif_shard_a.frames f ON f.id = b.frame_id
 JOIN lif_global.shards s ON s.name = 'a'
 WHERE o.x >= s.core_x_min_m AND o.x < s.core_x_max_m AND o.y >= s.core_y_min_m AND o.y < s.core_y_max_m
 UNION ALL
-SELECT s.name AS shard, f.t_us, o.frame_id, o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
-       o.seen_by, o.vx, o.vy
-FROM lif_shard_b.objects o
-JOIN lif_shard_b.frames f ON f.id = o.frame_id
+SELECT s.name AS shard, f.t_us, b.frame_id, o.track_id, o.x, o.y, o.z, o.l, o.w, o.h, o.yaw, o.score,
+       b.seen_by -> (o.k::int - 1) AS seen_by, o.vx, o.vy
+FROM lif_shard_b.object_blocks b
+CROSS JOIN LATERAL unnest(b.track_id, b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, b.score, b.vx, b.vy)
+    WITH ORDINALITY AS o (track_id, x, y, z, l, w, h, yaw, score, vx, vy, k)
+JOIN lif_shard_b.frames f ON f.id = b.frame_id
 JOIN lif_global.shards s ON s.name = 'b'
 WHERE o.x >= s.core_x_min_m AND o.x < s.core_x_max_m AND o.y >= s.core_y_min_m AND o.y < s.core_y_max_m;
 
