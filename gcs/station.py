@@ -114,6 +114,8 @@ class UavLinkStats:
         self.n_bytes += nbytes
 
     def note_origin(self, xy: tuple[float, float]) -> None:
+        if xy == self.xy:  # a frame's later parts: not moved
+            return
         if self.xy is not None and math.hypot(xy[0] - self.xy[0], xy[1] - self.xy[1]) > 0.5:
             self.prev_xy = self.xy
             self.heading_rad = math.atan2(xy[1] - self.prev_xy[1], xy[0] - self.prev_xy[0])
@@ -194,6 +196,7 @@ class GroundStation:
         self.counters: Counter[str] = Counter()
         self.uavs: dict[int, UavLinkStats] = {}
         self.slots: list[_Slot] = []
+        self._rx_slot: _Slot | None = None  # the slot the last part of this receive batch went to (_slot_for)
         self.statuses: list[StatusRow] = []
         self.last_t_us = -1
         self.last_frame: AggregatedFrame | None = None
@@ -291,6 +294,7 @@ class GroundStation:
         pass (one reject per bad datagram, budgets per source), the box frames decoded together. The arrival time
         of the batch is read once, before any of it is checked."""
         now = self.clock_us()
+        self._rx_slot = None  # close_due may have removed it since the last batch
         if not self.link.transport.is_datagram:  # a byte stream: chunks, parsed as they complete
             for data, _ in batch:
                 self._use_messages(self.link.accept_frames(data), now)
@@ -329,20 +333,33 @@ class GroundStation:
             self.counters["late"] += 1
             return
         stats.note_origin(h.origin_xy_world_m)
-        slot = next((s for s in self.slots if s.takes(h.sender_sysid, h.t_capture_us, self.tol_us)), None)
-        if slot is None:
-            slot = _Slot(h.t_capture_us, time.monotonic())
-            self.slots.append(slot)
-        key = FrameKey(h.sender_sysid, h.t_capture_us, h.frame_seq)
-        row = MessageRow(now, h.sender_sysid, part.kind, raw, h.t_capture_us, h.frame_seq, h.part_index,
-                         h.part_count, len(part.scores))  # = MessageRow.from_decoded(now, raw, part)
-        outcome = slot.frames.add(key, (slot.n_rx, part, row), h.part_index, h.part_count, now)
+        sysid, t = h.sender_sysid, h.t_capture_us
+        slot = self._slot_for(sysid, t)
+        row = MessageRow.of_part(now, sysid, part.kind, raw, t, h.frame_seq, h.part_index, h.part_count,
+                                 len(part.scores))  # = MessageRow.from_decoded(now, raw, part)
+        outcome = slot.frames.add(FrameKey(sysid, t, h.frame_seq), (slot.n_rx, part, row), h.part_index,
+                                  h.part_count, now)
         if outcome not in KEPT:
             self.counters[_PART_DROPS[outcome]] += 1
             return
         slot.n_rx += 1
-        slot.captured.setdefault(h.sender_sysid, h.t_capture_us)
+        slot.captured.setdefault(sysid, t)
+        self._rx_slot = slot
         self.counters["fused_parts"] += 1
+
+    def _slot_for(self, sysid: int, t_capture_us: int) -> _Slot:
+        """The first slot that takes a frame of ``sysid`` captured at ``t_capture_us``, a new one if none does."""
+        # the slot that last kept a part in this batch, if it holds this frame: no slot before it can take the
+        # frame (a slot's ``captured`` only grows, so one that refused it once refuses it still)
+        slot = self._rx_slot
+        if slot is not None and slot.captured.get(sysid) == t_capture_us:
+            return slot
+        for slot in self.slots:
+            if slot.takes(sysid, t_capture_us, self.tol_us):
+                return slot
+        slot = _Slot(t_capture_us, time.monotonic())
+        self.slots.append(slot)
+        return slot
 
     # --- aggregate ---------------------------------------------------------------------------
 

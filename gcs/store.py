@@ -326,6 +326,23 @@ class MessageRow:
         set_(self, "wire_bytes", len(self.raw) if self.wire_bytes is None else _int(self.wire_bytes, "wire_bytes"))
 
     @classmethod
+    def of_part(cls, t_rx_us: int, sender_sysid: int, msg_type: str, raw: bytes, t_capture_us: int, frame_seq: int,
+                part_index: int, part_count: int, n_records: int) -> MessageRow:
+        """The row ``MessageRow(...)`` makes of a received box part's values, made without the frozen dataclass's
+        per-field setattr where they are plain valid values (the station's ~400 parts per instant at 200 UAVs);
+        anything else goes through the checking constructor."""
+        if (type(raw) is bytes and raw and type(msg_type) is str and 0 < len(msg_type) <= 64
+                and _plain_int(t_rx_us) and _plain_int(sender_sysid, 0, 255) and _plain_int(n_records)
+                and _plain_int(t_capture_us) and _plain_int(frame_seq) and _plain_int(part_index)
+                and _plain_int(part_count)):
+            row = object.__new__(cls)
+            row.__dict__.update(t_rx_us=t_rx_us, sender_sysid=sender_sysid, msg_type=msg_type, raw=raw,
+                                t_capture_us=t_capture_us, frame_seq=frame_seq, part_index=part_index,
+                                part_count=part_count, n_records=n_records, wire_bytes=len(raw))
+            return row
+        return cls(t_rx_us, sender_sysid, msg_type, raw, t_capture_us, frame_seq, part_index, part_count, n_records)
+
+    @classmethod
     def from_decoded(cls, t_rx_us: int, raw: bytes, decoded: Any) -> MessageRow:
         """From the received bytes and what ``lifcore.mavlink.codec`` decoded of them (BoxesPart, CentersPart,
         UncertaintyRequest, NodeStatus: read by attribute, so this module imports no codec)."""

@@ -17,6 +17,7 @@ import math
 import os
 import queue
 import random
+import re
 import runpy
 import signal
 import sqlite3
@@ -28,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gcs import store as gstore
 from gcs.export import COLUMNS, export, footprint_enu
@@ -69,11 +72,11 @@ def test_frame_round_trip_and_pragmas(tmp_path):
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert s.last_frame() is None and s.counts() == {"frames": 0, "objects": 0, "messages": 0, "uav_status": 0}
         status = codec.NodeStatus(uptime_ms=1234, frames_done=7, frame_rate_hz=9.5, sender_sysid=3)
-        st = StatusRow.from_status(T0_US + 9, 3, status)
+        status_row = StatusRow.from_status(T0_US + 9, 3, status)
         msgs = [_msg(0, 1), _msg(1, 3)]
         objs = [_obj(4), _obj(2, x=-3.0, seen=[3])]
         state = {"next_track": 5, "tracks": np.array([[1.0, 2.0]]), "n": np.int64(2)}  # numpy is stored as JSON
-        fid = s.commit_frame(msgs, T0_US + 10, objs, [1, 3], state, [st])
+        fid = s.commit_frame(msgs, T0_US + 10, objs, [1, 3], state, [status_row])
         fid2 = s.commit_frame([], T0_US + 20, [], [], {"next_track": 5})
         assert fid2 == fid + 1
         assert s.last_frame() == (fid2, T0_US + 20, {"next_track": 5})
@@ -625,3 +628,19 @@ def test_object_columns_of_arrays_are_the_rows_made_one_at_a_time_and_bad_values
         rows_of(ids, boxes, scores, seen[:-1] + [(300,)], vel)
     with pytest.raises(StoreError, match="lengths"):
         rows_of(ids[:-1], boxes, scores, seen, vel)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(st.integers(-5, 2**64), st.integers(-3, 300), st.sampled_from(["fused_boxes", "", "x" * 65]),
+                 st.binary(max_size=8), st.integers(-2, 2**63), st.integers(-1, 70000), st.integers(-1, 9),
+                 st.integers(-1, 9), st.integers(-1, 40)))
+def test_a_part_row_is_the_row_the_checking_constructor_makes(values):
+    # MessageRow.of_part (the station's receive path) skips only the frozen setattr, never a check
+    try:
+        want = MessageRow(*values)
+    except StoreError as exc:
+        with pytest.raises(StoreError, match=re.escape(str(exc))):
+            MessageRow.of_part(*values)
+        return
+    got = MessageRow.of_part(*values)
+    assert got == want and repr(got) == repr(want) and hash(got) == hash(want)

@@ -697,8 +697,8 @@ class RejectCounters:
         self.rejects[reason] += 1
         self.last_detail = detail or reason
 
-    def accept(self, kind: str) -> None:
-        self.accepted[kind] += 1
+    def accept(self, kind: str, n: int = 1) -> None:
+        self.accepted[kind] += n
 
     @property
     def total_rejects(self) -> int:
@@ -810,7 +810,7 @@ def _box_values(codes: NDArray[np.int64], origin_x_m: F64, origin_y_m: F64) -> t
     return boxes, codes[:, 7] / SCORE_STEPS
 
 
-def _box_parts(sysids: list[int], fused: list[bool], p: NDArray[Any], names: list[str],
+def _box_parts(sysids: list[int], fused: list[bool], p: NDArray[Any],
                counters: RejectCounters | _AsDecodeErrors | None) -> list[BoxesPart | None]:
     """The packets of payloads ``p`` (BOX_PAYLOAD records) decoded at once; None where refused (counted)."""
     codes = _unpack_box_records(p["records"])
@@ -825,20 +825,26 @@ def _box_parts(sysids: list[int], fused: list[bool], p: NDArray[Any], names: lis
     ends = np.cumsum(n_ok).tolist()
     out: list[BoxesPart | None] = []
     rows = zip(refused.tolist(), p["t_capture_us"].tolist(), p["frame_seq"].tolist(), p["part_index"].tolist(),
-               p["part_count"].tolist(), n.tolist(), ox_m.tolist(), oy_m.tolist(), ends, sysids, fused, names,
-               strict=True)
-    start = 0
-    for why, t, seq, pi, pc, k, ox, oy, end, sysid, is_fused, name in rows:
+               p["part_count"].tolist(), n.tolist(), ox_m.tolist(), oy_m.tolist(), ends, sysids, fused, strict=True)
+    start = n_fused = n_plain = 0
+    for why, t, seq, pi, pc, k, ox, oy, end, sysid, is_fused in rows:
         if why:
             if counters is not None:
+                name = "LIF_FUSED_BOXES" if is_fused else "LIF_BOXES_3D"
                 counters.reject(_BOX_REFUSALS[why], _box_refusal_detail(why, name, k, pi, pc))
             out.append(None)
             continue
         header = PartHeader(sysid, t, seq, pi, pc, (ox, oy))
         out.append(BoxesPart(header, boxes[start:end], scores[start:end], fused=is_fused))
-        if counters is not None:
-            counters.accept("fused_boxes" if is_fused else "boxes_3d")
+        if is_fused:
+            n_fused += 1
+        else:
+            n_plain += 1
         start = end
+    if counters is not None:  # counted once per kind (a kind none was accepted of stays out of the counter)
+        for kind, count in (("fused_boxes", n_fused), ("boxes_3d", n_plain)):
+            if count:
+                counters.accept(kind, count)
     return out
 
 
@@ -848,7 +854,7 @@ def decode_boxes(msg: Any) -> BoxesPart:
     p = np.zeros(1, dtype=BOX_PAYLOAD)
     _box_payload(msg, p[0])
     counters = RejectCounters()
-    (part,) = _box_parts([_sysid(msg)], [_is_fused(msg)], p, [msg.msgname], counters)
+    (part,) = _box_parts([_sysid(msg)], [_is_fused(msg)], p, counters)
     if part is None:
         raise DecodeError(next(iter(counters.rejects)), counters.last_detail)
     return part
@@ -887,7 +893,7 @@ def decode_box_frames(frames: list[bytes], counters: RejectCounters | None = Non
     box_ids = box_message_ids()
     fused_id = mavlink_module().MAVLINK_MSG_ID_LIF_FUSED_BOXES
     size = BOX_PAYLOAD.itemsize
-    payloads, sysids, fused, names, at = [], [], [], [], []
+    payloads, sysids, fused, at = [], [], [], []
     out: list[BoxesPart | None] = [None] * len(frames)
     for i, f in enumerate(frames):
         msg_id = (f[7] | f[8] << 8 | f[9] << 16) if len(f) >= HEADER_LEN_V2 + 2 and f[0] == 0xFD else -1
@@ -899,11 +905,10 @@ def decode_box_frames(frames: list[bytes], counters: RejectCounters | None = Non
         payloads.append(f[HEADER_LEN_V2:end].ljust(size, b"\0")[:size])
         sysids.append(f[5])
         fused.append(msg_id == fused_id)
-        names.append("LIF_FUSED_BOXES" if msg_id == fused_id else "LIF_BOXES_3D")
         at.append(i)
     if payloads:
         p = np.frombuffer(b"".join(payloads), dtype=BOX_PAYLOAD)
-        for i, part in zip(at, _box_parts(sysids, fused, p, names, counters), strict=True):
+        for i, part in zip(at, _box_parts(sysids, fused, p, counters), strict=True):
             out[i] = part
     return out
 
@@ -1038,7 +1043,7 @@ def decode_accepted(msgs: Any, rejects: RejectCounters, counters: Any) -> list[t
         box_msgs = [m for _, m in boxes]
         try:
             parts = _box_parts([_sysid(m) for m in box_msgs], [_is_fused(m) for m in box_msgs], p[:len(boxes)],
-                               [m.msgname for m in box_msgs], _AsDecodeErrors(rejects))
+                               _AsDecodeErrors(rejects))
         except Exception:  # a decoder bug must cost each packet what decode_message says, not the batch
             parts = [d if isinstance(d := decode_message(m, rejects), BoxesPart) else None for m in box_msgs]
         for (at, msg), part in zip(boxes, parts, strict=True):
@@ -1055,8 +1060,8 @@ class _AsDecodeErrors:
     def reject(self, reason: str, detail: str = "") -> None:
         self.rejects.reject(reason, str(DecodeError(reason, detail)))
 
-    def accept(self, kind: str) -> None:
-        self.rejects.accept(kind)
+    def accept(self, kind: str, n: int = 1) -> None:
+        self.rejects.accept(kind, n)
 
 
 class LifPacketDecoder:

@@ -100,12 +100,13 @@ def _checked_key(key: object) -> FrameKey | None:
     if not isinstance(key, FrameKey):
         return None
     sender, t, seq, channel = key
+    if type(sender) is int and type(t) is int and type(seq) is int:  # the common case: plain ints, kept as they are
+        ok = 0 <= sender <= 255 and 0 <= t <= UINT64_MAX and 0 <= seq <= UINT16_MAX and isinstance(channel, str)
+        return key if ok else None
     if not (_is_uint(sender, 255) and _is_uint(t, UINT64_MAX) and _is_uint(seq, UINT16_MAX)
             and isinstance(channel, str)):
         return None
-    if type(sender) is int and type(t) is int and type(seq) is int:
-        return key  # the common case: already plain (numpy integers would hash alike but print differently)
-    return FrameKey(int(sender), int(t), int(seq), channel)
+    return FrameKey(int(sender), int(t), int(seq), channel)  # numpy integers would hash alike but print differently
 
 
 class PartCollector(Generic[P]):
@@ -172,9 +173,12 @@ class PartCollector(Generic[P]):
         dropped.
         """
         k = _checked_key(key)
-        if (k is None or not _is_uint(part_count, MAX_PART_COUNT) or int(part_count) < 1
-                or not _is_uint(part_index, int(part_count) - 1) or not _is_int(now_us)
-                or not isinstance(stream, str) or stream not in self.streams):
+        if type(part_index) is int and type(part_count) is int and type(now_us) is int:  # plain: ranges only
+            valid = 1 <= part_count <= MAX_PART_COUNT and 0 <= part_index < part_count
+        else:
+            valid = (_is_uint(part_count, MAX_PART_COUNT) and int(part_count) >= 1
+                     and _is_uint(part_index, int(part_count) - 1) and _is_int(now_us))
+        if k is None or not valid or not isinstance(stream, str) or stream not in self.streams:
             return self._drop("invalid")
         index, count, now = int(part_index), int(part_count), int(now_us)
         if self.max_age_us is not None and k.t_capture_us < now - self.max_age_us:
@@ -184,19 +188,20 @@ class PartCollector(Generic[P]):
         new = frame is None
         if frame is None:
             frame = CollectedFrame(k, now, now)
+            frames[k] = frame
+            self._n_frames += 1
+            was_complete = False
         elif frame.part_counts.get(stream, count) != count:
             return self._drop("inconsistent")
         elif (stream, index) in frame.parts:
             return self._drop("duplicate")
-        was_complete = not new and frame.complete
+        else:
+            was_complete = frame.complete
+            frame.first_arrival_us = min(frame.first_arrival_us, now)
+            frame.last_arrival_us = max(frame.last_arrival_us, now)
         frame.part_counts.setdefault(stream, count)
         frame.parts[(stream, index)] = part
-        frame.first_arrival_us = min(frame.first_arrival_us, now)
-        frame.last_arrival_us = max(frame.last_arrival_us, now)
         self._n_parts += 1
-        if new:
-            frames[k] = frame
-            self._n_frames += 1
         now_complete = frame.complete
         if now_complete != was_complete:
             self._complete[k.sender_sysid] += 1 if now_complete else -1

@@ -395,6 +395,9 @@ class FrameVerifier:
         # key + frame from scratch (the signature is SHA-256(key + frame)[:6], not an HMAC construction)
         self._keyed = hashlib.sha256(self.key)
         self.dialect = dialect
+        # per known message id its CRC_EXTRA as the byte the CRC ends with (read once: a dict hit per frame)
+        self._crc_extra: dict[int, bytes] = {i: bytes((c.crc_extra,)) for i, c in dialect.mavlink_map.items()}
+        self._x25crc = dialect.x25crc
         self.timestamp_ref = timestamp_ref
         self.accept_unsigned_ids = frozenset(accept_unsigned_ids)
         self.stream_timestamps: dict[Stream, int] = {}
@@ -403,11 +406,8 @@ class FrameVerifier:
         self.counters: dict[str, int] = {"accepted": 0, **{r: 0 for r in REJECT_REASONS}}
 
     def _crc_ok(self, frame: bytes, sig_len: int, msg_id: int) -> bool:
-        crc_extra = self.dialect.mavlink_map[msg_id].crc_extra
-        crc = self.dialect.x25crc(frame[1 : len(frame) - sig_len - CRC_LEN])
-        crc.accumulate(bytes([crc_extra]))
-        (got,) = struct.unpack_from("<H", frame, len(frame) - sig_len - CRC_LEN)
-        return crc.crc == got
+        end = len(frame) - sig_len - CRC_LEN
+        return self._x25crc(frame[1:end] + self._crc_extra[msg_id]).crc == frame[end] | frame[end + 1] << 8
 
     def verify(self, frame: bytes) -> str | None:
         """None if the frame is accepted, else the reject reason (counted)."""
@@ -417,19 +417,21 @@ class FrameVerifier:
 
     def check(self, frame: bytes) -> str | None:
         """:meth:`verify` without counting (a caller that counts per datagram, not per frame)."""
-        if len(frame) < HEADER_LEN_V1 + CRC_LEN:
+        n = len(frame)
+        if n < HEADER_LEN_V1 + CRC_LEN:
             return "malformed"
-        known = self.dialect.mavlink_map
-        if frame[0] == MAGIC_V1:
+        known = self._crc_extra
+        magic = frame[0]
+        if magic == MAGIC_V1:
             msg_id = frame[5]
             if msg_id in self.accept_unsigned_ids and msg_id in known and self._crc_ok(frame, 0, msg_id):
                 return None
             return "unsigned"
-        if frame[0] != MAGIC_V2 or len(frame) < HEADER_LEN_V2 + CRC_LEN:
+        if magic != MAGIC_V2 or n < HEADER_LEN_V2 + CRC_LEN:
             return "malformed"
-        signed = bool(frame[2] & IFLAG_SIGNED)
+        signed = frame[2] & IFLAG_SIGNED
         sig_len = SIGNATURE_BLOCK_LEN if signed else 0
-        if len(frame) != HEADER_LEN_V2 + frame[1] + CRC_LEN + sig_len:
+        if n != HEADER_LEN_V2 + frame[1] + CRC_LEN + sig_len:
             return "malformed"
         msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
         is_known = msg_id in known
@@ -456,7 +458,8 @@ class FrameVerifier:
             return "bad_signature"
         self.stream_timestamps[stream] = timestamp
         self._unsaved.add(stream)
-        self.max_accepted_timestamp = max(self.max_accepted_timestamp, timestamp)
+        if timestamp > self.max_accepted_timestamp:
+            self.max_accepted_timestamp = timestamp
         if not is_known:  # authentic, but we cannot decode it (closes pymavlink gap a)
             return "unknown_id"
         return None
