@@ -592,6 +592,18 @@ class _TrackTable:
         return _TrackTable(self.ids[idx], self.box[idx], self.score[idx], self.seen[idx],
                            self.vel[idx], self.t_us[idx], self.age[idx], self.hits[idx], self.misses[idx])
 
+    def keep(self, mask: NDArray[np.bool_]) -> _TrackTable:
+        """The rows where ``mask`` holds; this table itself when it holds everywhere (no copy: tables are never
+        changed in place)."""
+        return self if bool(mask.all()) else self.take(np.flatnonzero(mask))
+
+    def by_id(self) -> _TrackTable:
+        """The rows by track id (stable); this table itself when they already are."""
+        ids = self.ids
+        if len(ids) < 2 or bool((ids[1:] > ids[:-1]).all()):
+            return self
+        return self.take(np.argsort(ids, kind="stable"))
+
     def then(self, other: _TrackTable) -> _TrackTable:
         """These rows followed by ``other``'s."""
         return _TrackTable(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in _TABLE_FIELDS))
@@ -758,7 +770,7 @@ class Tracker:
         # the gap limit ends tracks before association
         max_gap_us = self.max_gap_s * 1e6
         tb = self._tracks
-        lv = tb.take(np.flatnonzero((t_us - tb.t_us) <= max_gap_us)) if len(tb) else tb
+        lv = tb.keep((t_us - tb.t_us) <= max_gap_us)
         n, n_det = len(lv), len(det_boxes)
         det_xy = det_boxes[:, :2]
         dt_s = (t_us - lv.t_us) * 1e-6
@@ -833,11 +845,10 @@ class Tracker:
         born = _TrackTable(new_ids, det_boxes[fresh], det_scores[fresh],
                            det_seen[fresh], np.zeros((k, 2)), np.full(k, t_us, dtype=np.int64),
                            ones, ones.copy(), np.zeros(k, dtype=np.int64))
-        self._tracks = upd.take(np.flatnonzero(m | (misses <= self.max_misses))).then(born)
+        self._tracks = upd.keep(m | (misses <= self.max_misses)).then(born)
         self._last_t_us = t_us
-        rep = upd.take(mi).then(born)
-        rep = rep.take(np.argsort(rep.ids, kind="stable"))
-        return rep.take(np.flatnonzero(rep.hits >= self.min_hits))
+        rep = upd.keep(m).then(born).by_id()
+        return rep.keep(rep.hits >= self.min_hits)
 
     def state(self) -> dict[str, Any]:
         """The whole tracker as a plain JSON-able dict (parameters, id counter, last time, live tracks)."""

@@ -89,6 +89,7 @@ __all__ = [
 ]
 
 _INT64_MAX = 2**63 - 1
+PAGE_SIZE_BYTES = 16384  # of a new SQLite file (GcsStore)
 BUSY_TIMEOUT_MS = 5000  # bounded wait for another process's write lock (e.g. an exporter migrating the file)
 
 # --- schema ---------------------------------------------------------------------------------------------------------
@@ -990,6 +991,10 @@ class GcsStore(Store):
             raise StoreError(f"cannot open {self.path}: {exc}") from exc
         try:
             conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            # a new file's pages: 16 KiB (a file made before keeps its own). Why: an instant at 200 UAVs writes
+            # ~0.5 MB (its object block, ~400 messages); in 4 KiB pages that is ~130 WAL frames of overflow chains,
+            # each its own write: 16 KiB took ~1-2 ms less CPU per commit on the dev machine
+            conn.execute(f"PRAGMA page_size = {PAGE_SIZE_BYTES}")
             mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if mode.lower() != ("memory" if memory else "wal"):
                 raise StoreError(f"{self.path}: SQLite refused WAL mode (got {mode!r}); use a local filesystem")

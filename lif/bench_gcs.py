@@ -29,8 +29,9 @@ Per UAV count N, three processes (``python -m lif.bench_gcs --station | --load``
   default), in that order. The scene: objects 5 m apart on rows of 25; UAV u sees objects 20u .. 20u + 29, so
   neighbours share 10 objects (seen twice, merged at the station) and an instant carries 30 N boxes of
   20 N + 10 objects. Each UAV cycles through 8 pre-encoded noisy views (sigma 0.15 m, scores 0.4-0.95);
-  only ``t_capture_us`` and ``frame_seq`` change per send, so the load costs ~20 us per message (signing
-  and ``sendto``) and stays on schedule up to thousands of messages per second (its lag is reported);
+  only ``t_capture_us`` and ``frame_seq`` change per send. Each instant's datagrams are signed before the
+  instant (in what is left of the previous one), so that at its due time a UAV only calls ``sendto`` (~5 us a
+  datagram) and the load stays on schedule up to thousands of messages per second (its lag is reported);
 * this process: starts both, hands them one start time, collects their JSON.
 
 Measured in the station over the window ``[start + warmup, start + warmup + duration]`` (all times Unix us of the
@@ -360,16 +361,18 @@ def load_worker(a: argparse.Namespace) -> int:
     """``python -m lif.bench_gcs --load``: N signed UAVs on one socket, on schedule; writes what it sent as JSON."""
     from lifcore.mavlink import codec
     from lifcore.mavlink.secure_link import SecureLink, load_key
-    from lifcore.mavlink.transport import UdpTransport
+    from lifcore.mavlink.transport import CaptureTransport, UdpTransport
 
     cores = _pin(a.cpu)
     key = load_key(a.key)
     tx = UdpTransport(None, ("127.0.0.1", a.port))
+    station_addr = ("127.0.0.1", a.port)
     rate = float(a.rate_hz)
     uavs = []
     for u, (origin, views) in enumerate(swarm_views(a.uavs, a.boxes)):
         sysid, shared = 1 + u % MAX_SYSID, u // MAX_SYSID  # above 254 UAVs: another component of a used sysid
-        link = SecureLink(tx, key, (u + 1) % 256, sysid, 191 + shared)
+        # each UAV signs into a sink of its own; the datagrams go out on the shared socket at their due time
+        link = SecureLink(CaptureTransport(), key, (u + 1) % 256, sysid, 191 + shared)
         frames = [codec.encode_fused_boxes(b, s, origin, 0, 0) for b, s in views]
         status = codec.encode_node_status(codec.NodeStatus(frame_rate_hz=rate, peers_heard=min(a.uavs - 1, 255),
                                                            latency_p50_ms=80))
@@ -389,6 +392,22 @@ def load_worker(a: argparse.Namespace) -> int:
         t_cap_us = t0_us + k * period_us
         offsets = rng.uniform(0.0, a.spread_ms * 1e-3, len(uavs))
         offsets = offsets[np.arange(len(uavs)) % MAX_SYSID]  # UAVs sharing a sysid send back to back
+        # the instant's datagrams, signed before its first send (in the time left after the previous instant's):
+        # at its due time a UAV only hands them to the kernel, so the load keeps its schedule (the signing of
+        # ~420 messages per instant at 200 UAVs, done in the burst, put the last UAVs ~20 ms behind it)
+        datagrams = []
+        for u, (link, frames, status, shared) in enumerate(uavs):
+            sink = link.transport
+            sink.sent.clear()
+            for m in frames[k % len(frames)]:
+                m.t_capture_us = t_cap_us
+                m.frame_seq = (k + 16384 * shared) % 65536  # its own frames, not its sysid-sharer's
+                link.send(m)
+            if k % per_status == u % per_status:
+                status.uptime_ms = k * period_us // 1000
+                status.frames_done = k
+                link.send(status)
+            datagrams.append(list(sink.sent))
         for u in np.argsort(offsets, kind="stable"):
             due = t_cap_us / 1e6 + float(offsets[u])
             while True:  # bounded: sleeps until due
@@ -397,18 +416,9 @@ def load_worker(a: argparse.Namespace) -> int:
                     break
                 time.sleep(dt if dt > 0.002 else dt / 2)
             lags.append(time.time() - due)
-            link, frames, status, shared = uavs[u]
-            msgs = frames[k % len(frames)]
-            for m in msgs:
-                m.t_capture_us = t_cap_us
-                m.frame_seq = (k + 16384 * shared) % 65536  # its own frames, not its sysid-sharer's
-                link.send(m)
-            n = len(msgs)
-            if k % per_status == u % per_status:
-                status.uptime_ms = k * period_us // 1000
-                status.frames_done = k
-                link.send(status)
-                n += 1
+            for d in datagrams[u]:
+                tx.sock.sendto(d, station_addr)
+            n = len(datagrams[u])
             sent += n
             if w0 <= due < w1:
                 sent_window += n

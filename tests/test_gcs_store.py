@@ -70,6 +70,7 @@ def test_frame_round_trip_and_pragmas(tmp_path):
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
+        assert conn.execute("PRAGMA page_size").fetchone()[0] == gstore.PAGE_SIZE_BYTES == 16384  # a new file's
         assert s.last_frame() is None and s.counts() == {"frames": 0, "objects": 0, "messages": 0, "uav_status": 0}
         status = codec.NodeStatus(uptime_ms=1234, frames_done=7, frame_rate_hz=9.5, sender_sysid=3)
         status_row = StatusRow.from_status(T0_US + 9, 3, status)
@@ -262,6 +263,7 @@ def test_migration_from_a_v1_file(tmp_path):
                                                                                                       6]
         tables = {r[0] for r in s._conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
         assert "objects" not in tables and "object_blocks" in tables  # v6: the rows moved into a block
+        assert s._conn.execute("PRAGMA page_size").fetchone()[0] == 4096  # an old file keeps its pages
         indices = {r[0] for r in s._conn.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
         assert not indices & {"objects_track", "messages_sender", "uav_status_sysid"}  # v5: the write path
         assert s.last_snapshot() == (1, T0_US, {"next_track": 8})  # every frame before v5 is a snapshot
