@@ -36,7 +36,6 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from itertools import pairwise
 from typing import Any, Protocol
 
 import numpy as np
@@ -481,10 +480,24 @@ def _seen_by(flat: NDArray[np.int64], sizes: NDArray[np.int64], sysids: NDArray[
     n = len(sizes)
     if not n:
         return []
-    keys = np.unique(np.repeat(np.arange(n, dtype=np.int64), sizes) * 256 + sysids[flat])  # by cluster, sysid
-    starts = np.searchsorted(keys, np.arange(n + 1, dtype=np.int64) * 256).tolist()
-    ks = (keys % 256).tolist()
-    return [tuple(ks[a:b]) for a, b in pairwise(starts)]
+    # by cluster, sysid, each once: sorted, then the repeats dropped (what np.unique gives, ~15x faster here than
+    # its hash-based path in numpy 2)
+    keys = np.sort(np.repeat(np.arange(n, dtype=np.int64), sizes) * 256 + sysids[flat])
+    keys = keys[np.concatenate(([True], keys[1:] != keys[:-1]))]
+    starts = np.searchsorted(keys, np.arange(n + 1, dtype=np.int64) * 256)
+    count = np.diff(starts)
+    ks = keys % 256
+    # the tuples made in C, a count at a time (zip of the clusters' j-th sysids), not sliced one by one; then put
+    # back in cluster order
+    by_count = np.argsort(count, kind="stable")
+    made: list[tuple[int, ...]] = []
+    bounds = np.flatnonzero(np.diff(count[by_count])) + 1
+    for group in np.split(by_count, bounds):
+        first = starts[group]
+        made.extend(zip(*(ks[first + j].tolist() for j in range(int(count[group[0]]))), strict=True))
+    back = np.empty(n, dtype=np.int64)
+    back[by_count] = np.arange(n)
+    return [made[k] for k in back.tolist()]
 
 
 # --- tracking -------------------------------------------------------------------------------------------------

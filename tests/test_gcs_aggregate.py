@@ -483,6 +483,24 @@ def test_seen_by_is_the_distinct_sysids_of_each_merged_cluster_on_a_random_crowd
     assert [s for _, _, s in merged] == [tuple(sorted({sysids[i] for i in m.tolist()})) for m in members]
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.lists(st.integers(1, 255), min_size=1, max_size=7), max_size=40), st.randoms(use_true_random=False))
+def test_seen_by_is_each_clusters_distinct_sysids_ascending(clusters, rnd):
+    # the flat form (members cluster after cluster, indices into the boxes' sysids, a UAV possibly twice: the merge
+    # without one box per UAV) against a set per cluster
+    from gcs.aggregate import _seen_by
+
+    sysids = [s for c in clusters for s in c]
+    where = list(range(len(sysids)))
+    rnd.shuffle(where)  # the members point anywhere into the boxes
+    box_sysids = np.zeros(len(sysids), dtype=np.int64)
+    box_sysids[where] = sysids
+    got = _seen_by(np.array(where, dtype=np.int64), np.array([len(c) for c in clusters], dtype=np.int64),
+                   box_sysids)
+    assert got == [tuple(sorted(set(c))) for c in clusters]
+    assert all(type(t) is tuple and all(type(v) is int for v in t) for t in got)
+
+
 def test_two_boxes_of_one_uav_stay_two_objects_and_the_weaker_is_softly_suppressed():
     """A UAV's two boxes 1.6 m apart (its decode kept them apart) are two objects, the weaker one's score halved
     (soft-NMS: ranked below, under the display cut); another UAV's box between them joins the nearer one."""
