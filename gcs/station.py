@@ -19,8 +19,9 @@ frames are decoded together (:func:`lifcore.mavlink.codec.decode_box_frames`: ev
 one numpy pass, no pymavlink parse per box packet).
 
 Every instant is one store transaction (its messages, objects, statuses, signing marks); the tracker itself
-(~1 MB of JSON at 200 UAVs) is stored as a snapshot every ``snapshot_every`` instants, written when no instant
-is waiting (or before the next commit at the latest), not with every instant. After a crash (even ``kill -9``)
+(~0.7 MB at 200 UAVs: tracker state version 2, its columns as base64) is stored as a snapshot every
+``snapshot_every`` instants, written when no instant is waiting (or before the next commit at the latest), not
+with every instant. After a crash (even ``kill -9``)
 the station resumes from the newest snapshot and replays the instants committed after it from their stored
 messages -- the same decode, merge and track, so the tracker and its track ids are exactly those of a station
 that never stopped (each replayed instant is checked against its stored objects) -- and from the signing marks

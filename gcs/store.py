@@ -12,7 +12,8 @@ Tables (schema version :data:`SCHEMA_VERSION`; ``MIGRATIONS[i]`` takes a db from
   contributing sysids), ``tracker_state``: a snapshot of the tracker after this frame (JSON object), or JSON
   ``null`` (v5) for a frame between snapshots. A restart resumes from the newest snapshot and replays the frames
   after it from their stored messages (:meth:`Store.last_snapshot`; the ground station snapshots every few
-  instants: the whole tracker is ~1 MB of JSON at 200 UAVs, too much to write with every instant).
+  instants: the whole tracker is ~0.7 MB at 200 UAVs -- its columns as base64, tracker state version 2 --
+  too much to write with every instant).
 - ``object_blocks`` (v6; v1-v5 had ``objects``, one row per object, moved into blocks by v6): the frame's
   aggregated objects in ONE row, sorted by track id: ``n`` objects, ``max_track_id``, and one array per field --
   ``track_id`` (little-endian int64 BLOB), box centre ``x``, ``y``, ``z``, size ``l``, ``w``, ``h`` with l along

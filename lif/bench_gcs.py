@@ -68,8 +68,8 @@ object columns), store (``commit_frame``), trails (the live state). The per-inst
 those as one row of arrays per instant (``object_blocks``: SQLite little-endian BLOBs, PostgreSQL arrays in one
 binary COPY made in numpy), and an
 :class:`~gcs.aggregate.AggObject` per object is made only where a caller iterates objects. The tracker snapshot
-(~30 ms of JSON) is written every :data:`~gcs.station.SNAPSHOT_EVERY` instants when no instant waits. A message
-waits for its instant's last UAV and then for that commit.
+(~6 ms at 200 UAVs: its columns as base64) is written every :data:`~gcs.station.SNAPSHOT_EVERY` instants when
+no instant waits. A message waits for its instant's last UAV and then for that commit.
 """
 
 from __future__ import annotations
