@@ -286,6 +286,15 @@ def _to_json(value: Any, name: str) -> str:
                          "with finite floats") from exc
 
 
+def _plain_message(t_rx_us: Any, sender_sysid: Any, msg_type: Any, raw: Any, n_records: Any,
+                   optional: tuple[Any, ...]) -> bool:
+    """Plain valid values of a :class:`MessageRow`, which its checks keep as they are (``optional``: the fields
+    that may be None): the fast path of its constructor and of :meth:`MessageRow.of_part`."""
+    return bool(type(raw) is bytes and raw and type(msg_type) is str and 0 < len(msg_type) <= 64
+                and _plain_int(t_rx_us) and _plain_int(sender_sysid, 0, 255) and _plain_int(n_records)
+                and all(v is None or _plain_int(v) for v in optional))
+
+
 @dataclass(frozen=True)
 class MessageRow:
     """One accepted LIF message as received: ``raw`` is the exact frame (framing and signature included).
@@ -307,10 +316,8 @@ class MessageRow:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        if (type(self.raw) is bytes and self.raw and type(self.msg_type) is str and 0 < len(self.msg_type) <= 64
-                and _plain_int(self.t_rx_us) and _plain_int(self.sender_sysid, 0, 255) and _plain_int(self.n_records)
-                and all(v is None or _plain_int(v) for v in (self.t_capture_us, self.frame_seq, self.part_index,
-                                                              self.part_count, self.wire_bytes))):
+        if _plain_message(self.t_rx_us, self.sender_sysid, self.msg_type, self.raw, self.n_records,
+                          (self.t_capture_us, self.frame_seq, self.part_index, self.part_count, self.wire_bytes)):
             # fast path (every row the station makes): plain valid values, which the checks below keep as they are
             if self.wire_bytes is None:
                 set_(self, "wire_bytes", len(self.raw))
@@ -333,10 +340,8 @@ class MessageRow:
         """The row ``MessageRow(...)`` makes of a received box part's values, made without the frozen dataclass's
         per-field setattr where they are plain valid values (the station's ~400 parts per instant at 200 UAVs);
         anything else goes through the checking constructor."""
-        if (type(raw) is bytes and raw and type(msg_type) is str and 0 < len(msg_type) <= 64
-                and _plain_int(t_rx_us) and _plain_int(sender_sysid, 0, 255) and _plain_int(n_records)
-                and _plain_int(t_capture_us) and _plain_int(frame_seq) and _plain_int(part_index)
-                and _plain_int(part_count)):
+        if _plain_message(t_rx_us, sender_sysid, msg_type, raw, n_records,
+                          (t_capture_us, frame_seq, part_index, part_count)):
             row = object.__new__(cls)
             row.__dict__.update(t_rx_us=t_rx_us, sender_sysid=sender_sysid, msg_type=msg_type, raw=raw,
                                 t_capture_us=t_capture_us, frame_seq=frame_seq, part_index=part_index,
@@ -526,10 +531,13 @@ def object_block(cols: ObjectColumns, t_us: int) -> ObjectBlock:
     return ObjectBlock(ids, b, s, "[" + ", ".join(map(text.__getitem__, seen)) + "]", v)
 
 
-def block_rows(track_ids: Sequence[int], floats: Sequence[Sequence[float]], seen_by: Sequence[Sequence[int]]
-               ) -> list[ObjectRow]:
-    """The :class:`ObjectRow` values of a stored block: track ids, the float columns in the order of
-    :meth:`ObjectBlock.float_columns` (x .. yaw, score, vx, vy), seen_by lists (StoreError on a malformed block)."""
+def block_rows(n: int, track_ids: Sequence[int], floats: Sequence[Sequence[float]],
+               seen_by: Sequence[Sequence[int]]) -> list[ObjectRow]:
+    """The :class:`ObjectRow` values of a stored block: its object count ``n``, track ids, the float columns in the
+    order of :meth:`ObjectBlock.float_columns` (x .. yaw, score, vx, vy), seen_by lists (StoreError on a malformed
+    block)."""
+    if len(track_ids) != n:
+        raise StoreError(f"a stored object block says {n} objects and holds {len(track_ids)} track ids")
     if len(floats) != 10 or any(len(c) != len(track_ids) for c in (*floats, seen_by)):
         raise StoreError(f"a stored object block's columns differ in length: {len(track_ids)} track ids, "
                          f"{[len(c) for c in floats]} floats, {len(seen_by)} seen_by")
@@ -547,9 +555,7 @@ def _sqlite_block_rows(row: tuple[Any, ...]) -> list[ObjectRow]:
         seen_by = json.loads(seen)
     except (TypeError, ValueError) as exc:
         raise StoreError(f"a stored object block is unreadable: {exc}") from exc
-    if len(ids) != n:
-        raise StoreError(f"a stored object block says {n} objects and holds {len(ids)} track ids")
-    return block_rows(ids, floats, seen_by)
+    return block_rows(n, ids, floats, seen_by)
 
 
 class _SortedBlock:

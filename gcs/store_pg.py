@@ -49,12 +49,14 @@ from gcs.store import (
     BLOCK_COLUMNS,
     SCHEMA_VERSION,
     ObjectBlock,
+    ObjectColumns,
     ObjectRow,
     PreparedFrame,
     SchemaVersionError,
     Store,
     StoreError,
     block_rows,
+    object_block,
 )
 
 if TYPE_CHECKING:
@@ -423,10 +425,7 @@ class PgStore(Store):
         if not rows:
             return []
         n, ids, *floats, seen, vx, vy = rows[0]
-        if len(ids) != n:
-            raise StoreError(f"{self.path}: the object block of frame {frame_id} says {n} objects and holds "
-                             f"{len(ids)} track ids")
-        return block_rows(ids, [*floats, vx, vy], json.loads(seen))
+        return block_rows(n, ids, [*floats, vx, vy], json.loads(seen))
 
     def _objects_in(self, frame_id: int, bbox: BBox) -> list[ObjectRow]:
         if not self.postgis:
@@ -438,8 +437,6 @@ class PgStore(Store):
         """Copy every object block of ``source`` (an SQLite store moved here: deploy/scale/SCALE.md, after its
         frames were copied with their ids) into this schema, one transaction; returns the objects copied.
         StoreError, nothing copied, where a block's frame is missing here or already has a block."""
-        from gcs.store import ObjectColumns, object_block
-
         with self._lock:
             conn = self._connection()
             n = 0
